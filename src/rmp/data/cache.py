@@ -1,0 +1,487 @@
+"""The scenario cache: shards of fixed-shape arrays plus a manifest.
+
+Layout of one cache folder (one split)::
+
+    plan.json            what is being built (source, config, work units); fixed at the first run
+    manifest.json        written last: format version, horizons, features, counts, shards, skips
+    shard_00000/         one folder per shard, renamed into place only when complete
+        states.npy  valid.npy  agent_type.npy  ...   (see ``ARRAYS``)
+        meta.json    count and the items skipped in this shard, with reasons
+
+Conversion runs work units (files, simulation runs...) on several processes; each shard is
+written into a temporary folder and renamed into place, so a killed writer never leaves a shard
+that reads as valid, and a rerun converts only the missing shards. Reading memory-maps the arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from rmp.scenario import (
+    FEATURES,
+    NUM_FEATURES,
+    X,
+    Y,
+    Scenario,
+    SceneFrame,
+    ScenarioError,
+    Visibility,
+    last_observed,
+    normalize,
+    pack_polylines,
+)
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+PLAN = "plan.json"
+
+# name -> (dtype, shape after the scenario axis, in terms of the cache config)
+ARRAYS: dict[str, str] = {
+    "states": "float32 [A, T, F]",
+    "valid": "bool [A, T]",
+    "agent_type": "int8 [A]",
+    "track_ids": "str [A]",
+    "scored": "bool [A]",
+    "ego_index": "int16",
+    "focal_index": "int16",
+    "num_agents": "int16 (agents in the source scenario, before the cap)",
+    "map_points": "float32 [M, P, 2]",
+    "map_valid": "bool [M, P]",
+    "map_type": "int8 [M]",
+    "frame": "float64 [3] (origin x, origin y, theta of the scene frame in the source frame)",
+    "scenario_id": "str",
+}
+OPTIONAL_ARRAYS = ("visibility",)  # int8 [A, T], added by ``rmp label-occlusion``
+
+
+class CacheError(RuntimeError):
+    """A cache folder that cannot be used (wrong version, incomplete, config mismatch)."""
+
+
+@dataclasses.dataclass
+class CacheConfig:
+    """How scenarios are stored. Agents and polylines beyond the caps are dropped, farthest first."""
+
+    max_agents: int = 64
+    max_polylines: int = 256
+    points_per_polyline: int = 10
+    polyline_spacing: float | None = 1.0  # metres between map points; None keeps the source's points
+    anchor: str = "focal"  # whose last observed state defines the scene frame
+    id_length: int = 64  # characters kept of track and scenario ids
+
+
+@dataclasses.dataclass
+class Skip:
+    """A work item that produced no scenario, and why."""
+
+    item: str
+    reason: str
+
+
+def _nearest_agents(scenario: Scenario, anchor: int, cap: int) -> np.ndarray:
+    """Agent order: anchor first, ego second, then by distance at the last observed step."""
+    last = last_observed(scenario.valid, scenario.history_steps)
+    n = scenario.num_agents
+    # agents with no history are ranked by their first valid cell
+    first = np.argmax(scenario.valid, axis=1)
+    step = np.where(last >= 0, last, first)
+    xy = scenario.states[np.arange(n), step][:, [X, Y]]
+    dist = np.linalg.norm(xy, axis=1)  # the scenario is already in the anchor's frame
+    dist[~scenario.valid.any(axis=1)] = np.inf
+    dist[last < 0] += 1e6  # agents seen only in the future come after those with a history
+    dist[scenario.ego_index] = -1.0
+    dist[anchor] = -2.0
+    order = np.argsort(dist, kind="stable")
+    order = order[np.isfinite(dist[order])]
+    return order[:cap]
+
+
+def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str, np.ndarray]:
+    """One scenario -> the fixed-shape arrays of one cache row, in the scene frame."""
+    scenario.validate()
+    if scenario.num_steps != num_steps:
+        raise ScenarioError(f"scenario {scenario.scenario_id!r} has {scenario.num_steps} steps, cache expects {num_steps}")
+    scene = normalize(scenario, config.anchor)
+    anchor = scene.anchor_index(config.anchor)
+    order = _nearest_agents(scene, anchor, config.max_agents)
+    a, t = config.max_agents, num_steps
+    k = len(order)
+    row: dict[str, np.ndarray] = {}
+    states = np.zeros((a, t, NUM_FEATURES), np.float32)
+    states[:k] = scene.states[order]
+    valid = np.zeros((a, t), bool)
+    valid[:k] = scene.valid[order]
+    states[~valid] = 0.0
+    row["states"], row["valid"] = states, valid
+    row["agent_type"] = np.full(a, -1, np.int8)
+    row["agent_type"][:k] = scene.agent_type[order]
+    row["track_ids"] = np.full(a, "", dtype=f"<U{config.id_length}")
+    row["track_ids"][:k] = [str(tid)[: config.id_length] for tid in scene.track_ids[order]]
+    row["scored"] = np.zeros(a, bool)
+    row["scored"][:k] = scene.scored[order]
+    position = {int(old): new for new, old in enumerate(order)}
+    row["focal_index"] = np.int16(position[scene.focal_index]) if scene.focal_index in position else np.int16(0)
+    row["ego_index"] = np.int16(position[scene.ego_index])
+    row["num_agents"] = np.int16(min(scene.num_agents, np.iinfo(np.int16).max))
+    if scene.visibility is not None:
+        vis = np.full((a, t), int(Visibility.UNKNOWN), np.int8)
+        vis[:k] = scene.visibility[order]
+        row["visibility"] = vis
+
+    lines = [pts[ok] for pts, ok in zip(scene.map_points, scene.map_valid) if ok.any()]
+    kinds = [kind for kind, ok in zip(scene.map_type, scene.map_valid) if ok.any()]
+    points, point_valid, types = pack_polylines(lines, kinds, config.points_per_polyline, config.polyline_spacing)
+    if len(points):
+        dist = np.where(point_valid, np.linalg.norm(points, axis=-1), np.inf).min(axis=1)
+        keep = np.argsort(dist, kind="stable")[: config.max_polylines]
+    else:
+        keep = np.zeros(0, dtype=int)
+    m, p = config.max_polylines, config.points_per_polyline
+    row["map_points"] = np.zeros((m, p, 2), np.float32)
+    row["map_valid"] = np.zeros((m, p), bool)
+    row["map_type"] = np.full(m, -1, np.int8)
+    row["map_points"][: len(keep)] = points[keep]
+    row["map_valid"][: len(keep)] = point_valid[keep]
+    row["map_type"][: len(keep)] = types[keep]
+    row["frame"] = scene.frame.as_array()
+    row["scenario_id"] = np.array(str(scene.scenario_id)[: config.id_length], dtype=f"<U{config.id_length}")
+    return row
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def _write_json_atomic(path: Path, payload: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as handle:
+        json.dump(payload, handle, indent=2, sort_keys=True, default=str)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}"
+
+
+def write_shard(folder: Path, index: int, rows: list[dict[str, np.ndarray]], skipped: list[Skip]) -> int:
+    """Write one shard atomically: a temporary folder, fsynced, then renamed into place."""
+    final = folder / shard_name(index)
+    tmp = folder / f".{shard_name(index)}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    names = list(ARRAYS) + [name for name in OPTIONAL_ARRAYS if rows and name in rows[0]]
+    for name in names:
+        if rows:
+            array = np.stack([row[name] for row in rows])
+        else:
+            array = np.zeros((0,), np.float32)
+        with open(tmp / f"{name}.npy", "wb") as handle:
+            np.save(handle, array, allow_pickle=False)
+            handle.flush()
+            os.fsync(handle.fileno())
+    meta = {"count": len(rows), "skipped": [dataclasses.asdict(s) for s in skipped], "arrays": names}
+    _write_json_atomic(tmp / "meta.json", meta)
+    _fsync_dir(tmp)
+    os.rename(tmp, final)
+    _fsync_dir(folder)
+    return len(rows)
+
+
+ConvertFn = Callable[[Any], Iterable["Scenario | Skip"]]
+
+
+def _describe(item: Any) -> str:
+    return str(item)
+
+
+def _run_shard(
+    folder: str, index: int, items: Sequence[Any], convert: ConvertFn, config: CacheConfig, num_steps: int
+) -> tuple[int, int, list[dict[str, str]]]:
+    rows: list[dict[str, np.ndarray]] = []
+    skipped: list[Skip] = []
+    for item in items:
+        try:
+            for result in convert(item):
+                if isinstance(result, Skip):
+                    skipped.append(result)
+                    continue
+                try:
+                    rows.append(encode(result, config, num_steps))
+                except (ScenarioError, ValueError) as error:
+                    skipped.append(Skip(f"{_describe(item)}#{result.scenario_id}", str(error)))
+        except Exception as error:  # one bad item never stops the batch; it is listed instead
+            reason = f"{type(error).__name__}: {error}"
+            if not isinstance(error, (ValueError, OSError, KeyError, ScenarioError)):
+                reason += "\n" + traceback.format_exc(limit=3)
+            skipped.append(Skip(_describe(item), reason))
+    count = write_shard(Path(folder), index, rows, skipped)
+    return index, count, [dataclasses.asdict(s) for s in skipped]
+
+
+@dataclasses.dataclass
+class CacheSummary:
+    path: Path
+    count: int
+    skipped: list[dict[str, str]]
+    shards: int
+    resumed_shards: int
+
+
+def write_cache(
+    folder: str | os.PathLike,
+    items: Sequence[Any],
+    convert: ConvertFn,
+    *,
+    source: str,
+    split: str,
+    time_step: float,
+    history_steps: int,
+    future_steps: int,
+    config: CacheConfig | None = None,
+    items_per_shard: int = 256,
+    workers: int = 1,
+    extra: dict[str, Any] | None = None,
+    progress: bool = True,
+    strict: bool = False,
+) -> CacheSummary:
+    """Convert ``items`` with ``convert`` (a picklable function: item -> scenarios / skips) into a cache.
+
+    Resumes a folder made by an earlier, interrupted call with the same plan; refuses a folder
+    made with a different one. ``strict`` raises after the run if anything was skipped.
+    """
+    config = config or CacheConfig()
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = [list(items[i : i + items_per_shard]) for i in range(0, len(items), items_per_shard)]
+    plan = {
+        "format_version": FORMAT_VERSION,
+        "source": source,
+        "split": split,
+        "time_step": time_step,
+        "history_steps": history_steps,
+        "future_steps": future_steps,
+        "cache_config": dataclasses.asdict(config),
+        "num_items": len(items),
+        "items_per_shard": items_per_shard,
+        "num_shards": len(groups),
+        "items_digest": _digest([_describe(item) for item in items]),
+        "extra": extra or {},
+    }
+    plan = json.loads(json.dumps(plan, default=str))
+    plan_path = out / PLAN
+    if plan_path.exists():
+        previous = json.loads(plan_path.read_text())
+        if previous != plan:
+            changed = sorted(k for k in set(plan) | set(previous) if plan.get(k) != previous.get(k))
+            raise CacheError(f"{out}: this folder holds a cache made with a different plan (differs in {changed}); use a new folder")
+    else:
+        if any(out.glob("shard_*")):
+            raise CacheError(f"{out}: holds shards but no {PLAN}; not a cache this version wrote")
+        _write_json_atomic(plan_path, plan)
+    for stale in out.glob(".shard_*.tmp-*"):  # left by a killed writer
+        shutil.rmtree(stale, ignore_errors=True)
+    todo = [i for i in range(len(groups)) if not (out / shard_name(i) / "meta.json").exists()]
+    resumed = len(groups) - len(todo)
+    num_steps = history_steps + future_steps
+    bar = _progress(total=len(groups), initial=resumed, desc=f"{source}/{split}", enabled=progress)
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for i in todo:
+                _run_shard(str(out), i, groups[i], convert, config, num_steps)
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = [pool.submit(_run_shard, str(out), i, groups[i], convert, config, num_steps) for i in todo]
+                for future in as_completed(futures):
+                    future.result()
+                    bar.update(1)
+    finally:
+        bar.close()
+    summary = finalize(out)
+    if strict and summary.skipped:
+        raise CacheError(f"{out}: {len(summary.skipped)} items skipped (strict): first: {summary.skipped[0]}")
+    return dataclasses.replace(summary, resumed_shards=resumed)
+
+
+def finalize(folder: Path) -> CacheSummary:
+    """Write the manifest from the plan and the completed shards."""
+    plan = json.loads((folder / PLAN).read_text())
+    shards, skipped, count = [], [], 0
+    arrays: set[str] | None = None
+    for i in range(plan["num_shards"]):
+        meta_path = folder / shard_name(i) / "meta.json"
+        if not meta_path.exists():
+            raise CacheError(f"{folder}: {shard_name(i)} is missing; rerun the conversion to finish it")
+        meta = json.loads(meta_path.read_text())
+        shards.append({"name": shard_name(i), "count": meta["count"]})
+        skipped.extend(meta["skipped"])
+        count += meta["count"]
+        if meta["count"]:
+            names = set(meta["arrays"])
+            arrays = names if arrays is None else arrays & names
+    manifest = {
+        key: plan[key]
+        for key in ("format_version", "source", "split", "time_step", "history_steps", "future_steps", "cache_config", "extra")
+    }
+    manifest.update(
+        features=list(FEATURES),
+        count=count,
+        shards=shards,
+        num_skipped=len(skipped),
+        skipped=skipped,
+        arrays=sorted(arrays or set(ARRAYS)),
+    )
+    _write_json_atomic(folder / MANIFEST, manifest)
+    return CacheSummary(folder, count, skipped, len(shards), 0)
+
+
+def _digest(names: list[str]) -> str:
+    import hashlib
+
+    return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
+
+
+def _progress(total: int, initial: int, desc: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="shard", disable=not enabled)
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+class ScenarioCache:
+    """Read-only, memory-mapped view of one cache folder. ``cache[i]`` -> dict of arrays."""
+
+    def __init__(self, folder: str | os.PathLike):
+        self.path = Path(folder)
+        manifest_path = self.path / MANIFEST
+        if not manifest_path.exists():
+            hint = " (conversion unfinished: rerun it)" if (self.path / PLAN).exists() else ""
+            raise CacheError(f"{self.path}: no {MANIFEST}; not a finished scenario cache{hint}")
+        try:
+            self.manifest = json.loads(manifest_path.read_text())
+        except json.JSONDecodeError as error:
+            raise CacheError(f"{manifest_path}: unreadable manifest: {error}") from error
+        version = self.manifest.get("format_version")
+        if version != FORMAT_VERSION:
+            raise CacheError(
+                f"{self.path}: cache format version {version}, this rmp reads version {FORMAT_VERSION}; convert the data again"
+            )
+        self.history_steps: int = self.manifest["history_steps"]
+        self.future_steps: int = self.manifest["future_steps"]
+        self.time_step: float = self.manifest["time_step"]
+        self.config = CacheConfig(**self.manifest["cache_config"])
+        counts = [s["count"] for s in self.manifest["shards"]]
+        self._shard_names = [s["name"] for s in self.manifest["shards"] if s["count"] > 0]
+        self._offsets = np.cumsum([0] + [c for c in counts if c > 0])
+        self.arrays: list[str] = list(self.manifest["arrays"])
+        self._maps: dict[int, dict[str, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def num_steps(self) -> int:
+        return self.history_steps + self.future_steps
+
+    def has(self, name: str) -> bool:
+        return name in self.arrays
+
+    def _shard(self, shard: int) -> dict[str, np.ndarray]:
+        arrays = self._maps.get(shard)
+        if arrays is None:  # opened lazily, so each loader worker maps its own files
+            folder = self.path / self._shard_names[shard]
+            arrays = {}
+            for name in self.arrays:
+                try:
+                    arrays[name] = np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+                except (OSError, ValueError) as error:
+                    raise CacheError(f"{folder / (name + '.npy')}: cannot be read: {error}") from error
+            self._maps[shard] = arrays
+        return arrays
+
+    def locate(self, index: int) -> tuple[int, int]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"scenario index {index} out of range for {len(self)} scenarios in {self.path}")
+        index %= len(self)
+        shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        return shard, index - int(self._offsets[shard])
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        shard, local = self.locate(index)
+        return {name: array[local] for name, array in self._shard(shard).items()}
+
+    def shard_arrays(self) -> Iterator[dict[str, np.ndarray]]:
+        """Each shard's memory-mapped arrays in turn (for whole-cache passes such as statistics)."""
+        for shard in range(len(self._shard_names)):
+            yield self._shard(shard)
+
+    def shard_folders(self) -> list[Path]:
+        return [self.path / name for name in self._shard_names]
+
+    def scenario(self, index: int) -> Scenario:
+        """Decode row ``index`` into a ``Scenario`` in the scene frame (padding dropped)."""
+        row = self[index]
+        keep = np.asarray(row["valid"]).any(axis=1)
+        k = int(np.flatnonzero(keep).max()) + 1 if keep.any() else 0
+        lines = np.asarray(row["map_valid"]).any(axis=1)
+        m = int(np.flatnonzero(lines).max()) + 1 if lines.any() else 0
+        return Scenario(
+            scenario_id=str(row["scenario_id"]),
+            source=self.manifest["source"],
+            states=np.array(row["states"][:k]),
+            valid=np.array(row["valid"][:k]),
+            agent_type=np.array(row["agent_type"][:k]),
+            track_ids=np.array(row["track_ids"][:k]),
+            ego_index=int(row["ego_index"]),
+            focal_index=int(row["focal_index"]),
+            scored=np.array(row["scored"][:k]),
+            history_steps=self.history_steps,
+            future_steps=self.future_steps,
+            time_step=self.time_step,
+            map_points=np.array(row["map_points"][:m]),
+            map_valid=np.array(row["map_valid"][:m]),
+            map_type=np.array(row["map_type"][:m]),
+            visibility=np.array(row["visibility"][:k]) if "visibility" in row else None,
+            frame=SceneFrame.from_array(np.asarray(row["frame"])),
+        )
+
+    def __getstate__(self) -> dict[str, Any]:  # memory maps are reopened in each worker process
+        state = self.__dict__.copy()
+        state["_maps"] = {}
+        return state
+
+
+def add_shard_array(cache: ScenarioCache, name: str, compute: Callable[[dict[str, np.ndarray]], np.ndarray]) -> None:
+    """Add (or replace) one array in every shard, each file written atomically, then the manifest."""
+    for folder, arrays in zip(cache.shard_folders(), cache.shard_arrays()):
+        values = compute(arrays)
+        tmp = folder / f".{name}.npy.tmp-{os.getpid()}"
+        with open(tmp, "wb") as handle:
+            np.save(handle, values, allow_pickle=False)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, folder / f"{name}.npy")
+    manifest = dict(cache.manifest)
+    manifest["arrays"] = sorted(set(manifest["arrays"]) | {name})
+    _write_json_atomic(cache.path / MANIFEST, manifest)

@@ -1,0 +1,337 @@
+"""The scenario grid: the data model of the whole project.
+
+A scenario is a grid of agents x timesteps. Each cell holds one agent's state at one step
+(``FEATURES``: x, y in metres, heading in radians counter-clockwise from +x, vx, vy in m/s,
+length, width in metres) and a validity flag. Around it: the agent types, track ids, the ego
+(whose point of view is used; the AV in Argoverse), the focal and scored agents, the horizons
+and the road map as polylines.
+
+Frames. Readers produce scenarios in the *source* frame (the dataset's own coordinates).
+``normalize`` moves a scenario into the *scene* frame (origin at the anchor agent's last
+observed position, its heading along +x) and records the transform in ``Scenario.frame``, so
+``to_source_frame`` can send predictions back. This module is the one place that does it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any
+
+import numpy as np
+
+FEATURES: tuple[str, ...] = ("x", "y", "heading", "vx", "vy", "length", "width")
+X, Y, HEADING, VX, VY, LENGTH, WIDTH = range(len(FEATURES))
+NUM_FEATURES = len(FEATURES)
+
+
+class AgentType(enum.IntEnum):
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    CYCLIST = 2
+    OTHER = 3
+
+
+class PolylineType(enum.IntEnum):
+    LANE_CENTERLINE = 0
+    LANE_BOUNDARY = 1
+    ROAD_EDGE = 2
+    CROSSWALK = 3
+
+
+class Visibility(enum.IntEnum):
+    """Per-cell visibility labels from the ego's point of view (see ``rmp.occlusion``)."""
+
+    UNKNOWN = -1  # no label (invalid cell, or the scenario was never labelled)
+    OCCLUDED = 0
+    VISIBLE = 1
+    OUT_OF_VIEW = 2
+
+
+# Typical sizes (length, width in metres) for sources that give none.
+DEFAULT_SIZE: dict[AgentType, tuple[float, float]] = {
+    AgentType.VEHICLE: (4.5, 1.8),
+    AgentType.PEDESTRIAN: (0.5, 0.5),
+    AgentType.CYCLIST: (1.8, 0.6),
+    AgentType.OTHER: (1.0, 1.0),
+}
+
+
+class ScenarioError(ValueError):
+    """A scenario that breaks the grid's contract (shapes, NaNs, no valid agent...)."""
+
+
+@dataclasses.dataclass
+class SceneFrame:
+    """A rigid transform: scene = R(-theta) @ (source - origin).
+
+    ``origin`` is in source-frame metres, ``theta`` the scene's +x axis in source-frame radians.
+    """
+
+    origin_x: float = 0.0
+    origin_y: float = 0.0
+    theta: float = 0.0
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.origin_x, self.origin_y, self.theta], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, values: np.ndarray) -> "SceneFrame":
+        return cls(float(values[0]), float(values[1]), float(values[2]))
+
+    def compose(self, inner: "SceneFrame") -> "SceneFrame":
+        """The frame of ``inner`` (given in this frame's coordinates) expressed in source terms."""
+        c, s = np.cos(self.theta), np.sin(self.theta)
+        ox = self.origin_x + c * inner.origin_x - s * inner.origin_y
+        oy = self.origin_y + s * inner.origin_x + c * inner.origin_y
+        return SceneFrame(float(ox), float(oy), float(wrap_angle(self.theta + inner.theta)))
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap radians to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _rotation(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]], dtype=np.float64)
+
+
+def transform_points(points: np.ndarray, frame: SceneFrame, inverse: bool = False) -> np.ndarray:
+    """Map ``[..., 2]`` points source -> scene (``inverse=False``) or scene -> source."""
+    points = np.asarray(points, dtype=np.float64)
+    origin = np.array([frame.origin_x, frame.origin_y])
+    if inverse:
+        return points @ _rotation(frame.theta).T + origin
+    return (points - origin) @ _rotation(frame.theta)
+
+
+def transform_vectors(vectors: np.ndarray, frame: SceneFrame, inverse: bool = False) -> np.ndarray:
+    """Rotate ``[..., 2]`` free vectors (velocities) between frames."""
+    vectors = np.asarray(vectors, dtype=np.float64)
+    if inverse:
+        return vectors @ _rotation(frame.theta).T
+    return vectors @ _rotation(frame.theta)
+
+
+@dataclasses.dataclass
+class Scenario:
+    """One traffic scenario on an agents x timesteps grid.
+
+    Shapes: N agents, T = history_steps + future_steps steps, F = len(FEATURES),
+    S polylines of at most P points.
+    """
+
+    scenario_id: str
+    source: str
+    states: np.ndarray  # [N, T, F] float32, FEATURES order
+    valid: np.ndarray  # [N, T] bool
+    agent_type: np.ndarray  # [N] int8, AgentType
+    track_ids: np.ndarray  # [N] str
+    ego_index: int
+    focal_index: int  # the agent to predict in single-agent benchmarks (= ego when none)
+    scored: np.ndarray  # [N] bool, agents the benchmark scores
+    history_steps: int
+    future_steps: int
+    time_step: float  # seconds
+    map_points: np.ndarray  # [S, P, 2] float32
+    map_valid: np.ndarray  # [S, P] bool
+    map_type: np.ndarray  # [S] int8, PolylineType
+    visibility: np.ndarray | None = None  # [N, T] int8, Visibility
+    frame: SceneFrame = dataclasses.field(default_factory=SceneFrame)
+    metadata: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return self.history_steps + self.future_steps
+
+    def validate(self) -> "Scenario":
+        """Check shapes, dtypes and values; raise ``ScenarioError`` naming what is wrong."""
+        where = f"scenario {self.scenario_id!r} ({self.source})"
+        n, t = self.num_agents, self.num_steps
+        if self.states.ndim != 3 or self.states.shape[1:] != (t, NUM_FEATURES):
+            raise ScenarioError(f"{where}: states has shape {self.states.shape}, expected [N, {t}, {NUM_FEATURES}]")
+        for name, array, shape in (
+            ("valid", self.valid, (n, t)),
+            ("agent_type", self.agent_type, (n,)),
+            ("track_ids", self.track_ids, (n,)),
+            ("scored", self.scored, (n,)),
+        ):
+            if array.shape != shape:
+                raise ScenarioError(f"{where}: {name} has shape {array.shape}, expected {list(shape)}")
+        if self.visibility is not None and self.visibility.shape != (n, t):
+            raise ScenarioError(f"{where}: visibility has shape {self.visibility.shape}, expected [{n}, {t}]")
+        if n == 0 or not self.valid.any():
+            raise ScenarioError(f"{where}: no valid agent")
+        if not 0 <= self.ego_index < n or not 0 <= self.focal_index < n:
+            raise ScenarioError(f"{where}: ego_index {self.ego_index} / focal_index {self.focal_index} out of range for {n} agents")
+        if not np.isfinite(self.states[self.valid]).all():
+            raise ScenarioError(f"{where}: NaN or infinite state in a valid cell")
+        if self.map_points.ndim != 3 or self.map_points.shape[-1] != 2:
+            raise ScenarioError(f"{where}: map_points has shape {self.map_points.shape}, expected [S, P, 2]")
+        if self.map_valid.shape != self.map_points.shape[:2] or self.map_type.shape != self.map_points.shape[:1]:
+            raise ScenarioError(f"{where}: map_valid / map_type do not match map_points {self.map_points.shape}")
+        if not np.isfinite(self.map_points[self.map_valid]).all():
+            raise ScenarioError(f"{where}: NaN or infinite map point")
+        if self.time_step <= 0:
+            raise ScenarioError(f"{where}: time_step must be positive, got {self.time_step}")
+        return self
+
+    def anchor_index(self, anchor: str = "focal") -> int:
+        if anchor == "focal":
+            return self.focal_index
+        if anchor == "ego":
+            return self.ego_index
+        raise ValueError(f"anchor must be 'focal' or 'ego', got {anchor!r}")
+
+
+def last_observed(valid: np.ndarray, history_steps: int) -> np.ndarray:
+    """Index of each agent's last valid history step, -1 where it has none. ``valid``: [N, T]."""
+    hist = valid[:, :history_steps]
+    steps = np.arange(history_steps)
+    return np.where(hist.any(axis=1), np.max(np.where(hist, steps, -1), axis=1), -1)
+
+
+def anchor_frame(scenario: Scenario, anchor: str = "focal") -> SceneFrame:
+    """Scene frame at the anchor agent's last observed state (in the scenario's current frame)."""
+    index = scenario.anchor_index(anchor)
+    step = int(last_observed(scenario.valid[index : index + 1], scenario.history_steps)[0])
+    if step < 0:
+        raise ScenarioError(
+            f"scenario {scenario.scenario_id!r}: the {anchor} agent (index {index}) has no valid history step"
+        )
+    state = scenario.states[index, step]
+    return SceneFrame(float(state[X]), float(state[Y]), float(state[HEADING]))
+
+
+def _move(scenario: Scenario, frame: SceneFrame, inverse: bool) -> Scenario:
+    states = scenario.states.astype(np.float64, copy=True)
+    states[..., [X, Y]] = transform_points(states[..., [X, Y]], frame, inverse)
+    states[..., [VX, VY]] = transform_vectors(states[..., [VX, VY]], frame, inverse)
+    delta = frame.theta if inverse else -frame.theta
+    states[..., HEADING] = wrap_angle(states[..., HEADING] + delta)
+    states[~scenario.valid] = 0.0
+    map_points = transform_points(scenario.map_points, frame, inverse)
+    map_points[~scenario.map_valid] = 0.0
+    return dataclasses.replace(
+        scenario, states=states.astype(np.float32), map_points=map_points.astype(np.float32)
+    )
+
+
+def normalize(scenario: Scenario, anchor: str = "focal") -> Scenario:
+    """Move a scenario into the scene frame of its anchor (``"focal"`` or ``"ego"``).
+
+    The returned scenario's ``frame`` is the transform from the original source frame, so
+    ``denormalize`` (or ``to_source_frame`` for predictions) undoes it exactly.
+    """
+    local = anchor_frame(scenario, anchor)
+    moved = _move(scenario, local, inverse=False)
+    moved.frame = scenario.frame.compose(local)
+    return moved
+
+
+def denormalize(scenario: Scenario) -> Scenario:
+    """Send a normalised scenario back to its source frame."""
+    moved = _move(scenario, scenario.frame, inverse=True)
+    moved.frame = SceneFrame()
+    return moved
+
+
+def to_source_frame(points: np.ndarray, frame: SceneFrame | np.ndarray) -> np.ndarray:
+    """Scene-frame ``[..., 2]`` positions (e.g. predictions) -> source-frame positions."""
+    if not isinstance(frame, SceneFrame):
+        frame = SceneFrame.from_array(np.asarray(frame))
+    return transform_points(points, frame, inverse=True)
+
+
+def heading_from_positions(xy: np.ndarray, valid: np.ndarray, min_distance: float = 0.2) -> np.ndarray:
+    """Heading per cell from consecutive displacements, for sources without one.
+
+    ``xy``: [N, T, 2], ``valid``: [N, T]. Where an agent barely moves, the last reliable heading
+    is carried forward (and the first reliable one backwards). Returns [N, T] radians.
+    """
+    n, t = valid.shape
+    heading = np.zeros((n, t), dtype=np.float64)
+    delta = np.zeros_like(xy, dtype=np.float64)
+    delta[:, 1:] = xy[:, 1:] - xy[:, :-1]
+    pair_valid = np.zeros_like(valid)
+    pair_valid[:, 1:] = valid[:, 1:] & valid[:, :-1]
+    reliable = pair_valid & (np.linalg.norm(delta, axis=-1) >= min_distance)
+    raw = np.arctan2(delta[..., 1], delta[..., 0])
+    for agent in range(n):  # carry the last reliable value; N is small and this runs once per reader
+        idx = np.flatnonzero(reliable[agent])
+        if idx.size == 0:
+            continue
+        pos = np.searchsorted(idx, np.arange(t), side="right") - 1
+        pos = np.clip(pos, 0, None)
+        heading[agent] = raw[agent, idx[pos]]
+    return heading
+
+
+def velocity_from_positions(xy: np.ndarray, valid: np.ndarray, time_step: float) -> np.ndarray:
+    """Finite-difference velocity [N, T, 2] (backward where possible, else forward)."""
+    vel = np.zeros_like(xy, dtype=np.float64)
+    backward = valid[:, 1:] & valid[:, :-1]
+    diff = (xy[:, 1:] - xy[:, :-1]) / time_step
+    vel[:, 1:][backward] = diff[backward]
+    first = valid[:, :-1] & ~np.concatenate([np.zeros((valid.shape[0], 1), bool), backward[:, :-1]], axis=1)
+    first &= backward  # cells whose next step exists but previous does not
+    vel[:, :-1][first] = diff[first]
+    return vel
+
+
+def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Resample a [P, 2] polyline at (about) equal arc-length spacing, keeping both ends."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < 2:
+        return points.copy()
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    total = arc[-1]
+    if total <= 0:
+        return points[:1].copy()
+    count = max(int(np.ceil(total / spacing)) + 1, 2)
+    target = np.linspace(0.0, total, count)
+    return np.stack([np.interp(target, arc, points[:, 0]), np.interp(target, arc, points[:, 1])], axis=1)
+
+
+def pack_polylines(
+    polylines: list[np.ndarray],
+    types: list[int],
+    points_per_polyline: int,
+    spacing: float | None = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Turn variable-length polylines into the fixed [S, P, 2] map arrays.
+
+    Each polyline is resampled at ``spacing`` metres (``None`` keeps the source's points) and cut
+    into pieces of at most ``points_per_polyline`` points that share their end points, so no
+    segment of the road is lost. Returns ``map_points`` [S, P, 2], ``map_valid`` [S, P], ``map_type`` [S].
+    """
+    pieces: list[np.ndarray] = []
+    piece_types: list[int] = []
+    step = points_per_polyline - 1
+    for line, kind in zip(polylines, types):
+        line = np.asarray(line, dtype=np.float64)[:, :2]
+        line = line[np.isfinite(line).all(axis=1)]
+        if len(line) == 0:
+            continue
+        if spacing is not None:
+            line = resample_polyline(line, spacing)
+        if len(line) <= points_per_polyline:
+            pieces.append(line)
+            piece_types.append(int(kind))
+            continue
+        for start in range(0, len(line) - 1, step):
+            pieces.append(line[start : start + points_per_polyline])
+            piece_types.append(int(kind))
+    count = len(pieces)
+    map_points = np.zeros((count, points_per_polyline, 2), dtype=np.float32)
+    map_valid = np.zeros((count, points_per_polyline), dtype=bool)
+    for i, piece in enumerate(pieces):
+        map_points[i, : len(piece)] = piece
+        map_valid[i, : len(piece)] = True
+    return map_points, map_valid, np.asarray(piece_types, dtype=np.int8)
