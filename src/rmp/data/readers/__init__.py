@@ -1,0 +1,196 @@
+"""Dataset readers: one module per source, each turning the source's own files into ``Scenario`` grids.
+
+Registry (name -> module, imported on first use so that a reader's dependencies load only when needed)::
+
+    argoverse1   Argoverse 1 motion forecasting (CSV + vector-map XML), 20 + 30 steps at 10 Hz
+    argoverse2   Argoverse 2 motion forecasting (parquet + map JSON),  50 + 60 steps at 10 Hz
+    interaction  INTERACTION multi-agent v1.2 (CSV + lanelet2 OSM),    10 + 30 steps at 10 Hz (or 5 + 15 at 5 Hz)
+    nuscenes     nuScenes prediction challenge (JSON tables + map expansion), 5 + 12 steps at 2 Hz
+    scenarionet  ScenarioNet / MetaDrive scenario pickles, horizons from the metadata
+
+Every reader module offers ``plan(in_dir, split, limit=None, **options) -> DatasetPlan``: the work
+items (picklable), the top-level ``convert`` function (item -> scenarios) and the horizons.
+``convert_dataset`` hands a plan to ``rmp.data.cache.write_cache``. A reader raises ``ReaderError``
+naming the file (and row or line) for bad input; batch conversion lists such items as skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import os
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Callable, Iterable, Sequence
+
+
+class ReaderError(ValueError):
+    """Bad input for a reader: a corrupt, truncated or mis-formatted file, a missing map, NaNs, no focal agent.
+
+    The message names the file and, where it applies, the row or line.
+    """
+
+
+@dataclasses.dataclass
+class DatasetPlan:
+    """What ``write_cache`` needs to convert one split of one source.
+
+    ``items``: picklable work units whose ``str`` names the file (and case); ``convert``: a picklable
+    callable item -> iterable of ``Scenario``; ``time_step`` in seconds; horizons in steps.
+    """
+
+    source: str
+    split: str
+    items: list[Any]
+    convert: Callable[[Any], Iterable[Any]]
+    time_step: float
+    history_steps: int
+    future_steps: int
+    items_per_shard: int = 256
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+READERS: dict[str, str] = {
+    "argoverse1": "rmp.data.readers.argoverse1",
+    "argoverse2": "rmp.data.readers.argoverse2",
+    "interaction": "rmp.data.readers.interaction",
+    "nuscenes": "rmp.data.readers.nuscenes",
+    "scenarionet": "rmp.data.readers.scenarionet",
+}
+
+
+def available_readers() -> list[str]:
+    return sorted(READERS)
+
+
+def get_reader(name: str) -> ModuleType:
+    """The reader module registered as ``name`` (see ``READERS``)."""
+    try:
+        module = READERS[name]
+    except KeyError:
+        raise ValueError(f"unknown source {name!r}; choose one of {available_readers()}") from None
+    return importlib.import_module(module)
+
+
+def plan_dataset(
+    source: str, in_dir: str | os.PathLike, split: str, limit: int | None = None, **options: Any
+) -> DatasetPlan:
+    """List the work items of one split (``limit`` keeps the first ones) without converting anything."""
+    folder = Path(in_dir)
+    if not folder.is_dir():
+        raise ReaderError(f"{folder}: input folder does not exist")
+    return get_reader(source).plan(folder, split, limit=limit, **options)
+
+
+def convert_dataset(
+    source: str,
+    in_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    split: str,
+    workers: int = 1,
+    strict: bool = False,
+    limit: int | None = None,
+    *,
+    config: Any = None,
+    progress: bool = True,
+    **options: Any,
+):
+    """Convert one split of ``source`` from ``in_dir`` into a scenario cache at ``out_dir``.
+
+    ``options`` go to the reader (e.g. ``map_dir`` for Argoverse 1, ``sample_rate_hz=5`` for
+    INTERACTION). Returns ``rmp.data.cache.CacheSummary`` (count, skipped items with reasons).
+    ``strict`` makes ``write_cache`` raise ``CacheError`` when anything was skipped.
+    """
+    from rmp.data.cache import write_cache
+
+    plan = plan_dataset(source, in_dir, split, limit=limit, **options)
+    extra = {"reader_options": {k: str(v) for k, v in sorted(options.items())}, **plan.extra}
+    return write_cache(
+        out_dir,
+        plan.items,
+        plan.convert,
+        source=plan.source,
+        split=plan.split,
+        time_step=plan.time_step,
+        history_steps=plan.history_steps,
+        future_steps=plan.future_steps,
+        config=config,
+        items_per_shard=plan.items_per_shard,
+        workers=workers,
+        extra=extra,
+        progress=progress,
+        strict=strict,
+    )
+
+
+# ----------------------------------------------------------------------------- CLI hook
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``rmp data convert SOURCE IN OUT [--split S] [--workers W] [--strict] [--limit N]``."""
+    parser.add_argument("source", choices=available_readers(), help="dataset to read")
+    parser.add_argument("in_dir", metavar="IN", help="the dataset's root folder (as downloaded)")
+    parser.add_argument("out_dir", metavar="OUT", help="cache folder to write (one split)")
+    parser.add_argument("--split", default="train", help="split to convert (train, val, test, ...; per source)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument("--strict", action="store_true", help="exit non-zero if any item was skipped")
+    parser.add_argument("--limit", type=int, default=None, help="convert only the first N items")
+    parser.add_argument("--map-dir", default=None, help="Argoverse 1: folder of the vector maps (default IN/map_files)")
+    parser.add_argument("--sample-rate", type=float, default=None, help="INTERACTION: 10 (default) or 5 Hz")
+    parser.add_argument("--version", default=None, help="nuScenes: table folder (default: the one in IN, e.g. v1.0-trainval)")
+    parser.add_argument("--map-radius", type=float, default=None, help="metres kept around the focal agent (per source default)")
+
+
+def _options(args: argparse.Namespace) -> dict[str, Any]:
+    options: dict[str, Any] = {}
+    if getattr(args, "map_dir", None) and args.source == "argoverse1":
+        options["map_dir"] = args.map_dir
+    if getattr(args, "sample_rate", None) and args.source == "interaction":
+        options["sample_rate_hz"] = args.sample_rate
+    if getattr(args, "version", None) and args.source == "nuscenes":
+        options["version"] = args.version
+    if getattr(args, "map_radius", None) is not None:
+        options["map_radius"] = args.map_radius
+    return options
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``rmp data convert``; print counts and skipped items. Returns the exit status.
+
+    0: done (skips allowed unless ``--strict``); 1: items skipped under ``--strict``; 2: the input
+    could not be planned (missing folder, unknown split...).
+    """
+    from rmp.data.cache import CacheError
+
+    try:
+        summary = convert_dataset(
+            args.source, args.in_dir, args.out_dir, args.split, workers=args.workers, strict=False,
+            limit=args.limit, **_options(args),
+        )
+    except (ReaderError, ValueError, CacheError, OSError) as error:
+        print(f"rmp data convert: {error}")
+        return 2
+    print(f"{args.source}/{args.split}: {summary.count} scenarios in {summary.shards} shards at {summary.path}"
+          f" ({summary.resumed_shards} shards resumed), {len(summary.skipped)} items skipped")
+    for skip in summary.skipped[:50]:
+        print(f"  skipped {skip['item']}: {skip['reason'].splitlines()[0] if skip['reason'] else ''}")
+    if len(summary.skipped) > 50:
+        print(f"  ... and {len(summary.skipped) - 50} more (see {Path(args.out_dir) / 'manifest.json'})")
+    if args.strict and summary.skipped:
+        print(f"strict: {len(summary.skipped)} items skipped")
+        return 1
+    return 0
+
+
+__all__ = [
+    "ReaderError",
+    "DatasetPlan",
+    "READERS",
+    "available_readers",
+    "get_reader",
+    "plan_dataset",
+    "convert_dataset",
+    "add_arguments",
+    "run",
+]

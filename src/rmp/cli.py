@@ -1,0 +1,86 @@
+"""The ``rmp`` command.
+
+Each command lives in the module that does the work, as two functions: ``add_arguments(parser)``
+and ``run(args) -> exit code``. Only the chosen command's module is imported, so ``rmp --help``
+stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# (command path, module, help)
+COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
+    (("data", "sumo"), "rmp.data.sumo", "simulate the embedded SUMO benchmark into train/val/test caches"),
+    (("data", "convert"), "rmp.data.readers", "convert a real dataset on disk into a cache"),
+    (("data", "info"), "rmp.data.info", "counts, horizons and histograms of a cache"),
+    (("label-occlusion",), "rmp.occlusion", "ray-trace visibility labels into a cache"),
+    (("pretrain",), "rmp.training.commands:pretrain", "random-mask pretraining"),
+    (("finetune",), "rmp.training.commands:finetune", "fine-tune a pretrained encoder on a task"),
+    (("train",), "rmp.training.commands:train", "train a task model from scratch (the baseline)"),
+    (("evaluate",), "rmp.training.commands:evaluate", "metrics of a checkpoint on a split (table + JSON)"),
+    (("predict",), "rmp.training.commands:predict", "predictions of a checkpoint, in the source frame"),
+    (("demo",), "rmp.training.demo", "the whole study on a small SUMO benchmark, in about 10 minutes"),
+    (("plot", "scene"), "rmp.plots.scene", "a scenario: map, history, future, boxes, ego"),
+    (("plot", "masks"), "rmp.plots.masks", "pretraining profiles or task masks on a scenario"),
+    (("plot", "occlusion"), "rmp.plots.occlusion", "occupancy grid, seen / hidden cells, occluded agents"),
+    (("plot", "predictions"), "rmp.plots.predictions", "history, ground truth and the K predictions"),
+]
+
+
+def _load(target: str):
+    module_name, _, prefix = target.partition(":")
+    module = importlib.import_module(module_name)
+    if prefix:
+        return getattr(module, f"{prefix}_add_arguments"), getattr(module, f"{prefix}_run")
+    return module.add_arguments, module.run
+
+
+def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, dict[tuple[str, ...], argparse.ArgumentParser]]:
+    parser = argparse.ArgumentParser(prog="rmp", description="Random-mask pretraining for motion prediction.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    groups: dict[tuple[str, ...], argparse._SubParsersAction] = {(): parser.add_subparsers(dest="command", metavar="COMMAND")}
+    leaves: dict[tuple[str, ...], argparse.ArgumentParser] = {}
+    words = [w for w in argv if not w.startswith("-")]
+    for path, target, help_text in COMMANDS:
+        for depth in range(1, len(path)):
+            prefix = path[:depth]
+            if prefix not in groups:
+                sub = groups[prefix[:-1]].add_parser(prefix[-1], help=f"{prefix[-1]} commands")
+                groups[prefix] = sub.add_subparsers(dest=f"command_{depth}", metavar="COMMAND")
+        leaf = groups[path[:-1]].add_parser(path[-1], help=help_text, description=help_text)
+        leaf.set_defaults(_target=target)
+        leaves[path] = leaf
+        if tuple(words[: len(path)]) == path:
+            add_arguments, _ = _load(target)
+            add_arguments(leaf)
+    return parser, leaves
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, _ = build_parser(argv)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    target = getattr(args, "_target", None)
+    if target is None:
+        parser.print_help()
+        return 2
+    _, run = _load(target)
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (OSError, ValueError, RuntimeError) as error:
+        if args.verbose:
+            raise
+        print(f"rmp: error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

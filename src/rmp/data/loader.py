@@ -1,0 +1,226 @@
+"""Batches of scenarios from a cache: a torch Dataset and a Lightning DataModule.
+
+A batch is a dict of tensors, all in each scenario's scene frame (see ``rmp.scenario``):
+
+=================  ======================  ==================================================
+key                shape / dtype           meaning
+=================  ======================  ==================================================
+agent_states       [B, N, T, F] float32    FEATURES per cell; zero where not valid
+agent_valid        [B, N, T] bool          the cell exists in the data
+agent_type         [B, N] int64            AgentType; -1 for padding rows
+agent_mask         [B, N] bool             the row is a real agent (some valid cell)
+scored             [B, N] bool             agents the benchmark scores
+focal_index        [B] int64               always 0: the focal agent comes first
+ego_index          [B] int64               the ego's row (1 unless the ego is the focal)
+map_points         [B, S, P, 2] float32    polylines, nearest first
+map_valid          [B, S, P] bool
+map_type           [B, S] int64            PolylineType; -1 for padding
+frame              [B, 3] float64          scene frame in the source frame (x, y, theta)
+index              [B] int64               row in the cache
+history_steps      [B] int64               T = history_steps + future_steps
+visibility         [B, N, T] int8          only when the cache has occlusion labels
+=================  ======================  ==================================================
+
+Rows are ordered in the cache already (focal, ego, then nearest to the focal at its last observed
+step; polylines nearest first), so taking the first N agents and S polylines is the nearest-first
+selection. Batches are gathered with one vectorised read per shard (``__getitems__``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from rmp.data.cache import CacheError, ScenarioCache
+
+_AGENT_ARRAYS = ("states", "valid", "agent_type", "scored")
+
+
+class ScenarioDataset(Dataset):
+    """Scenarios of one cache, cut to ``max_agents`` agents and ``max_polylines`` polylines."""
+
+    def __init__(self, cache: ScenarioCache | str | os.PathLike, max_agents: int = 16, max_polylines: int = 128):
+        self.cache = cache if isinstance(cache, ScenarioCache) else ScenarioCache(cache)
+        if max_agents < 1 or max_polylines < 1:
+            raise ValueError(f"max_agents and max_polylines must be >= 1, got {max_agents}, {max_polylines}")
+        self.max_agents = min(max_agents, self.cache.config.max_agents)
+        self.max_polylines = min(max_polylines, self.cache.config.max_polylines)
+        self.pad_agents = max_agents - self.max_agents
+        self.pad_polylines = max_polylines - self.max_polylines
+        self.history_steps = self.cache.history_steps
+        self.future_steps = self.cache.future_steps
+        self.time_step = self.cache.time_step
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        batch = self.__getitems__([index])
+        return {key: value[0] for key, value in batch.items()}
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        """Gather a whole batch: one fancy-indexed read per shard touched."""
+        indices = np.asarray(indices, dtype=np.int64)
+        located = [self.cache.locate(int(i)) for i in indices]
+        shards = np.array([s for s, _ in located])
+        rows = np.array([r for _, r in located])
+        parts: dict[str, list[np.ndarray]] = {}
+        order: list[np.ndarray] = []
+        for shard in np.unique(shards):
+            pick = np.flatnonzero(shards == shard)
+            order.append(pick)
+            arrays = self.cache._shard(int(shard))
+            local = rows[pick]
+            n, s = self.max_agents, self.max_polylines
+            gathered = {
+                "states": arrays["states"][local, :n],
+                "valid": arrays["valid"][local, :n],
+                "agent_type": arrays["agent_type"][local, :n],
+                "scored": arrays["scored"][local, :n],
+                "ego_index": arrays["ego_index"][local],
+                "map_points": arrays["map_points"][local, :s],
+                "map_valid": arrays["map_valid"][local, :s],
+                "map_type": arrays["map_type"][local, :s],
+                "frame": arrays["frame"][local],
+            }
+            if "visibility" in arrays:
+                gathered["visibility"] = arrays["visibility"][local, :n]
+            for key, value in gathered.items():
+                parts.setdefault(key, []).append(value)
+        inverse = np.argsort(np.concatenate(order), kind="stable")
+        data = {key: np.concatenate(values)[inverse] for key, values in parts.items()}
+        return self._to_tensors(data, indices)
+
+    def _to_tensors(self, data: dict[str, np.ndarray], indices: np.ndarray) -> dict[str, torch.Tensor]:
+        pad_n, pad_s = self.pad_agents, self.pad_polylines
+
+        def pad(array: np.ndarray, amount: int, value: float | int | bool = 0) -> np.ndarray:
+            if amount == 0:
+                return array
+            widths = [(0, 0), (0, amount)] + [(0, 0)] * (array.ndim - 2)
+            return np.pad(array, widths, constant_values=value)
+
+        valid = pad(data["valid"], pad_n, False)
+        batch = {
+            "agent_states": torch.from_numpy(pad(data["states"], pad_n).astype(np.float32)),
+            "agent_valid": torch.from_numpy(valid),
+            "agent_type": torch.from_numpy(pad(data["agent_type"], pad_n, -1).astype(np.int64)),
+            "agent_mask": torch.from_numpy(valid.any(axis=-1)),
+            "scored": torch.from_numpy(pad(data["scored"], pad_n, False)),
+            "focal_index": torch.zeros(len(indices), dtype=torch.int64),
+            "ego_index": torch.from_numpy(data["ego_index"].astype(np.int64)),
+            "map_points": torch.from_numpy(pad(data["map_points"], pad_s).astype(np.float32)),
+            "map_valid": torch.from_numpy(pad(data["map_valid"], pad_s, False)),
+            "map_type": torch.from_numpy(pad(data["map_type"], pad_s, -1).astype(np.int64)),
+            "frame": torch.from_numpy(data["frame"].astype(np.float64)),
+            "index": torch.from_numpy(indices.copy()),
+            "history_steps": torch.full((len(indices),), self.history_steps, dtype=torch.int64),
+        }
+        if "visibility" in data:
+            batch["visibility"] = torch.from_numpy(pad(data["visibility"], pad_n, -1).astype(np.int8))
+        # an ego cut off by max_agents (only if max_agents == 1) falls back to the focal row
+        batch["ego_index"] = torch.where(batch["ego_index"] < self.max_agents, batch["ego_index"], 0)
+        return batch
+
+
+def collate(batch: Any) -> dict[str, torch.Tensor]:
+    """Batches already come whole from ``__getitems__``; single samples are stacked."""
+    if isinstance(batch, dict):
+        return batch
+    return {key: torch.stack([sample[key] for sample in batch]) for key in batch[0]}
+
+
+def make_loader(
+    dataset: ScenarioDataset,
+    batch_size: int,
+    shuffle: bool,
+    seed: int = 0,
+    workers: int = 0,
+    drop_last: bool = False,
+) -> DataLoader:
+    generator = torch.Generator().manual_seed(seed)
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        generator=generator,
+        num_workers=workers,
+        collate_fn=collate,
+        drop_last=drop_last,
+        persistent_workers=workers > 0,
+        pin_memory=False,
+    )
+
+
+class ScenarioDataModule(L.LightningDataModule):
+    """train / val / test caches under one root (``root/train``, ``root/val``, ``root/test``)."""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        batch_size: int = 32,
+        eval_batch_size: int | None = None,
+        max_agents: int = 16,
+        max_polylines: int = 128,
+        workers: int = 2,
+        seed: int = 0,
+        limit_train: int | None = None,
+    ):
+        super().__init__()
+        self.root = Path(root)
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.max_agents = max_agents
+        self.max_polylines = max_polylines
+        self.workers = workers
+        self.seed = seed
+        self.limit_train = limit_train
+        self._sets: dict[str, ScenarioDataset] = {}
+
+    def dataset(self, split: str) -> ScenarioDataset:
+        if split not in self._sets:
+            folder = self.root / split
+            if not folder.exists():
+                raise CacheError(f"{folder}: no {split} split under {self.root}")
+            self._sets[split] = ScenarioDataset(folder, self.max_agents, self.max_polylines)
+        return self._sets[split]
+
+    def _subset(self, dataset: ScenarioDataset, limit: int | None) -> Dataset:
+        if limit is None or limit >= len(dataset):
+            return dataset
+        return _Subset(dataset, limit)
+
+    def train_dataloader(self) -> DataLoader:
+        data = self._subset(self.dataset("train"), self.limit_train)
+        return make_loader(data, self.batch_size, shuffle=True, seed=self.seed, workers=self.workers, drop_last=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return make_loader(self.dataset("val"), self.eval_batch_size, shuffle=False, workers=self.workers)
+
+    def test_dataloader(self) -> DataLoader:
+        return make_loader(self.dataset("test"), self.eval_batch_size, shuffle=False, workers=self.workers)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self.test_dataloader()
+
+
+class _Subset(Dataset):
+    """The first ``limit`` scenarios of a dataset, keeping batched reads."""
+
+    def __init__(self, dataset: ScenarioDataset, limit: int):
+        self.dataset, self.limit = dataset, limit
+
+    def __len__(self) -> int:
+        return self.limit
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return self.dataset[index]
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        return self.dataset.__getitems__(indices)

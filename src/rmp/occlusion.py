@@ -1,0 +1,662 @@
+"""Ray-traced visibility labels: which agents the ego can see at each step.
+
+Following Itkina et al. (ICRA 2022, "Multi-Agent Variational Occlusion Inference Using People as
+Sensors"): at every step the other agents' oriented boxes are rasterised into a bird's-eye
+occupancy grid centred on the ego and aligned with its heading; rays cast from the ego's centre
+over the full circle are traced through the grid cell by cell. Along a ray, the cells up to and
+including the first occupied one are *seen*, the cells behind it *hidden*. An agent is VISIBLE when
+any cell of its box is seen, OCCLUDED when none is, OUT_OF_VIEW when its box lies entirely outside
+the grid; invalid cells are UNKNOWN (``rmp.scenario.Visibility``).
+
+How it stays exact and fast:
+
+* The grid is ego-centred, so the rays' cell sequences are the same at every step. They are traced
+  once per ``OcclusionConfig`` with an exact grid traversal (Amanatides & Woo, 1987), not by sampling
+  points along the ray. Rays are aimed at the centre of every boundary cell; then, for any cell that
+  no ray has crossed yet, a ray is added through its centre. So every cell of the grid (boundary
+  cells included) is crossed by at least one ray, by construction (629 rays for the default grid).
+* A box occupies a cell when the two rectangles overlap with positive area (exact separating-axis
+  test), so thin boxes (pedestrians, cyclists seen edge-on) are never missed.
+* Per scenario, all steps and rays are handled at once: an occupancy gather along every ray, the
+  first occupied position per ray by ``argmax``, and a per-cell "any ray saw it" reduction.
+
+Labels depend only on relative geometry, so they are the same in any frame (source or scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from rmp.scenario import (
+    DEFAULT_SIZE,
+    HEADING,
+    LENGTH,
+    WIDTH,
+    X,
+    Y,
+    AgentType,
+    Scenario,
+    Visibility,
+)
+
+UNKNOWN, OCCLUDED, VISIBLE, OUT_OF_VIEW = (
+    int(Visibility.UNKNOWN),
+    int(Visibility.OCCLUDED),
+    int(Visibility.VISIBLE),
+    int(Visibility.OUT_OF_VIEW),
+)
+
+# relative tolerance for "the ray crosses a cell corner exactly" in the traversal
+_TIE_TOLERANCE = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class OcclusionConfig:
+    """The ego-centred grid. Distances in metres, along the ego's heading (ahead / behind) and
+    across it (side, to each side). Defaults as Itkina et al.: 1 m cells, 10 m behind, 50 m ahead,
+    35 m to each side (a 60 x 70 grid)."""
+
+    cell_size: float = 1.0
+    behind: float = 10.0
+    ahead: float = 50.0
+    side: float = 35.0
+
+    def __post_init__(self) -> None:
+        if not self.cell_size > 0:
+            raise ValueError(f"cell_size must be positive, got {self.cell_size}")
+        if self.behind < 0 or self.ahead < 0 or self.side < 0 or self.behind + self.ahead <= 0 or self.side <= 0:
+            raise ValueError(f"grid extents must be non-negative and span an area, got {self}")
+        for name in ("behind", "ahead", "side"):
+            cells = getattr(self, name) / self.cell_size
+            if abs(cells - round(cells)) > 1e-6:
+                raise ValueError(f"{name}={getattr(self, name)} m is not a whole number of {self.cell_size} m cells")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(cells along the heading, cells across it)."""
+        return (
+            int(round((self.behind + self.ahead) / self.cell_size)),
+            int(round(2 * self.side / self.cell_size)),
+        )
+
+    @property
+    def lower(self) -> tuple[float, float]:
+        """Ego-frame position (x, y) in metres of the grid's rear-right corner."""
+        return (-self.behind, -self.side)
+
+
+@dataclasses.dataclass(frozen=True)
+class RayTable:
+    """Every ray's cell sequence for one grid, traced once.
+
+    C = number of cells (flat index ``i * ny + j``, i along the heading, j across it), R rays of at
+    most L cells. ``cells`` pads short rays with C (a cell that is never occupied nor reported).
+    The incidence arrays list every (ray, position) entry, sorted by cell, so "seen by any ray" is
+    one ``reduceat`` over ``cell_starts``.
+    """
+
+    shape: tuple[int, int]
+    cells: np.ndarray  # [R, L] int64, flat cell index along each ray, from the ego outwards
+    lengths: np.ndarray  # [R] int64, real cells per ray
+    incidence_ray: np.ndarray  # [K] int64
+    incidence_position: np.ndarray  # [K] int64, position of the cell along that ray
+    cell_starts: np.ndarray  # [C] int64, first incidence entry of each cell
+    targets: np.ndarray  # [R, 2] float64, ego-frame metres each ray was aimed at
+
+    @property
+    def num_rays(self) -> int:
+        return int(self.cells.shape[0])
+
+    @property
+    def num_cells(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+
+def traverse_ray(
+    origin: Sequence[float],
+    direction: Sequence[float],
+    lower: Sequence[float],
+    cell_size: float,
+    shape: tuple[int, int],
+) -> np.ndarray:
+    """Cells a ray crosses, in order, until it leaves the grid (Amanatides & Woo traversal).
+
+    ``origin`` and ``lower`` (the grid's minimum corner) are (x, y) metres, ``direction`` any
+    non-zero (x, y) vector. A cell is listed when the ray crosses its interior; where the ray passes
+    exactly through a cell corner it steps diagonally (the two side cells are only touched at a
+    point). Returns [L, 2] int64 (i along x, j along y); empty when the origin is outside the grid.
+    """
+    dx, dy = float(direction[0]), float(direction[1])
+    if dx == 0.0 and dy == 0.0:
+        raise ValueError("ray direction must be non-zero")
+    nx, ny = shape
+    # work in cell units: cell (i, j) spans [i, i+1) x [j, j+1)
+    px = (float(origin[0]) - float(lower[0])) / cell_size
+    py = (float(origin[1]) - float(lower[1])) / cell_size
+
+    def start_cell(p: float, d: float) -> int:
+        cell = int(np.floor(p))
+        if abs(p - round(p)) < 1e-12 and d < 0:  # on a grid line, heading down: the cell below
+            cell = int(round(p)) - 1
+        elif abs(p - round(p)) < 1e-12:
+            cell = int(round(p))
+        return cell
+
+    i, j = start_cell(px, dx), start_cell(py, dy)
+    step_i = 1 if dx > 0 else -1
+    step_j = 1 if dy > 0 else -1
+    inf = float("inf")
+    t_delta_i = abs(1.0 / dx) if dx != 0 else inf
+    t_delta_j = abs(1.0 / dy) if dy != 0 else inf
+    t_max_i = ((i + (step_i > 0)) - px) / dx if dx != 0 else inf
+    t_max_j = ((j + (step_j > 0)) - py) / dy if dy != 0 else inf
+    out: list[tuple[int, int]] = []
+    while 0 <= i < nx and 0 <= j < ny:
+        out.append((i, j))
+        if abs(t_max_i - t_max_j) <= _TIE_TOLERANCE * max(1.0, min(t_max_i, t_max_j)):
+            i += step_i  # through a corner: the diagonal cell is next
+            j += step_j
+            t_max_i += t_delta_i
+            t_max_j += t_delta_j
+        elif t_max_i < t_max_j:
+            i += step_i
+            t_max_i += t_delta_i
+        else:
+            j += step_j
+            t_max_j += t_delta_j
+    return np.asarray(out, dtype=np.int64).reshape(-1, 2)
+
+
+def _cell_centres(config: OcclusionConfig) -> np.ndarray:
+    """[nx, ny, 2] ego-frame metres of every cell centre."""
+    nx, ny = config.shape
+    lx, ly = config.lower
+    cx = lx + (np.arange(nx) + 0.5) * config.cell_size
+    cy = ly + (np.arange(ny) + 0.5) * config.cell_size
+    return np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1)
+
+
+@functools.lru_cache(maxsize=8)
+def ray_table(config: OcclusionConfig) -> RayTable:
+    """Trace the rays of ``config``'s grid once (cached per config).
+
+    Rays start at the ego's centre (the ego-frame origin) and are aimed at the centre of every
+    boundary cell, in angle order; then a ray is added through the centre of each cell that no ray
+    crossed yet. Each ray runs on to the grid's edge.
+    """
+    nx, ny = config.shape
+    centres = _cell_centres(config)
+    boundary = np.zeros((nx, ny), dtype=bool)
+    boundary[[0, -1], :] = True
+    boundary[:, [0, -1]] = True
+    targets = centres[boundary]
+    targets = targets[np.argsort(np.arctan2(targets[:, 1], targets[:, 0]), kind="stable")]
+    rays: list[np.ndarray] = []
+    aimed: list[np.ndarray] = []
+    covered = np.zeros((nx, ny), dtype=bool)
+
+    def add(target: np.ndarray) -> None:
+        path = traverse_ray((0.0, 0.0), target, config.lower, config.cell_size, (nx, ny))
+        rays.append(path)
+        aimed.append(target)
+        covered[path[:, 0], path[:, 1]] = True
+
+    for target in targets:
+        add(target)
+    for i, j in np.argwhere(~covered):  # a ray through a cell's centre always crosses that cell
+        if not covered[i, j]:
+            add(centres[i, j])
+    lengths = np.array([len(path) for path in rays], dtype=np.int64)
+    num_cells = nx * ny
+    cells = np.full((len(rays), int(lengths.max())), num_cells, dtype=np.int64)
+    for r, path in enumerate(rays):
+        cells[r, : len(path)] = path[:, 0] * ny + path[:, 1]
+    ray_index = np.repeat(np.arange(len(rays)), lengths)
+    position = np.concatenate([np.arange(n) for n in lengths])
+    flat = cells[cells < num_cells]  # row-major, matches ray_index / position
+    order = np.argsort(flat, kind="stable")
+    starts = np.searchsorted(flat[order], np.arange(num_cells))
+    for array in (cells, lengths, ray_index, position, order, starts):
+        array.setflags(write=False)
+    return RayTable(
+        shape=(nx, ny),
+        cells=cells,
+        lengths=lengths,
+        incidence_ray=ray_index[order],
+        incidence_position=position[order],
+        cell_starts=starts,
+        targets=np.asarray(aimed, dtype=np.float64),
+    )
+
+
+def box_sizes(states: np.ndarray, agent_type: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Length and width [N, T] in metres; ``DEFAULT_SIZE`` of the agent's type where a size is
+    missing (0, negative or NaN). Unknown types (e.g. the cache's -1 padding) get OTHER's size."""
+    types = np.asarray(agent_type).astype(np.int64)
+    table = np.array([DEFAULT_SIZE[kind] for kind in AgentType], dtype=np.float64)  # [types, 2]
+    known = (types >= 0) & (types < len(table))
+    default = table[np.where(known, types, int(AgentType.OTHER))]  # [N, 2]
+    length = np.asarray(states[..., LENGTH], dtype=np.float64)
+    width = np.asarray(states[..., WIDTH], dtype=np.float64)
+    length = np.where(np.isfinite(length) & (length > 0), length, default[:, :1])
+    width = np.where(np.isfinite(width) & (width > 0), width, default[:, 1:])
+    return length, width
+
+
+@dataclasses.dataclass
+class OcclusionGrids:
+    """The grids behind the labels, for figures. S = steps asked for, nx x ny cells."""
+
+    occupied: np.ndarray  # [S, nx, ny] bool, cells any non-ego agent's box overlaps
+    seen: np.ndarray  # [S, nx, ny] bool, cells some ray reaches (up to its first occupied cell)
+    boxes: np.ndarray  # [N, S, 5] float64, ego-frame x, y, heading, length, width of every agent
+    steps: np.ndarray  # [S] int64
+
+
+def _ego_frame_boxes(
+    states: np.ndarray, agent_type: np.ndarray, ego_index: int
+) -> np.ndarray:
+    """Every agent's box in the ego's frame at each step: [N, T, 5] (x, y, heading, length, width),
+    metres / radians, float64. Steps where the ego is invalid hold garbage (masked by callers)."""
+    states = np.asarray(states, dtype=np.float64)
+    ego = states[ego_index]  # [T, F]
+    cos, sin = np.cos(ego[:, HEADING]), np.sin(ego[:, HEADING])  # [T]
+    dx = states[..., X] - ego[:, X]  # [N, T]
+    dy = states[..., Y] - ego[:, Y]
+    length, width = box_sizes(states, agent_type)
+    return np.stack(
+        [cos * dx + sin * dy, -sin * dx + cos * dy, states[..., HEADING] - ego[:, HEADING], length, width], axis=-1
+    )
+
+
+def _rasterise(boxes: np.ndarray, config: OcclusionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Cells each box overlaps (positive area), within a fixed window around the box.
+
+    ``boxes``: [M, 5] ego-frame (x, y, heading, length, width). Returns ``cell`` [M, K*K] int64
+    flat indices (the padding cell C where the window leaves the grid) and ``overlap`` [M, K*K]
+    bool (the box overlaps that in-grid cell). Separating axes: the grid's x, y and the box's own.
+    """
+    nx, ny = config.shape
+    lx, ly = config.lower
+    size = config.cell_size
+    m = len(boxes)
+    if m == 0:
+        return np.zeros((0, 0), np.int64), np.zeros((0, 0), bool)
+    x, y, heading, length, width = (boxes[:, k] for k in range(5))
+    cos, sin = np.cos(heading), np.sin(heading)
+    half_l, half_w = length / 2, width / 2
+    extent_x = np.abs(cos) * half_l + np.abs(sin) * half_w  # [M], half size of the axis-aligned hull
+    extent_y = np.abs(sin) * half_l + np.abs(cos) * half_w
+    window = int(np.ceil(2 * max(extent_x.max(), extent_y.max()) / size)) + 1
+    i0 = np.floor((x - extent_x - lx) / size).astype(np.int64)  # [M]
+    j0 = np.floor((y - extent_y - ly) / size).astype(np.int64)
+    offsets = np.arange(window)
+    ii = i0[:, None] + offsets  # [M, K]
+    jj = j0[:, None] + offsets
+    cx = lx + (ii + 0.5) * size - x[:, None]  # [M, K], cell centre relative to the box centre
+    cy = ly + (jj + 0.5) * size - y[:, None]
+    half_cell = size / 2
+    along_x = np.abs(cx) < (extent_x + half_cell)[:, None]  # [M, K]
+    along_y = np.abs(cy) < (extent_y + half_cell)[:, None]
+    cell_radius = (half_cell * (np.abs(cos) + np.abs(sin)))[:, None, None]  # cell's projection, box axes
+    # projections of the cell centre on the box's axes, separable in (i, j): [M, K, K]
+    along_length = (cos[:, None] * cx)[:, :, None] + (sin[:, None] * cy)[:, None, :]
+    along_width = (-sin[:, None] * cx)[:, :, None] + (cos[:, None] * cy)[:, None, :]
+    overlap = (
+        along_x[:, :, None]
+        & along_y[:, None, :]
+        & (np.abs(along_length) < half_l[:, None, None] + cell_radius)
+        & (np.abs(along_width) < half_w[:, None, None] + cell_radius)
+    )
+    inside = ((ii >= 0) & (ii < nx))[:, :, None] & ((jj >= 0) & (jj < ny))[:, None, :]
+    overlap &= inside
+    cell = np.where(inside, ii[:, :, None] * ny + jj[:, None, :], nx * ny)
+    return cell.reshape(m, -1), overlap.reshape(m, -1)
+
+
+def _seen_cells(occupied: np.ndarray, table: RayTable) -> np.ndarray:
+    """``occupied`` [S, C + 1] bool (last column the never-occupied padding cell) -> seen [S, C]."""
+    steps = occupied.shape[0]
+    length = table.cells.shape[1]
+    along = occupied[:, table.cells]  # [S, R, L]
+    first = np.where(along.any(axis=2), along.argmax(axis=2), length)  # [S, R] first occupied position
+    reached = table.incidence_position[None, :] <= first[:, table.incidence_ray]  # [S, K]
+    if steps == 0:
+        return np.zeros((0, table.num_cells), dtype=bool)
+    return np.logical_or.reduceat(reached, table.cell_starts, axis=1)  # [S, C]
+
+
+def _label(
+    states: np.ndarray,
+    valid: np.ndarray,
+    agent_type: np.ndarray,
+    ego_index: int,
+    config: OcclusionConfig,
+    steps: np.ndarray | None = None,
+    step_chunk: int = 32,
+) -> tuple[np.ndarray, OcclusionGrids | None]:
+    """Labels [N, T] int8, and the grids of ``steps`` when asked for (see ``label_visibility``)."""
+    n, t = valid.shape
+    visibility = np.full((n, t), UNKNOWN, dtype=np.int8)
+    table = ray_table(config)
+    num_cells = table.num_cells
+    want = np.zeros(t, dtype=bool)
+    if steps is not None:
+        want[np.asarray(steps, dtype=np.int64)] = True
+    grids_occupied: dict[int, np.ndarray] = {}
+    grids_seen: dict[int, np.ndarray] = {}
+    boxes_all = _ego_frame_boxes(states, agent_type, ego_index)  # [N, T, 5]
+    ego_steps = np.flatnonzero(valid[ego_index])
+    others = valid.copy()
+    others[ego_index] = False
+    for start in range(0, len(ego_steps), step_chunk):  # chunks bound the [S, R, L] gather's memory
+        chunk = ego_steps[start : start + step_chunk]
+        s = len(chunk)
+        mask = others[:, chunk]  # [N, S]
+        agent, local = np.nonzero(mask)  # the agent-steps to label in this chunk
+        cell, overlap = _rasterise(boxes_all[agent, chunk[local]], config)  # [M, K*K]
+        occupied = np.zeros((s, num_cells + 1), dtype=bool)
+        if len(agent):
+            rows = np.broadcast_to(local[:, None], cell.shape)
+            occupied[rows[overlap], cell[overlap]] = True
+        seen = np.zeros((s, num_cells + 1), dtype=bool)
+        seen[:, :num_cells] = _seen_cells(occupied, table)
+        if len(agent):
+            in_view = overlap.any(axis=1)
+            is_seen = (overlap & seen[local[:, None], cell]).any(axis=1)
+            labels = np.where(is_seen, VISIBLE, np.where(in_view, OCCLUDED, OUT_OF_VIEW)).astype(np.int8)
+            visibility[agent, chunk[local]] = labels
+        for k, step in enumerate(chunk):
+            if want[step]:
+                grids_occupied[int(step)] = occupied[k, :num_cells].reshape(config.shape)
+                grids_seen[int(step)] = seen[k, :num_cells].reshape(config.shape)
+    visibility[ego_index, valid[ego_index]] = VISIBLE
+    if steps is None:
+        return visibility, None
+    empty = np.zeros(config.shape, dtype=bool)
+    steps = np.asarray(steps, dtype=np.int64)
+    grids = OcclusionGrids(
+        occupied=np.stack([grids_occupied.get(int(k), empty) for k in steps]) if len(steps) else np.zeros((0, *config.shape), bool),
+        seen=np.stack([grids_seen.get(int(k), empty) for k in steps]) if len(steps) else np.zeros((0, *config.shape), bool),
+        boxes=boxes_all[:, steps],
+        steps=steps,
+    )
+    return visibility, grids
+
+
+def _check_inputs(states: np.ndarray, valid: np.ndarray, agent_type: np.ndarray, ego_index: int) -> None:
+    if states.ndim != 3 or states.shape[:2] != valid.shape or states.shape[2] <= WIDTH:
+        raise ValueError(f"states {states.shape} / valid {valid.shape}: expected [N, T, F] and [N, T]")
+    if agent_type.shape != valid.shape[:1]:
+        raise ValueError(f"agent_type has shape {agent_type.shape}, expected [{valid.shape[0]}]")
+    if not 0 <= ego_index < valid.shape[0]:
+        raise ValueError(f"ego index {ego_index} out of range for {valid.shape[0]} agents")
+    if not np.isfinite(np.asarray(states)[valid][:, [X, Y, HEADING]]).all():
+        raise ValueError("NaN or infinite position / heading in a valid cell")
+
+
+def label_visibility(
+    states: np.ndarray,
+    valid: np.ndarray,
+    agent_type: np.ndarray,
+    ego_index: int,
+    config: OcclusionConfig = OcclusionConfig(),
+) -> np.ndarray:
+    """Visibility of every agent from ``ego_index``'s point of view.
+
+    ``states``: [N, T, F] in ``FEATURES`` order (any frame; metres, radians), ``valid``: [N, T],
+    ``agent_type``: [N]. Returns [N, T] int8 ``Visibility``: UNKNOWN where the cell is invalid or the
+    ego is invalid at that step, VISIBLE for the ego itself, else VISIBLE / OCCLUDED / OUT_OF_VIEW.
+    """
+    states, valid, agent_type = np.asarray(states), np.asarray(valid, dtype=bool), np.asarray(agent_type)
+    _check_inputs(states, valid, agent_type, ego_index)
+    return _label(states, valid, agent_type, ego_index, config)[0]
+
+
+def occlusion_grids(
+    states: np.ndarray,
+    valid: np.ndarray,
+    agent_type: np.ndarray,
+    ego_index: int,
+    steps: Sequence[int],
+    config: OcclusionConfig = OcclusionConfig(),
+) -> tuple[np.ndarray, OcclusionGrids]:
+    """``label_visibility`` plus the occupied / seen grids and ego-frame boxes at ``steps``."""
+    states, valid, agent_type = np.asarray(states), np.asarray(valid, dtype=bool), np.asarray(agent_type)
+    _check_inputs(states, valid, agent_type, ego_index)
+    steps_array = np.asarray(steps, dtype=np.int64)
+    if ((steps_array < 0) | (steps_array >= valid.shape[1])).any():
+        raise ValueError(f"steps {list(steps_array)} out of range for {valid.shape[1]} steps")
+    visibility, grids = _label(states, valid, agent_type, ego_index, config, steps=steps_array)
+    assert grids is not None
+    return visibility, grids
+
+
+def choose_ego(
+    valid: np.ndarray,
+    agent_type: np.ndarray,
+    ego: int | None = None,
+    rng: np.random.Generator | None = None,
+    fallback: int | None = None,
+) -> int:
+    """The ego: ``ego`` when given, else a random vehicle valid at every step (drawn with ``rng``).
+
+    ``valid``: [N, T], ``agent_type``: [N]. When no vehicle is valid throughout, ``fallback`` (e.g.
+    the dataset's recording vehicle) is used if given; otherwise ``ValueError``.
+    """
+    n = valid.shape[0]
+    if ego is not None:
+        if not 0 <= ego < n:
+            raise ValueError(f"ego index {ego} out of range for {n} agents")
+        return int(ego)
+    candidates = np.flatnonzero(np.asarray(valid).all(axis=1) & (np.asarray(agent_type) == int(AgentType.VEHICLE)))
+    if len(candidates) == 0:
+        if fallback is not None:
+            return int(fallback)
+        raise ValueError("no vehicle is valid over the whole window; pass an ego index")
+    rng = rng if rng is not None else np.random.default_rng(0)
+    return int(rng.choice(candidates))
+
+
+def label_scenario(
+    scenario: Scenario,
+    ego: int | None = None,
+    seed: int | np.random.Generator = 0,
+    config: OcclusionConfig = OcclusionConfig(),
+) -> tuple[np.ndarray, int]:
+    """Label one scenario: (visibility [N, T] int8, ego index). The ego is ``ego`` or a random
+    vehicle valid throughout (``seed``: an int or a numpy Generator), else the scenario's ego."""
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    chosen = choose_ego(scenario.valid, scenario.agent_type, ego, rng, fallback=scenario.ego_index)
+    return label_visibility(scenario.states, scenario.valid, scenario.agent_type, chosen, config), chosen
+
+
+# ----------------------------------------------------------------------------- caches
+
+
+@dataclasses.dataclass
+class OcclusionSummary:
+    """What ``label_cache`` did. Counts are agent-steps (valid cells), ego included as VISIBLE."""
+
+    path: Path
+    scenarios: int
+    agent_steps: int
+    visible: int
+    occluded: int
+    out_of_view: int
+    fallback_egos: int  # scenarios with no vehicle valid throughout: the cache's ego was used
+    seconds: float
+
+    def as_dict(self) -> dict[str, Any]:
+        values = dataclasses.asdict(self)
+        values["path"] = str(self.path)
+        return values
+
+
+def _row_rng(seed: int, index: int) -> np.random.Generator:
+    """One generator per scenario, so a scenario's ego does not depend on sharding or workers."""
+    return np.random.default_rng([int(seed), int(index)])
+
+
+def label_row(
+    row: dict[str, np.ndarray], index: int, ego: int | None, seed: int, config: OcclusionConfig
+) -> tuple[np.ndarray, int, bool]:
+    """Label one cache row (``ScenarioCache[index]``): (visibility [A, T] int8, ego, fell back)."""
+    valid = np.asarray(row["valid"], dtype=bool)
+    agent_type = np.asarray(row["agent_type"])
+    if ego is None:
+        candidates = valid.all(axis=1) & (agent_type == int(AgentType.VEHICLE))
+        fell_back = not candidates.any()
+    else:
+        fell_back = False
+    chosen = choose_ego(valid, agent_type, ego, _row_rng(seed, index), fallback=int(row["ego_index"]))
+    # only agents with a valid cell are processed; padding rows stay UNKNOWN
+    keep = np.flatnonzero(valid.any(axis=1) | (np.arange(len(valid)) == chosen))
+    visibility = np.full(valid.shape, UNKNOWN, dtype=np.int8)
+    states = np.asarray(row["states"])[keep]
+    local_ego = int(np.searchsorted(keep, chosen))
+    visibility[keep] = label_visibility(states, valid[keep], agent_type[keep], local_ego, config)
+    return visibility, chosen, fell_back
+
+
+_WORKER_CACHE: Any = None
+
+
+def _worker_init(cache_path: str) -> None:
+    global _WORKER_CACHE
+    from rmp.data.cache import ScenarioCache
+
+    _WORKER_CACHE = ScenarioCache(cache_path)
+
+
+def _worker_label(
+    indices: Sequence[int], ego: int | None, seed: int, config: OcclusionConfig
+) -> list[tuple[np.ndarray, int, bool]]:
+    return [label_row(_WORKER_CACHE[i], i, ego, seed, config) for i in indices]
+
+
+def label_cache(
+    cache_path: str | Path,
+    ego: int | None = None,
+    seed: int = 0,
+    config: OcclusionConfig = OcclusionConfig(),
+    workers: int = 1,
+    progress: bool = False,
+) -> OcclusionSummary:
+    """Label every scenario of a cache and store ``visibility`` (int8 [A, T]) and ``occlusion_ego``
+    (int16) in each shard (new files written atomically; existing arrays are never changed in place).
+
+    ``ego``: one agent index for every scenario (0 is the cache's anchor), or ``None`` for a random
+    vehicle valid over the whole window, drawn from ``seed`` and the scenario's index (so the result
+    does not depend on ``workers``); scenarios without such a vehicle use the cache's ego.
+    Open a fresh ``ScenarioCache`` afterwards: an existing one keeps its old memory maps.
+    """
+    from rmp.data.cache import ScenarioCache, add_shard_array
+
+    started = time.perf_counter()
+    cache = ScenarioCache(cache_path)
+    if ego is not None and not 0 <= ego < cache.config.max_agents:
+        raise ValueError(f"ego index {ego} out of range for a cache of {cache.config.max_agents} agents")
+    counts = np.zeros(4, dtype=np.int64)  # occluded, visible, out of view, agent-steps
+    egos: list[np.ndarray] = []
+    fallbacks = 0
+    offset = 0
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(str(cache.path),)) if workers > 1 else None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(cache), desc="label-occlusion", unit="scenario")
+
+    def label_shard(arrays: dict[str, np.ndarray]) -> np.ndarray:
+        nonlocal offset, fallbacks
+        count = int(arrays["valid"].shape[0])
+        indices = list(range(offset, offset + count))
+        offset += count
+        if pool is None:
+            results: Iterator[tuple[np.ndarray, int, bool]] = (
+                label_row({name: arrays[name][i - indices[0]] for name in ("states", "valid", "agent_type", "ego_index")}, i, ego, seed, config)
+                for i in indices
+            )
+        else:
+            chunk = max(1, -(-count // (4 * workers)))
+            parts = [indices[k : k + chunk] for k in range(0, count, chunk)]
+            repeat = len(parts)
+            mapped = pool.map(_worker_label, parts, [ego] * repeat, [seed] * repeat, [config] * repeat)
+            results = (item for part in mapped for item in part)
+        shard_vis = np.full(arrays["valid"].shape, UNKNOWN, dtype=np.int8)
+        shard_ego = np.zeros(count, dtype=np.int16)
+        for k, (visibility, chosen, fell_back) in enumerate(results):
+            shard_vis[k] = visibility
+            shard_ego[k] = chosen
+            fallbacks += int(fell_back)
+            if bar is not None:
+                bar.update(1)
+        counts[0] += int((shard_vis == OCCLUDED).sum())
+        counts[1] += int((shard_vis == VISIBLE).sum())
+        counts[2] += int((shard_vis == OUT_OF_VIEW).sum())
+        counts[3] += int((shard_vis != UNKNOWN).sum())
+        egos.append(shard_ego)
+        return shard_vis
+
+    try:
+        add_shard_array(cache, "visibility", label_shard)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        if bar is not None:
+            bar.close()
+    shard_egos = iter(egos)
+    add_shard_array(ScenarioCache(cache_path), "occlusion_ego", lambda arrays: next(shard_egos))
+    return OcclusionSummary(
+        path=Path(cache_path),
+        scenarios=offset,
+        agent_steps=int(counts[3]),
+        visible=int(counts[1]),
+        occluded=int(counts[0]),
+        out_of_view=int(counts[2]),
+        fallback_egos=fallbacks,
+        seconds=time.perf_counter() - started,
+    )
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``OcclusionConfig`` options (shared by ``rmp label-occlusion`` and ``rmp plot occlusion``)."""
+    default = OcclusionConfig()
+    group = parser.add_argument_group("occlusion grid (metres)")
+    group.add_argument("--cell-size", type=float, default=default.cell_size, help="grid cell size (default %(default)s)")
+    group.add_argument("--behind", type=float, default=default.behind, help="grid extent behind the ego (default %(default)s)")
+    group.add_argument("--ahead", type=float, default=default.ahead, help="grid extent ahead of the ego (default %(default)s)")
+    group.add_argument("--side", type=float, default=default.side, help="grid extent to each side (default %(default)s)")
+
+
+def config_from_args(args: argparse.Namespace) -> OcclusionConfig:
+    return OcclusionConfig(cell_size=args.cell_size, behind=args.behind, ahead=args.ahead, side=args.side)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``rmp label-occlusion CACHE [--ego I] [--seed S] [--cell-size M] ...``."""
+    parser.add_argument("cache", help="scenario cache folder (one split)")
+    parser.add_argument("--ego", type=int, default=None, help="agent index to use as ego in every scenario (default: a random vehicle valid throughout)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for the random ego (default %(default)s)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``rmp label-occlusion``; prints the summary as JSON. Returns the exit status."""
+    summary = label_cache(args.cache, ego=args.ego, seed=args.seed, config=config_from_args(args), workers=args.workers, progress=True)
+    print(json.dumps(summary.as_dict(), indent=2))
+    return 0

@@ -1,0 +1,63 @@
+"""Shared drawing helpers: one colour scheme, map and agent boxes."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from rmp.scenario import HEADING, LENGTH, WIDTH, X, Y, AgentType, PolylineType  # noqa: E402
+
+MAP_STYLE = {
+    PolylineType.LANE_CENTERLINE: dict(color="#b0b0b0", lw=0.8, ls="--"),
+    PolylineType.LANE_BOUNDARY: dict(color="#606060", lw=0.8, ls="-"),
+    PolylineType.ROAD_EDGE: dict(color="#202020", lw=1.2, ls="-"),
+    PolylineType.CROSSWALK: dict(color="#c8a000", lw=1.0, ls="-"),
+}
+AGENT_COLOR = {
+    AgentType.VEHICLE: "#1f77b4",
+    AgentType.PEDESTRIAN: "#2ca02c",
+    AgentType.CYCLIST: "#9467bd",
+    AgentType.OTHER: "#7f7f7f",
+}
+EGO_COLOR = "#d62728"
+FOCAL_COLOR = "#ff7f0e"
+
+
+def draw_map(ax, map_points: np.ndarray, map_valid: np.ndarray, map_type: np.ndarray) -> None:
+    for points, ok, kind in zip(map_points, map_valid, map_type):
+        if kind < 0 or not ok.any():
+            continue
+        ax.plot(points[ok, 0], points[ok, 1], zorder=1, **MAP_STYLE[PolylineType(int(kind))])
+
+
+def box_corners(state: np.ndarray) -> np.ndarray:
+    """[4, 2] corners of an agent's oriented box from one FEATURES row."""
+    c, s = np.cos(state[HEADING]), np.sin(state[HEADING])
+    half_l, half_w = max(state[LENGTH], 0.3) / 2, max(state[WIDTH], 0.3) / 2
+    local = np.array([[half_l, half_w], [half_l, -half_w], [-half_l, -half_w], [-half_l, half_w]])
+    return local @ np.array([[c, s], [-s, c]]) + state[[X, Y]]
+
+
+def draw_box(ax, state: np.ndarray, color: str, alpha: float = 0.8, zorder: int = 4, **kwargs) -> None:
+    ax.add_patch(Polygon(box_corners(state), closed=True, facecolor=color, edgecolor="black", lw=0.5, alpha=alpha, zorder=zorder, **kwargs))
+
+
+def finish(fig, ax, out, title: str | None = None) -> None:
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=150)
+    plt.close(fig)
+
+
+def view_limits(ax, xy: np.ndarray, margin: float = 10.0) -> None:
+    if len(xy):
+        lo, hi = xy.min(axis=0) - margin, xy.max(axis=0) + margin
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])

@@ -1,0 +1,68 @@
+"""``rmp plot scene``: one scenario of a cache with its map, tracks and boxes."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.lines import Line2D
+
+from rmp.data.cache import ScenarioCache
+from rmp.plots.common import AGENT_COLOR, EGO_COLOR, FOCAL_COLOR, draw_box, draw_map, finish, view_limits
+from rmp.scenario import AgentType, Scenario, X, Y, last_observed
+
+
+def draw_scene(ax, scenario: Scenario, show_future: bool = True) -> None:
+    """Map, history (solid), future (dotted), boxes at the last observed step, ego and focal marked."""
+    draw_map(ax, scenario.map_points, scenario.map_valid, scenario.map_type)
+    h = scenario.history_steps
+    last = last_observed(scenario.valid, h)
+    for agent in range(scenario.num_agents):
+        valid = scenario.valid[agent]
+        xy = scenario.states[agent][:, [X, Y]]
+        kind = AgentType(int(scenario.agent_type[agent])) if scenario.agent_type[agent] >= 0 else AgentType.OTHER
+        color = EGO_COLOR if agent == scenario.ego_index else FOCAL_COLOR if agent == scenario.focal_index else AGENT_COLOR[kind]
+        past = valid[:h]
+        ax.plot(xy[:h][past, 0], xy[:h][past, 1], "-", color=color, lw=1.5, zorder=3)
+        if show_future:
+            fut = valid[h:]
+            ax.plot(xy[h:][fut, 0], xy[h:][fut, 1], ":", color=color, lw=1.5, zorder=3)
+        if last[agent] >= 0:
+            draw_box(ax, scenario.states[agent, last[agent]], color)
+
+
+def plot_scene(cache_path: Path, index: int, out: Path) -> Path:
+    cache = ScenarioCache(cache_path)
+    scenario = cache.scenario(index)
+    fig, ax = plt.subplots(figsize=(7, 7))
+    draw_scene(ax, scenario)
+    xy = scenario.states[..., [X, Y]][scenario.valid]
+    view_limits(ax, xy)
+    handles = [
+        Line2D([], [], color="k", ls="-", label="history"),
+        Line2D([], [], color="k", ls=":", label="future"),
+        Line2D([], [], color=EGO_COLOR, lw=4, label="ego"),
+        Line2D([], [], color=FOCAL_COLOR, lw=4, label="focal"),
+    ] + [Line2D([], [], color=c, lw=4, label=k.name.lower()) for k, c in AGENT_COLOR.items()]
+    ax.legend(handles=handles, loc="upper right", fontsize=7)
+    ax.set_xlabel("x (m, scene frame)")
+    ax.set_ylabel("y (m)")
+    title = f"{scenario.source} {scenario.scenario_id} ({np.count_nonzero(scenario.valid.any(1))} agents, " \
+        f"{scenario.history_steps}+{scenario.future_steps} steps at {scenario.time_step} s)"
+    finish(fig, ax, out, title)
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, help="a cache folder (one split)")
+    parser.add_argument("--index", type=int, default=0, help="scenario row in the cache")
+    parser.add_argument("--out", type=Path, default=None, help="PNG file (default scene_<index>.png)")
+
+
+def run(args: argparse.Namespace) -> int:
+    out = args.out or Path(f"scene_{args.index}.png")
+    plot_scene(args.path, args.index, out)
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,56 @@
+import numpy as np
+import torch
+
+from rmp.data.loader import ScenarioDataModule, ScenarioDataset, make_loader
+
+
+def test_batch_shapes_and_padding(synthetic_root):
+    dataset = ScenarioDataset(synthetic_root / "train", max_agents=80, max_polylines=20)
+    batch = dataset.__getitems__([0, 50, 95])
+    assert batch["agent_states"].shape == (3, 80, 50, 7)
+    assert batch["map_points"].shape == (3, 20, 10, 2)
+    # synthetic scenarios have 12 agents: rows 12.. are padding
+    assert not batch["agent_mask"][:, 12:].any() and batch["agent_mask"][:, :12].any(dim=1).all()
+    assert (batch["agent_type"][:, 12:] == -1).all()
+    assert (batch["agent_states"][~batch["agent_valid"]] == 0).all()
+    assert (batch["focal_index"] == 0).all()
+
+
+def test_nearest_first_cut(synthetic_root):
+    full = ScenarioDataset(synthetic_root / "train", max_agents=12, max_polylines=50)
+    cut = ScenarioDataset(synthetic_root / "train", max_agents=4, max_polylines=5)
+    a, b = full[7], cut[7]
+    torch.testing.assert_close(b["agent_states"], a["agent_states"][:4])
+    last = 19
+    valid = a["agent_valid"][2:, last]
+    dist = a["agent_states"][2:, last, :2].norm(dim=-1)[valid]
+    assert torch.all(dist[1:] >= dist[:-1] - 1e-4)
+    # the kept polylines are the nearest ones
+    d = torch.where(a["map_valid"], a["map_points"].norm(dim=-1), torch.inf).amin(dim=1)
+    assert d[:5].max() <= d[5:].min() + 1e-4
+
+
+def test_batched_read_matches_single_reads(synthetic_root):
+    dataset = ScenarioDataset(synthetic_root / "train", max_agents=8, max_polylines=16)
+    batch = dataset.__getitems__([90, 3, 41])  # three different shards, out of order
+    for row, index in enumerate([90, 3, 41]):
+        single = dataset[index]
+        for key, value in single.items():
+            assert torch.equal(batch[key][row], value), key
+
+
+def test_loader_deterministic_for_seed_with_workers(synthetic_root):
+    dataset = ScenarioDataset(synthetic_root / "train", max_agents=8, max_polylines=16)
+    runs = []
+    for _ in range(2):
+        loader = make_loader(dataset, batch_size=16, shuffle=True, seed=3, workers=2)
+        runs.append(torch.cat([b["index"] for b in loader]))
+    assert torch.equal(runs[0], runs[1])
+    assert sorted(runs[0].tolist()) == list(range(96))
+
+
+def test_datamodule_splits(synthetic_root):
+    module = ScenarioDataModule(synthetic_root, batch_size=8, max_agents=6, max_polylines=10, workers=0)
+    batch = next(iter(module.train_dataloader()))
+    assert batch["agent_states"].shape[:3] == (8, 6, 50)
+    assert len(module.val_dataloader().dataset) == 32
