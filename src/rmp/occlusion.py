@@ -69,10 +69,13 @@ class OcclusionConfig:
     behind: float = 10.0
     ahead: float = 50.0
     side: float = 35.0
+    extra_rays: int = 0  # more rays, evenly spaced over the full circle (629 ~ a 0.01 rad sweep)
 
     def __post_init__(self) -> None:
         if not self.cell_size > 0:
             raise ValueError(f"cell_size must be positive, got {self.cell_size}")
+        if self.extra_rays < 0:
+            raise ValueError(f"extra_rays must be >= 0, got {self.extra_rays}")
         if self.behind < 0 or self.ahead < 0 or self.side < 0 or self.behind + self.ahead <= 0 or self.side <= 0:
             raise ValueError(f"grid extents must be non-negative and span an area, got {self}")
         for name in ("behind", "ahead", "side"):
@@ -190,8 +193,8 @@ def ray_table(config: OcclusionConfig) -> RayTable:
     """Trace the rays of ``config``'s grid once (cached per config).
 
     Rays start at the ego's centre (the ego-frame origin) and are aimed at the centre of every
-    boundary cell, in angle order; then a ray is added through the centre of each cell that no ray
-    crossed yet. Each ray runs on to the grid's edge.
+    boundary cell (plus ``extra_rays`` evenly spaced ones), in angle order; then a ray is added
+    through the centre of each cell that no ray crossed yet. Each ray runs on to the grid's edge.
     """
     nx, ny = config.shape
     centres = _cell_centres(config)
@@ -199,6 +202,10 @@ def ray_table(config: OcclusionConfig) -> RayTable:
     boundary[[0, -1], :] = True
     boundary[:, [0, -1]] = True
     targets = centres[boundary]
+    if config.extra_rays:
+        angles = np.arange(config.extra_rays) * (2 * np.pi / config.extra_rays)
+        reach = 2.0 * float(np.hypot(max(config.behind, config.ahead), config.side))  # past the edge
+        targets = np.concatenate([targets, reach * np.stack([np.cos(angles), np.sin(angles)], axis=1)])
     targets = targets[np.argsort(np.arctan2(targets[:, 1], targets[:, 0]), kind="stable")]
     rays: list[np.ndarray] = []
     aimed: list[np.ndarray] = []
@@ -502,8 +509,9 @@ class OcclusionSummary:
         return values
 
 
-def _row_rng(seed: int, index: int) -> np.random.Generator:
-    """One generator per scenario, so a scenario's ego does not depend on sharding or workers."""
+def scenario_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator that draws the ego of cache scenario ``index``: one per scenario, so the
+    choice does not depend on sharding or workers."""
     return np.random.default_rng([int(seed), int(index)])
 
 
@@ -518,7 +526,7 @@ def label_row(
         fell_back = not candidates.any()
     else:
         fell_back = False
-    chosen = choose_ego(valid, agent_type, ego, _row_rng(seed, index), fallback=int(row["ego_index"]))
+    chosen = choose_ego(valid, agent_type, ego, scenario_rng(seed, index), fallback=int(row["ego_index"]))
     # only agents with a valid cell are processed; padding rows stay UNKNOWN
     keep = np.flatnonzero(valid.any(axis=1) | (np.arange(len(valid)) == chosen))
     visibility = np.full(valid.shape, UNKNOWN, dtype=np.int8)

@@ -1,0 +1,22 @@
+base: ../data.yaml
+# Paper-size AutoBot (Girgis et al., ICLR 2022): d = 128, 2 + 2 blocks, 16 heads, K = 6.
+model:
+  name: autobot_ego
+  d_model: 128
+  num_heads: 16
+  encoder_layers: 2
+  decoder_layers: 2
+  feedforward: 384
+  dropout: 0.1
+  num_modes: 6
+optim:
+  lr: 7.5e-4
+  adam_eps: 1.0e-4
+  grad_clip: 5.0
+  milestones: [5, 10, 15, 20]
+  gamma: 0.5
+trainer:
+  max_epochs: 25
+  precision: bf16-mixed
+eval:
+  agents: focal

@@ -1,0 +1,136 @@
+"""Run configuration: YAML files under ``configs/`` with command-line overrides (OmegaConf).
+
+A config has the groups ``data``, ``model``, ``mask``, ``loss``, ``optim``, ``trainer``, ``eval``,
+``finetune`` and the keys ``stage``, ``seed``, ``run_dir``. ``load_config`` starts from
+``DEFAULTS``, merges the files in order (``base:`` entries in a file are merged first) and then
+``key=value`` overrides such as ``trainer.max_epochs=3 mask.ratio=0.5``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+
+CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs"
+
+DEFAULTS: dict[str, Any] = {
+    "stage": "pretrain",  # pretrain | finetune | scratch
+    "seed": 0,
+    "run_dir": "runs/default",
+    "data": {
+        "root": "data/sumo",
+        "batch_size": 32,
+        "eval_batch_size": 64,
+        "max_agents": 16,
+        "max_polylines": 128,
+        "workers": 2,
+        "limit_train": None,
+    },
+    "model": {
+        "name": "autobot_joint",
+        "d_model": 128,
+        "num_heads": 16,
+        "encoder_layers": 2,
+        "decoder_layers": 2,
+        "feedforward": 384,
+        "dropout": 0.1,
+        "num_modes": 6,
+    },
+    "mask": {
+        "task": "pretrain",  # pretrain | motion | conditional | occlusion
+        "profile": "pointwise",  # pointwise | patchwise | time
+        "ratio": 0.75,
+        "patch_seconds": [0.5, 1.0],
+        "target_policy": "all",  # all | hidden
+        "always_show_ego": False,
+        "hide_out_of_view": True,
+    },
+    "loss": {"kl_weight": 20.0, "entropy_weight": 40.0, "ade_fde_weight": 1.0},
+    "optim": {
+        "lr": 7.5e-4,
+        "adam_eps": 1e-4,
+        "weight_decay": 0.0,
+        "grad_clip": 5.0,
+        "milestones": [5, 10, 15, 20],  # epochs at which the learning rate halves (AutoBots' schedule)
+        "gamma": 0.5,
+    },
+    "trainer": {
+        "max_epochs": 20,
+        "max_time": None,  # "DD:HH:MM:SS" wall-clock budget
+        "precision": "bf16-mixed",
+        "accelerator": "cpu",
+        "devices": 1,
+        "num_nodes": 1,
+        "strategy": "auto",
+        "limit_train_batches": None,
+        "limit_val_batches": None,
+        "log_every_n_steps": 20,
+        "enable_progress_bar": True,
+        "val_check_interval": None,
+    },
+    "eval": {
+        "convention": "argoverse",  # argoverse | nuscenes
+        "agents": "scored",  # focal | scored | all
+        "miss_threshold": 2.0,
+    },
+    "finetune": {
+        "pretrained": None,  # a pretraining checkpoint
+        "init_decoder": False,  # True: start the task decoder from the pretraining decoder
+        "freeze_encoder": False,
+    },
+}
+
+
+def load_config(files: Sequence[str | Path] = (), overrides: Sequence[str] = ()) -> DictConfig:
+    """DEFAULTS <- each file (and its ``base`` chain) <- ``key=value`` overrides."""
+    merged = OmegaConf.create(DEFAULTS)
+    for file in files:
+        merged = OmegaConf.merge(merged, _read(Path(file)))
+    bad = [item for item in overrides if "=" not in item]
+    if bad:
+        raise ValueError(f"overrides must look like key=value, got {bad}")
+    merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(overrides)))
+    _check(merged)
+    return merged
+
+
+def _read(path: Path, seen: tuple[Path, ...] = ()) -> DictConfig:
+    if not path.exists():
+        candidate = CONFIG_DIR / path
+        if candidate.exists():
+            path = candidate
+        else:
+            raise FileNotFoundError(f"config {path} not found (nor under {CONFIG_DIR})")
+    if path in seen:
+        raise ValueError(f"config {path}: circular 'base' chain {seen}")
+    node = OmegaConf.load(path)
+    bases = node.pop("base", None) or []
+    if isinstance(bases, str):
+        bases = [bases]
+    result = OmegaConf.create({})
+    for base in bases:
+        result = OmegaConf.merge(result, _read((path.parent / base).resolve(), seen + (path,)))
+    return OmegaConf.merge(result, node)
+
+
+def _check(config: DictConfig) -> None:
+    unknown = set(config.keys()) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown config keys {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    for group, values in DEFAULTS.items():
+        if isinstance(values, dict) and group != "model":
+            extra = set(config[group].keys()) - set(values)
+            if extra:
+                raise ValueError(f"unknown keys in '{group}': {sorted(extra)}; known: {sorted(values)}")
+    if config.stage not in ("pretrain", "finetune", "scratch"):
+        raise ValueError(f"stage must be pretrain, finetune or scratch, got {config.stage!r}")
+    if config.stage == "pretrain" and config.mask.task != "pretrain":
+        raise ValueError("a pretraining run needs mask.task=pretrain")
+    if config.stage != "pretrain" and config.mask.task == "pretrain":
+        raise ValueError(f"a {config.stage} run needs a task mask (mask.task=motion|conditional|occlusion)")
+
+
+def to_dict(config: DictConfig) -> dict[str, Any]:
+    return OmegaConf.to_container(config, resolve=True)  # type: ignore[return-value]

@@ -1,0 +1,134 @@
+"""``rmp demo``: the whole study on a machine with no dataset, in about 10 minutes on 2 CPU cores.
+
+1. simulate a small SUMO benchmark (train / val / test from different simulation runs);
+2. pretrain AutoBot-Joint with 75 % pointwise random masks over history and future;
+3. fine-tune the pretrained encoder for motion prediction;
+4. train the same model on the same task from scratch, for the same time as the fine-tuning;
+5. evaluate both on the test split, print the comparison and write a report folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from rmp.training.commands import evaluate_checkpoint, fit, format_table
+from rmp.training.config import load_config
+
+log = logging.getLogger(__name__)
+
+# A model size and schedule that learn something within the demo's minutes on 2 cores.
+DEMO_MODEL = [
+    "model.d_model=64", "model.num_heads=4", "model.feedforward=192", "model.encoder_layers=2", "model.decoder_layers=2",
+    "data.max_agents=8", "data.max_polylines=64", "data.batch_size=32", "data.eval_batch_size=64",
+    "optim.lr=1e-3", "optim.milestones=[]", "trainer.max_epochs=1000", "trainer.log_every_n_steps=10",
+]
+PRESETS = {
+    # name: (train, val, test windows, pretrain minutes, fine-tune minutes)
+    "default": (6000, 600, 1000, 3.0, 2.0),
+    "tiny": (120, 40, 40, 0.15, 0.1),
+}
+
+
+def _minutes(value: float) -> str:
+    seconds = max(int(round(value * 60)), 1)
+    return f"00:00:{seconds // 60:02d}:{seconds % 60:02d}"
+
+
+def run_demo(
+    out: Path,
+    data: Path,
+    preset: str = "default",
+    seed: int = 0,
+    workers: int = 2,
+    train_windows: int | None = None,
+    pretrain_minutes: float | None = None,
+    finetune_minutes: float | None = None,
+    extra_overrides: list[str] | None = None,
+) -> dict[str, Any]:
+    from rmp.data.sumo import generate_benchmark
+
+    train_n, val_n, test_n, pre_min, fine_min = PRESETS[preset]
+    train_n = train_windows or train_n
+    pre_min = pretrain_minutes if pretrain_minutes is not None else pre_min
+    fine_min = finetune_minutes if finetune_minutes is not None else fine_min
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+
+    start = time.perf_counter()
+    if not (data / "test" / "manifest.json").exists():
+        generate_benchmark(data, train_windows=train_n, val_windows=val_n, test_windows=test_n, seed=seed, workers=workers)
+    timings["simulate_s"] = time.perf_counter() - start
+
+    common = DEMO_MODEL + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
+    if preset == "tiny":
+        common += ["trainer.enable_progress_bar=false", "data.workers=0", "trainer.precision=32-true"]
+    base = "sumo/autobot_joint"
+    pre = fit(load_config([f"{base}/pretrain.yaml"], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
+    timings["pretrain_s"] = pre["train_seconds"]
+    tuned = fit(load_config([f"{base}/finetune.yaml"], common + [
+        f"run_dir={out}/finetune", f"trainer.max_time={_minutes(fine_min)}", f"finetune.pretrained={pre['best']}",
+    ]))
+    timings["finetune_s"] = tuned["train_seconds"]
+    scratch = fit(load_config([f"{base}/scratch.yaml"], common + [f"run_dir={out}/scratch", f"trainer.max_time={_minutes(fine_min)}"]))
+    timings["scratch_s"] = scratch["train_seconds"]
+
+    results = {}
+    for name, run in (("finetuned (RMP)", tuned), ("scratch", scratch)):
+        results[name] = evaluate_checkpoint(run["best"], data, "test")
+    table_rows = {name: {**r["metrics"]} for name, r in results.items()}
+    keys = ["minADE", "minFDE", "MR", "brier_minFDE", "scene_minADE", "scene_minFDE", "num_agents"]
+    keys = [k for k in keys if any(k in row for row in table_rows.values())]
+    table = format_table(table_rows, keys)
+    report = {
+        "preset": preset, "seed": seed, "data": str(data), "timings": timings,
+        "runs": {"pretrain": pre, "finetune": tuned, "scratch": scratch},
+        "test": results,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "comparison.txt").write_text(table + "\n")
+    _figures(out, data, tuned["best"], scratch["best"], pre["best"])
+    print(f"\nTest split of {data} ({results['scratch']['scenarios']} scenarios), "
+          f"{results['scratch']['convention']} convention, K={results['scratch'].get('k', 6)}:")
+    print(table)
+    print(f"\ntimes: " + ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()))
+    print(f"report: {out}")
+    return report
+
+
+def _figures(out: Path, data: Path, tuned: str, scratch: str, pretrained: str) -> None:
+    from rmp.plots.curves import plot_curves
+    from rmp.plots.masks import plot_masks
+    from rmp.plots.predictions import plot_predictions
+
+    figures = out / "figures"
+    figures.mkdir(exist_ok=True)
+    plot_masks(data / "test", 0, 0.75, figures / "masks_profiles.png")
+    plot_masks(data / "test", 0, 0.75, figures / "masks_tasks.png", task=True)
+    for index in (0, 1, 2):
+        plot_predictions(Path(tuned), data, "test", index, figures / f"predictions_finetuned_{index}.png")
+        plot_predictions(Path(scratch), data, "test", index, figures / f"predictions_scratch_{index}.png")
+    plot_curves({"finetuned (RMP)": out / "finetune", "scratch": out / "scratch"}, "val/minFDE", figures / "val_minFDE.png")
+    plot_curves({"pretrain": out / "pretrain"}, "val/hidden_min_ade", figures / "pretrain_hidden_minADE.png")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("reports/demo"), help="report folder")
+    parser.add_argument("--data", type=Path, default=Path("data/sumo-demo"), help="where the simulated benchmark goes (reused if there)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="default", help="'tiny' runs in well under a minute")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--train-windows", type=int, default=None)
+    parser.add_argument("--pretrain-minutes", type=float, default=None)
+    parser.add_argument("--finetune-minutes", type=float, default=None, help="also the scratch baseline's budget")
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides for all three runs")
+
+
+def run(args: argparse.Namespace) -> int:
+    run_demo(args.out, args.data, args.preset, args.seed, args.workers, args.train_windows, args.pretrain_minutes,
+             args.finetune_minutes, list(args.overrides))
+    return 0

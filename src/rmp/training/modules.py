@@ -1,0 +1,192 @@
+"""Training stages as LightningModules around a plain ``nn.Module`` network.
+
+``PretrainModule`` hides cells with a pretraining profile and scores the reconstruction of the
+loss-target cells over history and future. ``TaskModule`` (fine-tuning and the scratch baseline)
+hides cells with a task mask (motion, conditional, occlusion) and scores the future. Both share
+the network, the loss and the optimiser set-up; the task lives in the mask only.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning as L
+import torch
+from torch import nn
+
+from rmp.losses import autobot_loss
+from rmp.masking import MaskConfig, Masker
+from rmp.metrics import build_metrics
+from rmp.models.registry import create_model
+from rmp.scenario import Visibility
+
+
+def _mask_config(cfg: dict[str, Any], time_step: float) -> MaskConfig:
+    values = dict(cfg)
+    values["patch_seconds"] = tuple(values.get("patch_seconds", (0.5, 1.0)))
+    return MaskConfig(**values)
+
+
+class _Stage(L.LightningModule):
+    """Shared by all stages: network, masker, loss, optimiser, schedule."""
+
+    def __init__(self, config: dict[str, Any], time_step: float = 0.1, history_steps: int = 20, future_steps: int = 30):
+        super().__init__()
+        # plain containers only, so checkpoints load with weights_only=True (no code unpickled)
+        self.save_hyperparameters({"config": config, "time_step": time_step, "history_steps": history_steps, "future_steps": future_steps})
+        self.config = config
+        self.history_steps = history_steps
+        self.future_steps = future_steps
+        model_cfg = dict(config["model"])
+        name = model_cfg.pop("name")
+        self.network: nn.Module = create_model(name, **model_cfg)
+        self.is_joint = name.endswith("joint")
+        self.masker = Masker(_mask_config(config["mask"], time_step), seed=int(config["seed"]), time_step=time_step)
+        self.loss_cfg = dict(config["loss"])
+
+    # ------------------------------------------------------------------ steps
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.network(batch)
+
+    def _masked(self, batch: dict[str, torch.Tensor], train: bool) -> dict[str, torch.Tensor]:
+        # evaluation masks are fixed (epoch 0) so every validation pass sees the same input
+        return self.masker(batch, epoch=self.current_epoch if train else 0)
+
+    def _predicted_rows(self, batch: dict[str, torch.Tensor]) -> slice:
+        return slice(None) if self.is_joint else slice(0, 1)
+
+    def _loss(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        rows = self._predicted_rows(batch)
+        return autobot_loss(
+            output,
+            batch["agent_states"][:, rows, :, :2],
+            batch["target_mask"][:, rows],
+            joint=self.is_joint,
+            kl_weight=self.loss_cfg["kl_weight"],
+            entropy_weight=self.loss_cfg["entropy_weight"],
+            ade_fde_weight=self.loss_cfg["ade_fde_weight"],
+        )
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        batch = self._masked(batch, train=True)
+        output = self(batch)
+        losses = self._loss(batch, output)
+        size = batch["agent_states"].shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=size, prog_bar=False)
+        self.log("train/loss_total", losses["loss"].detach(), batch_size=size, prog_bar=True)
+        return losses["loss"]
+
+    # ------------------------------------------------------------------ optimiser
+    def configure_optimizers(self):
+        optim = self.config["optim"]
+        decay, no_decay = [], []
+        for name, param in self.named_parameters():
+            if not param.requires_grad:
+                continue
+            (no_decay if param.ndim <= 1 or "norm" in name or "embedding" in name else decay).append(param)
+        groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}]
+        optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"])
+        milestones = list(optim["milestones"] or [])
+        if not milestones:
+            return optimizer
+        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=optim["gamma"])
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+
+class PretrainModule(_Stage):
+    """Random-mask pretraining: K completions of every agent over every step."""
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        batch = self._masked(batch, train=False)
+        output = self(batch)
+        losses = self._loss(batch, output)
+        rows = self._predicted_rows(batch)
+        # reconstruction error of the best mode on the hidden cells
+        hidden = batch["agent_valid"][:, rows] & ~batch["shown"][:, rows]
+        error = (output["loc"] - batch["agent_states"][:, None, rows, :, :2]).norm(dim=-1)  # [B, K, N, T]
+        per_mode = (error * hidden[:, None]).sum(dim=(2, 3)) / hidden.sum(dim=(1, 2)).clamp(min=1)[:, None]
+        size = batch["agent_states"].shape[0]
+        self.log("val/loss", losses["loss"], batch_size=size, prog_bar=True, sync_dist=True)
+        self.log("val/hidden_min_ade", per_mode.min(dim=1).values.mean(), batch_size=size, prog_bar=True, sync_dist=True)
+
+
+class TaskModule(_Stage):
+    """A task model (motion / conditional / occlusion prediction): fine-tuned or from scratch."""
+
+    def __init__(self, config: dict[str, Any], time_step: float = 0.1, history_steps: int = 20, future_steps: int = 30):
+        super().__init__(config, time_step, history_steps, future_steps)
+        eval_cfg = config["eval"]
+        self.val_metrics = build_metrics(
+            k=int(config["model"]["num_modes"]), convention=eval_cfg["convention"], joint=self.is_joint,
+            miss_threshold=float(eval_cfg["miss_threshold"]), prefix="val/",
+        )
+        self.test_metrics = self.val_metrics.clone(prefix="test/")
+
+    def evaluation_agents(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[B, N'] which predicted rows are scored: focal, scored or all agents with a future."""
+        rows = self._predicted_rows(batch)
+        future_valid = batch["agent_valid"][:, rows, self.history_steps :]
+        has_future = future_valid.any(dim=-1)
+        which = self.config["eval"]["agents"]
+        if which == "focal" or not self.is_joint:
+            agents = torch.zeros_like(has_future)
+            agents[:, 0] = True
+        elif which == "scored":
+            agents = batch["scored"][:, rows].clone()
+        elif which == "all":
+            agents = has_future.clone()
+        else:
+            raise ValueError(f"eval.agents must be focal, scored or all, got {which!r}")
+        if self.config["mask"]["task"] == "conditional" and self.is_joint:
+            ego = batch["ego_index"]
+            agents[torch.arange(len(ego)), ego] = False  # the ego's future is given, not predicted
+        return agents & has_future
+
+    def future_outputs(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]):
+        rows = self._predicted_rows(batch)
+        h = self.history_steps
+        prediction = output["loc"][:, :, :, h:].float()  # [B, K, N', Tf, 2]
+        truth = batch["agent_states"][:, rows, h:, :2]
+        valid = batch["agent_valid"][:, rows, h:]
+        probabilities = output["mode_logits"].float().softmax(dim=-1)  # [B, K]
+        return prediction, probabilities, truth, valid
+
+    def _evaluate(self, batch: dict[str, torch.Tensor], metrics, stage: str) -> None:
+        batch = self._masked(batch, train=False)
+        output = self(batch)
+        losses = self._loss(batch, output)
+        prediction, probabilities, truth, valid = self.future_outputs(batch, output)
+        agents = self.evaluation_agents(batch)
+        metrics.update(prediction, probabilities, truth, valid, agents)
+        size = batch["agent_states"].shape[0]
+        self.log(f"{stage}/loss", losses["loss"], batch_size=size, sync_dist=True)
+        self.log_dict(metrics, batch_size=size, prog_bar=stage == "val")
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        self._evaluate(batch, self.val_metrics, "val")
+
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        self._evaluate(batch, self.test_metrics, "test")
+
+    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
+        batch = self._masked(batch, train=False)
+        output = self(batch)
+        prediction, probabilities, truth, valid = self.future_outputs(batch, output)
+        rows = self._predicted_rows(batch)
+        result = {
+            "prediction": prediction,
+            "probabilities": probabilities,
+            "truth": truth,
+            "valid": valid,
+            "agents": self.evaluation_agents(batch),
+            "has_future": valid.any(dim=-1),
+            "frame": batch["frame"],
+            "index": batch["index"],
+        }
+        if "visibility" in batch:
+            history = batch["visibility"][:, rows, : self.history_steps]
+            result["occluded_in_history"] = (history == int(Visibility.OCCLUDED)).any(dim=-1)
+        return result
+
+
+STAGES = {"pretrain": PretrainModule, "finetune": TaskModule, "scratch": TaskModule}

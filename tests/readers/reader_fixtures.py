@@ -1,0 +1,525 @@
+"""Writers of small dataset files in the sources' exact on-disk layouts (see /work/shared/FORMATS.md).
+
+Agents move on straight lines at constant velocity, so tests know every value: agent ``k`` of a
+fixture starts at ``start`` and moves by ``velocity * time_step`` per step. Used by the reader tests
+and by ``benchmarks/readers.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class Track:
+    """A synthetic agent: position (m) at step 0 of its range, velocity (m/s), steps [first, last]."""
+
+    track_id: str
+    kind: str
+    start: tuple[float, float]
+    velocity: tuple[float, float]
+    first: int = 0
+    last: int = 10**9
+
+    def position(self, step: int, time_step: float) -> tuple[float, float]:
+        return (self.start[0] + self.velocity[0] * step * time_step, self.start[1] + self.velocity[1] * step * time_step)
+
+    @property
+    def heading(self) -> float:
+        return math.atan2(self.velocity[1], self.velocity[0])
+
+    def steps(self, count: int) -> range:
+        return range(max(self.first, 0), min(self.last, count - 1) + 1)
+
+
+# ----------------------------------------------------------------------------- Argoverse 1
+
+AV1_AV = "00000000-0000-0000-0000-000000000000"
+
+
+def av1_tracks(seed: int = 0, others: int = 3) -> list[Track]:
+    rng = np.random.default_rng(seed)
+    base = (2100.0 + 10 * seed % 50, 700.0)
+    tracks = [
+        Track(AV1_AV, "AV", (base[0], base[1] - 3.0), (10.0, 0.0)),
+        Track("00000000-0000-0000-0000-000000012345", "AGENT", base, (8.0, 1.0)),
+    ]
+    for k in range(others):
+        first = int(rng.integers(0, 10)) if k % 2 else 0
+        last = int(rng.integers(30, 50)) if k % 2 else 49
+        tracks.append(
+            Track(f"00000000-0000-0000-0000-0000000{20000 + k:05d}", "OTHERS",
+                  (base[0] + float(rng.uniform(-30, 30)), base[1] + float(rng.uniform(-30, 30))),
+                  (float(rng.uniform(-8, 8)), float(rng.uniform(-8, 8))), first, last)
+        )
+    return tracks
+
+
+def write_av1_csv(path: Path, tracks: list[Track], steps: int = 50, city: str = "PIT", t0: float = 315968193.3963) -> Path:
+    """``TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME``, rows grouped by timestamp as in the release."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = ["TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"]
+    for step in range(steps):
+        stamp = t0 + 0.1 * step
+        for track in tracks:
+            if step in track.steps(steps):
+                x, y = track.position(step, 0.1)
+                lines.append(f"{stamp!r},{track.track_id},{track.kind},{x!r},{y!r},{city}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def av1_lanes(center: tuple[float, float] = (2100.0, 700.0), count: int = 12) -> list[np.ndarray]:
+    """Straight eastbound lanes of 10 nodes, 4 m apart, around ``center``, plus one far away."""
+    lanes = []
+    for k in range(count):
+        y = center[1] - 24.0 + 4.0 * k
+        xs = np.linspace(center[0] - 40.0, center[0] + 50.0, 10)
+        lanes.append(np.stack([xs, np.full(10, y)], axis=1))
+    lanes.append(np.stack([np.linspace(0.0, 30.0, 10), np.zeros(10)], axis=1))  # far from the scene
+    return lanes
+
+
+def write_av1_map(map_dir: Path, city: str = "PIT", lanes: list[np.ndarray] | None = None) -> Path:
+    """``pruned_argoverse_{CITY}_{ID}_vector_map.xml`` plus the halluc bbox table and its id map."""
+    city_id = {"PIT": 10314, "MIA": 10316}[city]
+    map_dir.mkdir(parents=True, exist_ok=True)
+    lanes = av1_lanes() if lanes is None else lanes
+    out = ['<?xml version="1.0" ?>', "<ArgoverseVectorMap>"]
+    node = 0
+    ways = []
+    boxes = []
+    for k, lane in enumerate(lanes):
+        refs = []
+        for x, y in lane:
+            out.append(f'  <node id="{node}" x="{x:.6f}" y="{y:.6f}"/>')
+            refs.append(node)
+            node += 1
+        lane_id = 9600000 + k
+        way = [f'  <way lane_id="{lane_id}">',
+               '    <tag k="has_traffic_control" v="False"/>',
+               '    <tag k="turn_direction" v="NONE"/>',
+               '    <tag k="is_intersection" v="False"/>',
+               f'    <tag k="l_neighbor_id" v="{lane_id + 1 if k + 1 < len(lanes) else "None"}"/>',
+               '    <tag k="r_neighbor_id" v="None"/>']
+        way += [f'    <nd ref="{r}"/>' for r in refs]
+        way += [f'    <tag k="predecessor" v="{lane_id - 1}"/>', f'    <tag k="successor" v="{lane_id + 1}"/>', "  </way>"]
+        ways += way
+        boxes.append([lane[:, 0].min() - 2, lane[:, 1].min() - 2, lane[:, 0].max() + 2, lane[:, 1].max() + 2])
+    out += ways + ["</ArgoverseVectorMap>"]
+    path = map_dir / f"pruned_argoverse_{city}_{city_id}_vector_map.xml"
+    path.write_text("\n".join(out) + "\n")
+    np.save(map_dir / f"{city}_{city_id}_halluc_bbox_table.npy", np.asarray(boxes, dtype=np.float64))
+    (map_dir / f"{city}_{city_id}_tableidx_to_laneid_map.json").write_text(
+        json.dumps({str(k): 9600000 + k for k in range(len(lanes))})
+    )
+    return path
+
+
+def write_av1_dataset(root: Path, split: str = "train", count: int = 3, city: str = "PIT") -> Path:
+    """``root/<split>/data/<id>.csv`` (test_obs: 20 steps) and ``root/map_files``."""
+    steps = 20 if split == "test_obs" else 50
+    for k in range(count):
+        write_av1_csv(root / split / "data" / f"{k + 1}.csv", av1_tracks(k), steps, city)
+    write_av1_map(root / "map_files", city)
+    return root
+
+
+# ----------------------------------------------------------------------------- Argoverse 2
+
+AV2_TYPES = ("vehicle", "pedestrian", "cyclist", "bus", "static")
+
+
+def av2_tracks() -> list[tuple[Track, int]]:
+    """(track, object_category): the AV, a focal vehicle, a scored pedestrian, a partial cyclist, a static fragment."""
+    return [
+        (Track("AV", "vehicle", (100.0, 50.0), (10.0, 0.0)), 1),
+        (Track("1001", "vehicle", (110.0, 54.0), (6.0, 2.0)), 3),
+        (Track("1002", "pedestrian", (90.0, 60.0), (0.0, 1.2)), 2),
+        (Track("1003", "cyclist", (120.0, 40.0), (-3.0, 0.0), 10, 80), 1),
+        (Track("1004", "static", (95.0, 45.0), (0.0, 0.0), 0, 4), 0),
+    ]
+
+
+def write_av2_scenario(folder: Path, scenario_id: str, test: bool = False, tracks: list[tuple[Track, int]] | None = None,
+                       with_map: bool = True) -> Path:
+    """``<folder>/<id>/scenario_<id>.parquet`` (+ ``log_map_archive_<id>.json``) with the release's columns and dtypes."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tracks = av2_tracks() if tracks is None else tracks
+    steps = 50 if test else 110
+    columns: dict[str, list[Any]] = {k: [] for k in (
+        "observed", "track_id", "object_type", "object_category", "timestep", "position_x", "position_y",
+        "heading", "velocity_x", "velocity_y")}
+    for track, category in tracks:
+        for step in track.steps(steps):
+            x, y = track.position(step, 0.1)
+            columns["observed"].append(step < 50)
+            columns["track_id"].append(track.track_id)
+            columns["object_type"].append(track.kind)
+            columns["object_category"].append(category)
+            columns["timestep"].append(step)
+            columns["position_x"].append(x)
+            columns["position_y"].append(y)
+            columns["heading"].append(track.heading)
+            columns["velocity_x"].append(track.velocity[0])
+            columns["velocity_y"].append(track.velocity[1])
+    rows = len(columns["track_id"])
+    start = 315967376959702000
+    table = pa.table({
+        "observed": pa.array(columns["observed"], pa.bool_()),
+        "track_id": pa.array(columns["track_id"], pa.string()),
+        "object_type": pa.array(columns["object_type"], pa.string()),
+        "object_category": pa.array(columns["object_category"], pa.int64()),
+        "timestep": pa.array(columns["timestep"], pa.int64()),
+        "position_x": pa.array(columns["position_x"], pa.float64()),
+        "position_y": pa.array(columns["position_y"], pa.float64()),
+        "heading": pa.array(columns["heading"], pa.float64()),
+        "velocity_x": pa.array(columns["velocity_x"], pa.float64()),
+        "velocity_y": pa.array(columns["velocity_y"], pa.float64()),
+        "scenario_id": pa.array([scenario_id] * rows, pa.string()),
+        "start_timestamp": pa.array([start] * rows, pa.int64()),
+        "end_timestamp": pa.array([start + 109 * 100_000_000] * rows, pa.int64()),
+        "num_timestamps": pa.array([110] * rows, pa.int64()),
+        "focal_track_id": pa.array(["1001"] * rows, pa.string()),
+        "city": pa.array(["pittsburgh"] * rows, pa.string()),
+        "map_id": pa.array([None] * rows, pa.int64()),
+        "slice_id": pa.array([None] * rows, pa.string()),
+    })
+    out = folder / scenario_id
+    out.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, out / f"scenario_{scenario_id}.parquet")
+    if with_map:
+        write_av2_map(out / f"log_map_archive_{scenario_id}.json")
+    return out / f"scenario_{scenario_id}.parquet"
+
+
+def _xyz(points: np.ndarray, z: float = 0.0) -> list[dict[str, float]]:
+    return [{"x": float(x), "y": float(y), "z": z} for x, y in points]
+
+
+def av2_lane_boundaries() -> list[tuple[np.ndarray, np.ndarray]]:
+    """(left, right) boundaries: an eastbound lane with unevenly spaced points, and a curved one."""
+    left = np.array([[80.0, 52.0], [90.0, 52.0], [130.0, 52.0], [160.0, 52.0]])
+    right = np.array([[80.0, 48.0], [150.0, 48.0], [160.0, 48.0]])
+    angles = np.linspace(0.0, np.pi / 2, 7)
+    left2 = np.stack([100 + 20 * np.cos(angles), 80 + 20 * np.sin(angles)], axis=1)
+    right2 = np.stack([100 + 24 * np.cos(angles), 80 + 24 * np.sin(angles)], axis=1)[::2]
+    return [(left, right), (left2, right2)]
+
+
+def write_av2_map(path: Path) -> Path:
+    lanes = {}
+    for k, (left, right) in enumerate(av2_lane_boundaries()):
+        lane_id = 4000 + k
+        lanes[str(lane_id)] = {
+            "id": lane_id, "is_intersection": False, "lane_type": "VEHICLE",
+            "left_lane_boundary": _xyz(left, 1.5), "right_lane_boundary": _xyz(right, 1.5),
+            "left_lane_mark_type": "SOLID_YELLOW", "right_lane_mark_type": "DASHED_WHITE",
+            "left_neighbor_id": None, "right_neighbor_id": None, "predecessors": [], "successors": [lane_id + 1],
+        }
+    crossing = {"7001": {"edge1": _xyz(np.array([[120.0, 40.0], [120.0, 60.0]])),
+                         "edge2": _xyz(np.array([[124.0, 40.0], [124.0, 60.0]])), "id": 7001}}
+    area = {"9001": {"area_boundary": _xyz(np.array([[70.0, 40.0], [170.0, 40.0], [170.0, 60.0], [70.0, 60.0]])), "id": 9001}}
+    path.write_text(json.dumps({"lane_segments": lanes, "pedestrian_crossings": crossing, "drivable_areas": area}))
+    return path
+
+
+# ----------------------------------------------------------------------------- INTERACTION
+
+INTERACTION_SCENARIO = "DR_USA_Intersection_EP0"
+
+
+def interaction_tracks(case: int) -> list[Track]:
+    offset = 3.0 * case
+    return [
+        Track("1", "car", (1000.0 + offset, 980.0), (5.0, 0.0)),
+        Track("2", "car", (1010.0, 990.0 + offset), (0.0, -4.0), 0, 39),
+        Track("3", "pedestrian/bicycle", (1005.0, 1000.0), (1.0, 1.0)),
+        Track("4", "car", (1020.0, 985.0), (-3.0, 0.0), 5, 25),  # partial: leaves before the end
+    ]
+
+
+def write_interaction_csv(path: Path, cases: int = 2, test: bool = False, tracks_of=interaction_tracks) -> Path:
+    """``case_id,track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width`` (+ test columns)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = "case_id,track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
+    if test:
+        header += ",track_to_predict,interesting_agent"
+    lines = [header]
+    frames = 10 if test else 40
+    for case in range(1, cases + 1):
+        for track in tracks_of(case):
+            for step in track.steps(frames):
+                x, y = track.position(step, 0.1)
+                if track.kind == "car":
+                    extra = f"{track.heading!r},4.8,1.9"
+                else:
+                    extra = ",,"
+                line = (f"{float(case)!r},{track.track_id},{step + 1},{(step + 1) * 100},{track.kind},"
+                        f"{x:.3f},{y:.3f},{track.velocity[0]:.3f},{track.velocity[1]:.3f},{extra}")
+                if test:
+                    predict = 1 if track.track_id in ("1", "3") else 0
+                    line += f",{predict},{1 if track.track_id == '3' else 0}"
+                lines.append(line)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def interaction_ways() -> dict[int, tuple[str, str | None, np.ndarray]]:
+    """way id -> (type, subtype, [P, 2] metres)."""
+    xs = np.linspace(960.0, 1060.0, 6)
+    return {
+        101: ("line_thin", "solid", np.stack([xs, np.full(6, 978.0)], axis=1)),
+        102: ("line_thin", "dashed", np.stack([xs, np.full(6, 982.0)], axis=1)),
+        103: ("curbstone", "high", np.stack([xs[::-1], np.full(6, 986.0)], axis=1)),  # stored reversed
+        104: ("virtual", None, np.array([[1000.0, 960.0], [1000.0, 1040.0]])),
+        105: ("pedestrian_marking", None, np.array([[1030.0, 970.0], [1030.0, 995.0]])),
+        106: ("traffic_sign", "usR1-1", np.array([[1040.0, 976.0], [1040.5, 976.0]])),
+    }
+
+
+def write_interaction_map(path: Path, metric: bool = True) -> Path:
+    """Lanelet2 OSM: ``.osm_xy`` (``x``/``y`` attributes) or ``.osm`` (``lat``/``lon``, UTM-31 about (0, 0))."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = ["<?xml version='1.0' encoding='UTF-8'?>", "<osm version='0.6' upload='false' generator='JOSM'>"]
+    node = 1000
+    way_lines = []
+    for way_id, (kind, subtype, points) in interaction_ways().items():
+        refs = []
+        for x, y in points:
+            if metric:
+                out.append(f"  <node id='{node}' visible='true' version='1' x='{x:.4f}' y='{y:.4f}' />")
+            else:
+                lat, lon = y / 110574.0 * 1e-3, x / 111427.0 * 1e-3  # not used for values; see tests
+                out.append(f"  <node id='{node}' visible='true' version='1' lat='{lat:.11f}' lon='{lon:.11f}' />")
+            refs.append(node)
+            node += 1
+        way_lines.append(f"  <way id='{way_id}' visible='true' version='1'>")
+        way_lines += [f"    <nd ref='{r}' />" for r in refs]
+        way_lines.append(f"    <tag k='type' v='{kind}' />")
+        if subtype:
+            way_lines.append(f"    <tag k='subtype' v='{subtype}' />")
+        way_lines.append("  </way>")
+    out += way_lines
+    out += [
+        "  <relation id='201' visible='true' version='1'>",
+        "    <member type='way' ref='102' role='left' />",
+        "    <member type='way' ref='101' role='right' />",
+        "    <tag k='location' v='urban' />",
+        "    <tag k='one_way' v='yes' />",
+        "    <tag k='subtype' v='road' />",
+        "    <tag k='type' v='lanelet' />",
+        "  </relation>",
+        "  <relation id='202' visible='true' version='1'>",
+        "    <member type='way' ref='103' role='left' />",
+        "    <member type='way' ref='102' role='right' />",
+        "    <tag k='subtype' v='road' />",
+        "    <tag k='type' v='lanelet' />",
+        "  </relation>",
+        "</osm>",
+    ]
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+def write_interaction_dataset(root: Path, split: str = "train", cases: int = 2, scenario: str = INTERACTION_SCENARIO) -> Path:
+    name = {"train": f"train/{scenario}_train.csv", "val": f"val/{scenario}_val.csv",
+            "test": f"test_multi-agent/{scenario}_obs.csv"}[split]
+    write_interaction_csv(root / name, cases, test=split == "test")
+    write_interaction_map(root / "maps" / f"{scenario}.osm_xy")
+    return root / name
+
+
+# ----------------------------------------------------------------------------- nuScenes
+
+NUSC_VERSION = "v1.0-mini"
+NUSC_SAMPLES = 20
+
+
+def _token(prefix: str, *parts: int) -> str:
+    body = prefix + "".join(f"{p:04d}" for p in parts)
+    return (body + "0" * 32)[:32]
+
+
+def nuscenes_tracks() -> list[tuple[Track, str]]:
+    """(track at 2 Hz, category name); steps are sample indices of the one scene."""
+    return [
+        (Track("a", "car", (400.0, 1100.0), (4.0, 2.0)), "vehicle.car"),
+        (Track("b", "ped", (410.0, 1110.0), (0.0, 1.0), 3, 15), "human.pedestrian.adult"),
+        (Track("c", "bike", (390.0, 1090.0), (2.0, 0.0), 0, 19), "vehicle.bicycle"),
+        (Track("d", "cone", (405.0, 1095.0), (0.0, 0.0)), "movable_object.trafficcone"),
+    ]
+
+
+def _quaternion(yaw: float) -> list[float]:
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+def write_nuscenes(root: Path, location: str = "singapore-onenorth", with_map: bool = True,
+                   scene_name: str = "scene-0103") -> dict[str, Any]:
+    """``<root>/v1.0-mini/*.json``, ``maps/prediction/prediction_scenes.json``, ``maps/expansion/<location>.json``.
+
+    Returns the tokens the tests need: ``instances`` (track id -> token), ``samples`` (list).
+    """
+    tables = root / NUSC_VERSION
+    tables.mkdir(parents=True, exist_ok=True)
+    log = {"token": _token("log"), "logfile": "n008-2018-08-01", "vehicle": "n008", "date_captured": "2018-08-01",
+           "location": location}
+    scene_token = _token("scene")
+    samples = [_token("sample", i) for i in range(NUSC_SAMPLES)]
+    sample_rows = [{"token": samples[i], "timestamp": 1533151603547590 + i * 500_000,
+                    "prev": samples[i - 1] if i else "", "next": samples[i + 1] if i + 1 < NUSC_SAMPLES else "",
+                    "scene_token": scene_token} for i in range(NUSC_SAMPLES)]
+    scene = {"token": scene_token, "log_token": log["token"], "nbr_samples": NUSC_SAMPLES,
+             "first_sample_token": samples[0], "last_sample_token": samples[-1], "name": scene_name,
+             "description": "synthetic"}
+    categories, instances, annotations = [], [], []
+    instance_tokens: dict[str, str] = {}
+    for k, (track, category) in enumerate(nuscenes_tracks()):
+        cat_token = _token("cat", k)
+        categories.append({"token": cat_token, "name": category, "description": category, "index": k})
+        inst = _token("inst", k)
+        instance_tokens[track.track_id] = inst
+        steps = list(track.steps(NUSC_SAMPLES))
+        tokens = [_token("ann", k, s) for s in steps]
+        for j, s in enumerate(steps):
+            x, y = track.position(s, 0.5)
+            annotations.append({
+                "token": tokens[j], "sample_token": samples[s], "instance_token": inst, "visibility_token": "4",
+                "attribute_tokens": [], "translation": [x, y, 1.0], "size": [1.9, 4.6, 1.7] if track.kind == "car" else [0.7, 0.8, 1.7],
+                "rotation": _quaternion(track.heading if track.kind != "cone" else 0.3),
+                "prev": tokens[j - 1] if j else "", "next": tokens[j + 1] if j + 1 < len(tokens) else "",
+                "num_lidar_pts": 10, "num_radar_pts": 0,
+            })
+        instances.append({"token": inst, "category_token": cat_token, "nbr_annotations": len(tokens),
+                          "first_annotation_token": tokens[0], "last_annotation_token": tokens[-1]})
+    for name, rows in (("log", [log]), ("scene", [scene]), ("sample", sample_rows), ("category", categories),
+                       ("instance", instances), ("sample_annotation", annotations),
+                       ("map", [{"token": _token("map"), "log_tokens": [log["token"]], "category": "semantic_prior",
+                                 "filename": "maps/53992ee3023e5494b90c316c183be829.png"}])):
+        (tables / f"{name}.json").write_text(json.dumps(rows, indent=0))
+    pred = root / "maps" / "prediction"
+    pred.mkdir(parents=True, exist_ok=True)
+    pairs = [f"{instance_tokens['a']}_{samples[6]}", f"{instance_tokens['b']}_{samples[8]}", f"{instance_tokens['a']}_{samples[10]}"]
+    (pred / "prediction_scenes.json").write_text(json.dumps({scene_name: pairs, "scene-9999": ["x_y"]}))
+    if with_map:
+        write_nuscenes_map(root / "maps" / "expansion" / f"{location}.json")
+    return {"instances": instance_tokens, "samples": samples, "pairs": pairs}
+
+
+def write_nuscenes_map(path: Path) -> Path:
+    """Map expansion JSON: nodes, lines, polygons, one lane with a straight arcline path, dividers, a crossing."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    nodes, lines, polygons = [], [], []
+
+    def add_nodes(points: list[tuple[float, float]]) -> list[str]:
+        tokens = []
+        for x, y in points:
+            token = _token("node", len(nodes))
+            nodes.append({"token": token, "x": x, "y": y})
+            tokens.append(token)
+        return tokens
+
+    lane_poly = {"token": _token("poly", 0), "exterior_node_tokens": add_nodes([(380, 1098), (440, 1098), (440, 1102), (380, 1102)]), "holes": []}
+    cross_poly = {"token": _token("poly", 1), "exterior_node_tokens": add_nodes([(415, 1090), (419, 1090), (419, 1115), (415, 1115)]), "holes": []}
+    area_poly = {"token": _token("poly", 2), "exterior_node_tokens": add_nodes([(370, 1080), (450, 1080), (450, 1120), (370, 1120)]), "holes": []}
+    polygons += [lane_poly, cross_poly, area_poly]
+    divider_line = {"token": _token("line", 0), "node_tokens": add_nodes([(380, 1102), (440, 1102)])}
+    road_line = {"token": _token("line", 1), "node_tokens": add_nodes([(380, 1106), (440, 1106)])}
+    lines += [divider_line, road_line]
+    lane_token = _token("lane", 0)
+    payload = {
+        "version": "1.3", "node": nodes, "line": lines, "polygon": polygons,
+        "drivable_area": [{"token": _token("da", 0), "polygon_tokens": [area_poly["token"]]}],
+        "road_segment": [], "road_block": [],
+        "lane": [{"token": lane_token, "polygon_token": lane_poly["token"], "lane_type": "CAR",
+                  "from_edge_line_token": "", "to_edge_line_token": "", "left_lane_divider_segments": [],
+                  "right_lane_divider_segments": []}],
+        "lane_connector": [],
+        "ped_crossing": [{"token": _token("ped", 0), "polygon_token": cross_poly["token"], "road_segment_token": ""}],
+        "walkway": [], "stop_line": [], "carpark_area": [],
+        "road_divider": [{"token": _token("rd", 0), "line_token": road_line["token"], "road_segment_token": ""}],
+        "lane_divider": [{"token": _token("ld", 0), "line_token": divider_line["token"], "lane_divider_segments": []}],
+        "traffic_light": [], "canvas_edge": {}, "connectivity": {lane_token: {"incoming": [], "outgoing": []}},
+        "arcline_path_3": {lane_token: [
+            {"start_pose": [380.0, 1100.0, 0.0], "end_pose": [420.0, 1100.0, 0.0], "shape": "LSR",
+             "radius": 999.0, "segment_length": [0.0, 40.0, 0.0]},
+            {"start_pose": [420.0, 1100.0, 0.0], "end_pose": [430.0, 1110.0, math.pi / 2], "shape": "LSR",
+             "radius": 10.0, "segment_length": [10.0 * math.pi / 2, 0.0, 0.0]},
+        ]},
+    }
+    path.write_text(json.dumps(payload))
+    return path
+
+
+# ----------------------------------------------------------------------------- ScenarioNet
+
+
+def scenarionet_scenario(scenario_id: str = "sd_waymo_v1.2_abc", steps: int = 91, current: int = 10) -> dict[str, Any]:
+    """A MetaDrive scenario description dict (numpy arrays as the converters write them)."""
+    tracks = {}
+    spec = [("ego", "VEHICLE", (0.0, 0.0), (10.0, 0.0), 0, steps - 1),
+            ("201", "VEHICLE", (20.0, 3.5), (8.0, 0.5), 0, steps - 1),
+            ("202", "PEDESTRIAN", (15.0, -8.0), (0.0, 1.3), 5, 60),
+            ("203", "TRAFFIC_CONE", (30.0, 0.0), (0.0, 0.0), 0, steps - 1)]
+    for track_id, kind, start, vel, first, last in spec:
+        t = np.arange(steps)
+        position = np.zeros((steps, 3))
+        position[:, 0] = start[0] + vel[0] * t * 0.1
+        position[:, 1] = start[1] + vel[1] * t * 0.1
+        valid = (t >= first) & (t <= last)
+        position[~valid] = 0.0
+        heading = np.where(valid, math.atan2(vel[1], vel[0]), 0.0)
+        velocity = np.where(valid[:, None], np.array(vel)[None], 0.0)
+        tracks[track_id] = {"type": kind, "state": {
+            "position": position.astype(np.float32), "heading": heading.astype(np.float32),
+            "velocity": velocity.astype(np.float32), "valid": valid,
+            "length": np.full((steps, 1), 4.5 if kind == "VEHICLE" else 0.6, np.float32),
+            "width": np.full((steps, 1), 2.0 if kind == "VEHICLE" else 0.6, np.float32),
+            "height": np.full((steps, 1), 1.5, np.float32)}, "metadata": {"track_length": steps, "type": kind,
+                                                                       "object_id": track_id, "dataset": "waymo"}}
+    xs = np.linspace(-20.0, 80.0, 101)
+    map_features = {
+        "100": {"type": "LANE_SURFACE_STREET", "polyline": np.stack([xs, np.zeros(101), np.zeros(101)], axis=1),
+                "entry_lanes": [], "exit_lanes": [], "left_neighbor": [], "right_neighbor": []},
+        "101": {"type": "ROAD_LINE_BROKEN_SINGLE_WHITE", "polyline": np.stack([xs, np.full(101, 1.75)], axis=1)},
+        "102": {"type": "ROAD_EDGE_BOUNDARY", "polyline": np.stack([xs, np.full(101, -1.75), np.zeros(101)], axis=1)},
+        "103": {"type": "CROSSWALK", "polygon": np.array([[40.0, -5.0], [44.0, -5.0], [44.0, 5.0], [40.0, 5.0]])},
+        "104": {"type": "STOP_SIGN", "position": np.array([50.0, 2.0, 0.0]), "lane": ["100"]},
+        "105": {"type": "LANE_SURFACE_STREET", "polyline": np.stack([xs + 2000.0, np.zeros(101), np.zeros(101)], axis=1)},
+    }
+    metadata = {"id": scenario_id, "dataset": "waymo", "map": "waymo", "sample_rate": 0.1,
+                "ts": np.arange(steps) * 0.1, "sdc_id": "ego", "current_time_index": current,
+                "tracks_to_predict": {"201": {"track_index": 1, "track_id": "201", "difficulty": 0, "object_type": "VEHICLE"},
+                                      "202": {"track_index": 2, "track_id": "202", "difficulty": 0, "object_type": "PEDESTRIAN"}},
+                "object_summary": {}, "number_summary": {}, "scenario_id": scenario_id}
+    return {"id": scenario_id, "version": "2024-01", "length": steps, "metadata": metadata, "tracks": tracks,
+            "dynamic_map_states": {}, "map_features": map_features}
+
+
+def write_scenarionet(root: Path, count: int = 2, subfolder: str = "part_0") -> list[str]:
+    """``dataset_summary.pkl``, ``dataset_mapping.pkl`` and ``<subfolder>/sd_*.pkl``."""
+    (root / subfolder).mkdir(parents=True, exist_ok=True)
+    summary, mapping, names = {}, {}, []
+    for k in range(count):
+        scenario = scenarionet_scenario(f"scenario_{k}")
+        name = f"sd_waymo_v1.2_scenario_{k}.pkl"
+        with open(root / subfolder / name, "wb") as handle:
+            pickle.dump(scenario, handle)
+        summary[name] = scenario["metadata"]
+        mapping[name] = subfolder
+        names.append(name)
+    with open(root / "dataset_summary.pkl", "wb") as handle:
+        pickle.dump(summary, handle)
+    with open(root / "dataset_mapping.pkl", "wb") as handle:
+        pickle.dump(mapping, handle)
+    return names
