@@ -237,3 +237,31 @@ def test_ray_table_matches_brute_force() -> None:
         cells = table.cells[ray, : table.lengths[ray]]
         expected = brute_force_cells(np.zeros(2), table.targets[ray], lower, CONFIG.cell_size, shape)
         assert [(int(c) // shape[1], int(c) % shape[1]) for c in cells] == expected
+
+
+def test_huge_box_occupies_the_whole_grid() -> None:
+    states, valid, types = boxes_scene([(0.0, 0.0, 0.0, 4.5, 1.8), (20.0, 0.0, 0.3, 500.0, 300.0), (30.0, 5.0, 0.0, 4.5, 1.8)])
+    labels, grids = occlusion_grids(states, valid, types, 0, [0], CONFIG)
+    assert grids.occupied[0].all() and labels[:, 0].tolist() == [VISIBLE, VISIBLE, OCCLUDED]
+
+
+def test_command_line_hooks(tmp_path: Path) -> None:
+    import argparse
+
+    from rmp import occlusion
+    from rmp.plots import occlusion as plot_module
+
+    folder = tmp_path / "cache"
+    write_cache(
+        folder, [4], convert_seed, source="synthetic", split="train", time_step=0.1,
+        history_steps=3, future_steps=2, config=CacheConfig(max_agents=16, max_polylines=4), progress=False,
+    )
+    parser = argparse.ArgumentParser()
+    occlusion.add_arguments(parser)
+    assert occlusion.run(parser.parse_args([str(folder), "--ego", "1", "--seed", "2", "--cell-size", "0.5"])) == 0
+    assert int(ScenarioCache(folder)[0]["occlusion_ego"]) == 1
+    parser = argparse.ArgumentParser()
+    plot_module.add_arguments(parser)
+    out = tmp_path / "figure.png"
+    assert plot_module.run(parser.parse_args([str(folder), "--index", "0", "--step", "1", "--out", str(out)])) == 0
+    assert out.exists()

@@ -97,19 +97,33 @@ def _mix(value: torch.Tensor) -> torch.Tensor:
     return value ^ _shift_right(value, 31)
 
 
+def _mix_int(value: int) -> int:
+    """``_mix`` on a Python int (unsigned 64-bit), for the scalar keys of a call."""
+    value = ((value ^ (value >> 30)) * _MIX1) & _MASK64
+    value = ((value ^ (value >> 27)) * _MIX2) & _MASK64
+    return value ^ (value >> 31)
+
+
 def hash_keys(keys: Sequence[torch.Tensor | int], device: torch.device | str | None = None) -> torch.Tensor:
     """Hash broadcastable int64 keys into one 64-bit word per element (int64 tensor).
 
     Each key is first mixed on its own, then folded into the running hash and mixed again, so
     the result is injective in the last key and changes completely when any key changes.
+    Leading Python-int keys (seed, stream, epoch) are folded in plain Python, which gives the
+    same bits and saves a dozen tiny tensor operations per key.
     """
-    state = torch.tensor(_GOLDEN, dtype=torch.int64, device=device)
-    for key in keys:
+    state = _GOLDEN & _MASK64
+    position = 0
+    while position < len(keys) and isinstance(keys[position], int):
+        state = _mix_int(state ^ _mix_int((keys[position] + _GOLDEN) & _MASK64))
+        position += 1
+    hashed = torch.tensor(_signed(state), dtype=torch.int64, device=device)
+    for key in keys[position:]:
         if isinstance(key, int):
             key = _signed(key)  # any Python int (a large seed too) as its low 64 bits
         key = torch.as_tensor(key, dtype=torch.int64, device=device)
-        state = _mix(state ^ _mix(key + _GOLDEN))
-    return state
+        hashed = _mix(hashed ^ _mix(key + _GOLDEN))
+    return hashed
 
 
 def uniform(keys: Sequence[torch.Tensor | int], device: torch.device | str | None = None) -> torch.Tensor:

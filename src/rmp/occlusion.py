@@ -269,9 +269,7 @@ class OcclusionGrids:
     steps: np.ndarray  # [S] int64
 
 
-def _ego_frame_boxes(
-    states: np.ndarray, agent_type: np.ndarray, ego_index: int
-) -> np.ndarray:
+def _ego_frame_boxes(states: np.ndarray, agent_type: np.ndarray, ego_index: int) -> np.ndarray:
     """Every agent's box in the ego's frame at each step: [N, T, 5] (x, y, heading, length, width),
     metres / radians, float64. Steps where the ego is invalid hold garbage (masked by callers)."""
     states = np.asarray(states, dtype=np.float64)
@@ -304,8 +302,11 @@ def _rasterise(boxes: np.ndarray, config: OcclusionConfig) -> tuple[np.ndarray, 
     extent_x = np.abs(cos) * half_l + np.abs(sin) * half_w  # [M], half size of the axis-aligned hull
     extent_y = np.abs(sin) * half_l + np.abs(cos) * half_w
     window = int(np.ceil(2 * max(extent_x.max(), extent_y.max()) / size)) + 1
-    i0 = np.floor((x - extent_x - lx) / size).astype(np.int64)  # [M]
-    j0 = np.floor((y - extent_y - ly) / size).astype(np.int64)
+    # windows start no lower than cell 0 and are no longer than the grid: nothing in the grid is
+    # lost, and a huge box (a bad size in the data) cannot blow up the [M, K, K] arrays
+    window = min(window, max(nx, ny))
+    i0 = np.maximum(np.floor((x - extent_x - lx) / size), 0).astype(np.int64)  # [M]
+    j0 = np.maximum(np.floor((y - extent_y - ly) / size), 0).astype(np.int64)
     offsets = np.arange(window)
     ii = i0[:, None] + offsets  # [M, K]
     jj = j0[:, None] + offsets
@@ -332,13 +333,12 @@ def _rasterise(boxes: np.ndarray, config: OcclusionConfig) -> tuple[np.ndarray, 
 
 def _seen_cells(occupied: np.ndarray, table: RayTable) -> np.ndarray:
     """``occupied`` [S, C + 1] bool (last column the never-occupied padding cell) -> seen [S, C]."""
-    steps = occupied.shape[0]
+    if occupied.shape[0] == 0:
+        return np.zeros((0, table.num_cells), dtype=bool)
     length = table.cells.shape[1]
     along = occupied[:, table.cells]  # [S, R, L]
     first = np.where(along.any(axis=2), along.argmax(axis=2), length)  # [S, R] first occupied position
     reached = table.incidence_position[None, :] <= first[:, table.incidence_ray]  # [S, K]
-    if steps == 0:
-        return np.zeros((0, table.num_cells), dtype=bool)
     return np.logical_or.reduceat(reached, table.cell_starts, axis=1)  # [S, C]
 
 

@@ -60,7 +60,9 @@ ARRAYS: dict[str, str] = {
     "frame": "float64 [3] (origin x, origin y, theta of the scene frame in the source frame)",
     "scenario_id": "str",
 }
-OPTIONAL_ARRAYS = ("visibility",)  # int8 [A, T], added by ``rmp label-occlusion``
+# added by ``rmp label-occlusion``: visibility int8 [A, T] (rmp.scenario.Visibility) as seen from the
+# agent ``occlusion_ego`` (int16), which need not be the recording ego (``ego_index``)
+OPTIONAL_ARRAYS = ("visibility", "occlusion_ego")
 
 
 class CacheError(RuntimeError):
@@ -482,6 +484,10 @@ def add_shard_array(cache: ScenarioCache, name: str, compute: Callable[[dict[str
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, folder / f"{name}.npy")
+        meta_path = folder / "meta.json"
+        meta = json.loads(meta_path.read_text())
+        meta["arrays"] = sorted(set(meta["arrays"]) | {name})
+        _write_json_atomic(meta_path, meta)
     manifest = dict(cache.manifest)
     manifest["arrays"] = sorted(set(manifest["arrays"]) | {name})
     _write_json_atomic(cache.path / MANIFEST, manifest)

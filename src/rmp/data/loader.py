@@ -19,6 +19,7 @@ frame              [B, 3] float64          scene frame in the source frame (x, y
 index              [B] int64               row in the cache
 history_steps      [B] int64               T = history_steps + future_steps
 visibility         [B, N, T] int8          only when the cache has occlusion labels
+occlusion_ego      [B] int64               whose view the labels take (may be >= N: cut off)
 =================  ======================  ==================================================
 
 Rows are ordered in the cache already (focal, ego, then nearest to the focal at its last observed
@@ -91,6 +92,8 @@ class ScenarioDataset(Dataset):
             }
             if "visibility" in arrays:
                 gathered["visibility"] = arrays["visibility"][local, :n]
+            if "occlusion_ego" in arrays:
+                gathered["occlusion_ego"] = arrays["occlusion_ego"][local]
             for key, value in gathered.items():
                 parts.setdefault(key, []).append(value)
         inverse = np.argsort(np.concatenate(order), kind="stable")
@@ -124,6 +127,8 @@ class ScenarioDataset(Dataset):
         }
         if "visibility" in data:
             batch["visibility"] = torch.from_numpy(pad(data["visibility"], pad_n, -1).astype(np.int8))
+        if "occlusion_ego" in data:
+            batch["occlusion_ego"] = torch.from_numpy(data["occlusion_ego"].astype(np.int64))
         # an ego cut off by max_agents (only if max_agents == 1) falls back to the focal row
         batch["ego_index"] = torch.where(batch["ego_index"] < self.max_agents, batch["ego_index"], 0)
         return batch

@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-import pandas as pd
 
 from rmp.data.readers import DatasetPlan, ReaderError
 from rmp.data.readers.base import LANE, PolylineIndex, csv_line, take_limit
@@ -54,8 +53,6 @@ AV_TRACK_ID = "00000000-0000-0000-0000-000000000000"
 CITY_IDS = {"PIT": 10314, "MIA": 10316}
 SPLITS = {"train": "train", "val": "val", "test": "test_obs", "test_obs": "test_obs"}
 DEFAULT_MAP_RADIUS = 80.0
-
-_DTYPES = {"TIMESTAMP": "float64", "TRACK_ID": str, "OBJECT_TYPE": str, "X": "float64", "Y": "float64", "CITY_NAME": str}
 
 
 # ----------------------------------------------------------------------------- map
@@ -130,7 +127,39 @@ def find_map_dir(in_dir: str | os.PathLike) -> Path:
 # ----------------------------------------------------------------------------- sequences
 
 
-def _read_table(path: Path) -> pd.DataFrame:
+@dataclasses.dataclass
+class _Table:
+    times: np.ndarray  # [R] float64 seconds
+    xy: np.ndarray  # [R, 2] float64 metres
+    track: np.ndarray  # [R] int, index into track_ids
+    track_ids: np.ndarray  # [N] str
+    kind: np.ndarray  # [R] int, index into kinds
+    kinds: list[str]
+    cities: list[str]
+
+
+def _dictionary(table, name: str) -> tuple[np.ndarray, list[str]]:
+    column = table.column(name).combine_chunks()
+    return column.indices.to_numpy(zero_copy_only=False), column.dictionary.to_pylist()
+
+
+def _first_bad_line(path: Path) -> str:
+    """Slow path for error messages: the first line that does not split into the six columns."""
+    try:
+        with open(path, "rb") as handle:
+            for number, raw in enumerate(handle, start=1):
+                if number > 1 and raw.strip() and raw.count(b",") != len(COLUMNS) - 1:
+                    return f"line {number}: {raw[:80]!r}"
+    except OSError:
+        pass
+    return "unknown line"
+
+
+def _read_table(path: Path) -> _Table:
+    """Parse the CSV with pyarrow (single thread: faster than pandas for these small files)."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
     try:
         with open(path, "rb") as handle:
             header = handle.readline().decode("utf-8").strip()
@@ -140,13 +169,33 @@ def _read_table(path: Path) -> pd.DataFrame:
         raise ReaderError(f"{path}: cannot be read: {error}") from error
     if tuple(h.strip() for h in header.split(",")) != COLUMNS:
         raise ReaderError(f"{path}: line 1: header {header[:120]!r}, expected {','.join(COLUMNS)!r}")
+    text = pa.dictionary(pa.int32(), pa.string())
+    types = {"TIMESTAMP": pa.float64(), "TRACK_ID": text, "OBJECT_TYPE": text, "X": pa.float64(), "Y": pa.float64(), "CITY_NAME": text}
     try:
-        table = pd.read_csv(path, dtype=_DTYPES, engine="c", na_filter=True)
-    except (ValueError, pd.errors.ParserError, UnicodeDecodeError) as error:
-        raise ReaderError(f"{path}: malformed CSV: {error}") from error
-    if len(table) == 0:
+        table = pacsv.read_csv(
+            path,
+            read_options=pacsv.ReadOptions(use_threads=False, block_size=1 << 24),
+            convert_options=pacsv.ConvertOptions(column_types=types, strings_can_be_null=True),
+        )
+    except (pa.ArrowInvalid, UnicodeDecodeError) as error:
+        raise ReaderError(f"{path}: malformed CSV at {_first_bad_line(path)}: {str(error).splitlines()[0]}") from error
+    if table.num_rows == 0:
         raise ReaderError(f"{path}: no data rows")
-    return table
+    for name in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME"):
+        column = table.column(name)
+        if column.null_count:
+            row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
+            raise ReaderError(f"{path}: line {csv_line(row)}: empty {name} ({column.null_count} rows; truncated file?)")
+    times = table.column("TIMESTAMP").to_numpy()
+    xy = np.stack([table.column("X").to_numpy(), table.column("Y").to_numpy()], axis=1)
+    bad = ~(np.isfinite(xy).all(axis=1) & np.isfinite(times))
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ReaderError(f"{path}: line {csv_line(row)}: missing or NaN TIMESTAMP/X/Y ({int(bad.sum())} bad rows; truncated file?)")
+    track, track_ids = _dictionary(table, "TRACK_ID")
+    kind, kinds = _dictionary(table, "OBJECT_TYPE")
+    _, cities = _dictionary(table, "CITY_NAME")
+    return _Table(times, xy, track, np.asarray(track_ids, dtype=str), kind, kinds, cities)
 
 
 def read_sequence(
@@ -165,17 +214,7 @@ def read_sequence(
     """
     path = Path(path)
     table = _read_table(path)
-    xy_rows = table[["X", "Y"]].to_numpy(dtype=np.float64)
-    times = table["TIMESTAMP"].to_numpy(dtype=np.float64)
-    bad = ~(np.isfinite(xy_rows).all(axis=1) & np.isfinite(times))
-    track_col = table["TRACK_ID"]
-    type_col = table["OBJECT_TYPE"]
-    city_col = table["CITY_NAME"]
-    bad |= track_col.isna().to_numpy() | type_col.isna().to_numpy() | city_col.isna().to_numpy()
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise ReaderError(f"{path}: line {csv_line(row)}: missing or NaN value ({int(bad.sum())} bad rows; truncated file?)")
-
+    times = table.times
     unique_times, step = np.unique(times, return_inverse=True)
     count = len(unique_times)
     total = HISTORY_STEPS + FUTURE_STEPS
@@ -187,30 +226,32 @@ def read_sequence(
     if count != expected:
         raise ReaderError(f"{path}: {count} distinct timestamps, expected {expected} ({'test' if test else 'train/val'})")
 
-    codes, track_ids = pd.factorize(track_col, sort=False)
-    track_ids = np.asarray(track_ids, dtype=str)
+    codes, track_ids = table.track, table.track_ids
     n = len(track_ids)
     states = np.zeros((n, total, 7), dtype=np.float64)
     valid = np.zeros((n, total), dtype=bool)
-    states[codes, step, X] = xy_rows[:, 0]
-    states[codes, step, Y] = xy_rows[:, 1]
+    states[codes, step, X] = table.xy[:, 0]
+    states[codes, step, Y] = table.xy[:, 1]
     valid[codes, step] = True
 
-    types = type_col.to_numpy()
-    agent_rows = np.flatnonzero(types == "AGENT")
+    kinds = {name: k for k, name in enumerate(table.kinds)}
+    agent_rows = np.flatnonzero(table.kind == kinds["AGENT"]) if "AGENT" in kinds else np.zeros(0, int)
     if len(agent_rows) == 0:
         raise ReaderError(f"{path}: no focal agent (no row with OBJECT_TYPE AGENT)")
     focal_tracks = np.unique(codes[agent_rows])
     if len(focal_tracks) != 1:
         raise ReaderError(f"{path}: {len(focal_tracks)} tracks typed AGENT, expected exactly one")
     focal = int(focal_tracks[0])
-    av_rows = np.flatnonzero(types == "AV")
+    unknown = sorted(set(kinds) - {"AGENT", "AV", "OTHERS"})
+    if unknown:
+        row = int(np.flatnonzero(table.kind == kinds[unknown[0]])[0])
+        raise ReaderError(f"{path}: line {csv_line(row)}: OBJECT_TYPE {unknown[0]!r}, expected AGENT, AV or OTHERS")
+    av_rows = np.flatnonzero(table.kind == kinds["AV"]) if "AV" in kinds else np.zeros(0, int)
     ego = int(codes[av_rows[0]]) if len(av_rows) else focal
 
-    cities = pd.unique(city_col)
-    if len(cities) != 1:
-        raise ReaderError(f"{path}: several CITY_NAME values {list(cities)[:4]}")
-    city = str(cities[0])
+    if len(table.cities) != 1:
+        raise ReaderError(f"{path}: several CITY_NAME values {table.cities[:4]}")
+    city = str(table.cities[0])
     if city not in CITY_IDS:
         raise ReaderError(f"{path}: line 2: unknown CITY_NAME {city!r}, expected PIT or MIA")
 
