@@ -316,7 +316,7 @@ def apply_mask(
         )
     visible = shown.to(torch.bool) & agent_valid.to(torch.bool)
     # where() rather than a product, so a NaN in a hidden cell cannot leak through as NaN * 0
-    input_states = torch.where(visible.unsqueeze(-1), agent_states, torch.zeros((), dtype=agent_states.dtype))
+    input_states = torch.where(visible.unsqueeze(-1), agent_states, agent_states.new_zeros(()))
     return visible, input_states
 
 
@@ -411,8 +411,9 @@ class Masker:
 
     def profile_mask(self, batch: Mapping[str, torch.Tensor], epoch: int = 0) -> torch.Tensor:
         """The configured random profile alone: shown [B, N, T] bool (not yet ``& agent_valid``)."""
-        batch_size, num_agents, num_steps = batch["agent_valid"].shape
+        _, num_agents, num_steps = batch["agent_valid"].shape
         index = batch["index"]
+        epoch = int(epoch)
         config = self.config
         if config.profile == "pointwise":
             return pointwise_mask(index, num_agents, num_steps, config.ratio, self.seed, epoch)

@@ -54,3 +54,14 @@ def test_datamodule_splits(synthetic_root):
     batch = next(iter(module.train_dataloader()))
     assert batch["agent_states"].shape[:3] == (8, 6, 50)
     assert len(module.val_dataloader().dataset) == 32
+
+
+def test_epoch_shuffle_depends_only_on_seed_and_epoch():
+    from rmp.data.loader import EpochShuffle
+
+    a, b = EpochShuffle(50, seed=1), EpochShuffle(50, seed=1)
+    first = list(a)
+    a.set_epoch(1)
+    b.set_epoch(1)
+    assert list(a) == list(b) != first
+    assert sorted(first) == list(range(50))

@@ -36,7 +36,7 @@ from typing import Any, Sequence
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from rmp.data.cache import CacheError, ScenarioCache
 
@@ -141,20 +141,38 @@ def collate(batch: Any) -> dict[str, torch.Tensor]:
     return {key: torch.stack([sample[key] for sample in batch]) for key in batch[0]}
 
 
+class EpochShuffle(Sampler[int]):
+    """A random order that depends only on (seed, epoch), so a resumed run sees the same batches.
+
+    Lightning calls ``set_epoch`` at the start of every epoch (and wraps this sampler for DDP).
+    """
+
+    def __init__(self, size: int, seed: int = 0):
+        self.size, self.seed, self.epoch = size, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __iter__(self):
+        generator = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        return iter(torch.randperm(self.size, generator=generator).tolist())
+
+
 def make_loader(
-    dataset: ScenarioDataset,
+    dataset: Dataset,
     batch_size: int,
     shuffle: bool,
     seed: int = 0,
     workers: int = 0,
     drop_last: bool = False,
 ) -> DataLoader:
-    generator = torch.Generator().manual_seed(seed)
     return DataLoader(
         dataset,
         batch_size=batch_size,
-        shuffle=shuffle,
-        generator=generator,
+        sampler=EpochShuffle(len(dataset), seed) if shuffle else None,
         num_workers=workers,
         collate_fn=collate,
         drop_last=drop_last,

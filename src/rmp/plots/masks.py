@@ -20,7 +20,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
@@ -165,7 +164,7 @@ def plot_masks(
     used = sorted({int(value) for _, grid, _ in panels for value in np.unique(grid)} | {INVALID, SHOWN, HIDDEN})
     figure.legend(
         handles=[Patch(facecolor=_COLOURS[c], label=_LABELS[c]) for c in used],
-        loc="upper right", ncol=len(used), fontsize=8, frameon=False,
+        loc="upper right", bbox_to_anchor=(0.99, 1.0), ncol=len(used), fontsize=8, frameon=False,
     )
     scenario = f"scenario {index} of {Path(cache_path).name}"
     figure.suptitle(f"{suptitle}: {scenario}", x=0.01, ha="left", fontsize=11)

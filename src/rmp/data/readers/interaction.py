@@ -1,0 +1,482 @@
+"""INTERACTION multi-agent v1.2: ``train/<S>_train.csv``, ``val/<S>_val.csv``, ``test_multi-agent/<S>_obs.csv``, ``maps/<S>.osm_xy``.
+
+Grid: each ``case_id`` is one scenario of 40 frames at 10 Hz (0.1 s): 10 history + 30 future
+(``frame_id`` 1..40 -> step 0..39). Test ``_obs`` files hold the 10 observed frames. With
+``sample_rate_hz=5`` the even frames are kept (5 history ending at frame 10, 15 future, 0.2 s).
+
+Agents: ``car`` -> VEHICLE with the file's ``psi_rad``, ``length``, ``width``;
+``pedestrian/bicycle`` (no heading or size in the files) -> CYCLIST when its mean speed is above
+3 m/s, else PEDESTRIAN, with ``DEFAULT_SIZE`` and the heading derived from its positions.
+Velocities are the files' ``vx``, ``vy``. The data come from drones, so there is no ego vehicle:
+the focal agent is used as ego (documented choice). Scored: test -> ``track_to_predict == 1``;
+train / val -> cars valid at the current step (frame 10) and at the last step. Focal: the first
+scored agent (lowest track id), else the first agent valid at the current step.
+
+Map: lanelet2 OSM. ``.osm_xy`` nodes carry metric ``x``, ``y``; plain ``.osm`` nodes carry
+``lat``, ``lon``, projected with UTM about the origin (0, 0) as the dataset's tools do. Ways ->
+polylines by ``type``: line_thin / line_thick / virtual -> LANE_BOUNDARY; curbstone, road_border,
+guard_rail, wall, fence -> ROAD_EDGE; pedestrian_marking, zebra_marking -> CROSSWALK; signs,
+lights and stop lines are dropped. Each ``type=lanelet`` relation adds a centreline: its left and
+right ways, the right one reversed if it runs the other way, resampled to the same number of
+points along arc length and averaged. A scenario keeps the polylines within ``map_radius``
+(default 100 m) of the focal agent's current position.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from rmp.data.readers import DatasetPlan, ReaderError
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, csv_line, resample_count, take_limit
+from rmp.scenario import (
+    DEFAULT_SIZE,
+    HEADING,
+    LENGTH,
+    VX,
+    VY,
+    WIDTH,
+    X,
+    Y,
+    AgentType,
+    Scenario,
+    heading_from_positions,
+)
+
+SOURCE = "interaction"
+FRAMES = 40
+HISTORY_FRAMES = 10
+COLUMNS = ("case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width")
+TEST_COLUMNS = ("track_to_predict", "interesting_agent")
+SPLITS = {"train": ("train", "_train"), "val": ("val", "_val"), "test": ("test_multi-agent", "_obs"),
+          "test_multi-agent": ("test_multi-agent", "_obs"), "test_single-agent": ("test_single-agent", "_obs"),
+          "test_conditional-multi-agent": ("test_conditional-multi-agent", "_obs")}
+DEFAULT_MAP_RADIUS = 100.0
+CYCLIST_SPEED = 3.0  # m/s: above it a pedestrian/bicycle track is taken for a cyclist
+
+WAY_TYPES: dict[str, int] = {
+    "line_thin": BOUNDARY,
+    "line_thick": BOUNDARY,
+    "virtual": BOUNDARY,
+    "curbstone": EDGE,
+    "road_border": EDGE,
+    "guard_rail": EDGE,
+    "wall": EDGE,
+    "fence": EDGE,
+    "pedestrian_marking": CROSSWALK,
+    "zebra_marking": CROSSWALK,
+}
+
+
+def horizons(sample_rate_hz: float = 10.0) -> tuple[float, int, int]:
+    """(time_step s, history_steps, future_steps) at 10 Hz or 5 Hz."""
+    if sample_rate_hz == 10:
+        return 0.1, HISTORY_FRAMES, FRAMES - HISTORY_FRAMES
+    if sample_rate_hz == 5:
+        return 0.2, HISTORY_FRAMES // 2, (FRAMES - HISTORY_FRAMES) // 2
+    raise ReaderError(f"INTERACTION sample_rate_hz must be 10 or 5, got {sample_rate_hz}")
+
+
+# ----------------------------------------------------------------------------- map
+
+
+def utm_forward(lat: np.ndarray, lon: np.ndarray, zone: int) -> tuple[np.ndarray, np.ndarray]:
+    """WGS84 degrees -> UTM easting, northing (metres) in ``zone`` (transverse Mercator series, Snyder 1987)."""
+    a, f, k0 = 6378137.0, 1.0 / 298.257223563, 0.9996
+    e2 = f * (2.0 - f)
+    ep2 = e2 / (1.0 - e2)
+    phi = np.radians(np.asarray(lat, dtype=np.float64))
+    lam = np.radians(np.asarray(lon, dtype=np.float64))
+    lam0 = math.radians((zone - 1) * 6 - 180 + 3)
+    sin, cos, tan = np.sin(phi), np.cos(phi), np.tan(phi)
+    n = a / np.sqrt(1.0 - e2 * sin**2)
+    t = tan**2
+    c = ep2 * cos**2
+    big_a = cos * (lam - lam0)
+    e4, e6 = e2 * e2, e2 * e2 * e2
+    m = a * ((1 - e2 / 4 - 3 * e4 / 64 - 5 * e6 / 256) * phi
+             - (3 * e2 / 8 + 3 * e4 / 32 + 45 * e6 / 1024) * np.sin(2 * phi)
+             + (15 * e4 / 256 + 45 * e6 / 1024) * np.sin(4 * phi)
+             - (35 * e6 / 3072) * np.sin(6 * phi))
+    x = k0 * n * (big_a + (1 - t + c) * big_a**3 / 6 + (5 - 18 * t + t**2 + 72 * c - 58 * ep2) * big_a**5 / 120) + 500000.0
+    y = k0 * (m + n * tan * (big_a**2 / 2 + (5 - t + 9 * c + 4 * c**2) * big_a**4 / 24
+                             + (61 - 58 * t + t**2 + 600 * c - 330 * ep2) * big_a**6 / 720))
+    return x, y
+
+
+def latlon_to_local(lat: np.ndarray, lon: np.ndarray, lat0: float = 0.0, lon0: float = 0.0) -> np.ndarray:
+    """Project lat/lon (degrees) to metres relative to the origin's UTM position: [P, 2]."""
+    zone = int(math.floor((lon0 + 180.0) / 6.0)) + 1
+    x, y = utm_forward(lat, lon, zone)
+    x0, y0 = utm_forward(np.array([lat0]), np.array([lon0]), zone)
+    return np.stack([x - x0[0], y - y0[0]], axis=-1)
+
+
+def _tags(element: ET.Element) -> dict[str, str]:
+    return {tag.attrib.get("k", ""): tag.attrib.get("v", "") for tag in element if tag.tag == "tag"}
+
+
+def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
+    """Polylines ([P, 2] metres) and ``PolylineType`` of one lanelet2 ``.osm_xy`` / ``.osm`` map."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReaderError(f"{path}: INTERACTION map not found")
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, UnicodeDecodeError) as error:
+        raise ReaderError(f"{path}: not a readable lanelet2 OSM file: {error}") from error
+    if root.tag != "osm":
+        raise ReaderError(f"{path}: root element is <{root.tag}>, expected <osm>")
+    ids, xs, ys, geographic = [], [], [], False
+    for node in root.iter("node"):
+        attrib = node.attrib
+        try:
+            if "x" in attrib:
+                xs.append(float(attrib["x"]))
+                ys.append(float(attrib["y"]))
+            else:
+                geographic = True
+                ys.append(float(attrib["lat"]))
+                xs.append(float(attrib["lon"]))
+            ids.append(attrib["id"])
+        except (KeyError, ValueError) as error:
+            raise ReaderError(f"{path}: bad <node {dict(attrib)}>: {error!r}") from error
+    coords = np.stack([np.asarray(xs), np.asarray(ys)], axis=1) if ids else np.zeros((0, 2))
+    if geographic:
+        coords = latlon_to_local(coords[:, 1], coords[:, 0])
+    if not np.isfinite(coords).all():
+        raise ReaderError(f"{path}: NaN node coordinate")
+    node_index = {node_id: k for k, node_id in enumerate(ids)}
+
+    ways: dict[str, np.ndarray] = {}
+    lines: list[np.ndarray] = []
+    types: list[int] = []
+    for way in root.iter("way"):
+        way_id = way.attrib.get("id", "")
+        try:
+            rows = [node_index[nd.attrib["ref"]] for nd in way if nd.tag == "nd"]
+        except KeyError as error:
+            raise ReaderError(f"{path}: way {way_id} refers to unknown node {error}") from error
+        points = coords[rows]
+        ways[way_id] = points
+        kind = WAY_TYPES.get(_tags(way).get("type", ""))
+        if kind is not None and len(points):
+            lines.append(points)
+            types.append(kind)
+    for relation in root.iter("relation"):
+        if _tags(relation).get("type") != "lanelet":
+            continue
+        members = {m.attrib.get("role"): m.attrib.get("ref") for m in relation if m.tag == "member"}
+        left, right = ways.get(members.get("left", "")), ways.get(members.get("right", ""))
+        if left is None or right is None or len(left) == 0 or len(right) == 0:
+            raise ReaderError(f"{path}: lanelet {relation.attrib.get('id')} lacks its left or right way")
+        same = np.linalg.norm(left[0] - right[0]) + np.linalg.norm(left[-1] - right[-1])
+        flipped = np.linalg.norm(left[0] - right[-1]) + np.linalg.norm(left[-1] - right[0])
+        if flipped < same:
+            right = right[::-1]
+        count = max(len(left), len(right), 2)
+        lines.append((resample_count(left, count) + resample_count(right, count)) / 2.0)
+        types.append(LANE)
+    return lines, types
+
+
+@functools.lru_cache(maxsize=16)
+def _map_index(path: str) -> PolylineIndex:  # once per map and process
+    lines, types = read_map(path)
+    return PolylineIndex(lines, types)
+
+
+def find_map(root: str | os.PathLike, scenario: str) -> Path:
+    """``<root>/maps/<scenario>.osm_xy`` if present, else ``.osm`` (the path returned even if missing)."""
+    maps = Path(root) / "maps"
+    metric = maps / f"{scenario}.osm_xy"
+    return metric if metric.is_file() or not (maps / f"{scenario}.osm").is_file() else maps / f"{scenario}.osm"
+
+
+# ----------------------------------------------------------------------------- tracks
+
+
+@dataclasses.dataclass
+class CaseTable:
+    """One track file, sorted by case: row arrays plus each case's row range (``cases``: case id -> (start, stop))."""
+
+    path: Path
+    test: bool
+    cases: dict[int, tuple[int, int]]
+    track: np.ndarray  # [R] int64
+    frame: np.ndarray  # [R] int64
+    kind: np.ndarray  # [R] int8: 0 car, 1 pedestrian/bicycle
+    values: np.ndarray  # [R, 7] x, y, vx, vy, psi_rad, length, width
+    predict: np.ndarray  # [R] bool (test: track_to_predict)
+    source_row: np.ndarray  # [R] row in the file (0-based data row)
+
+
+def _scenario_name(path: Path) -> str:
+    stem = path.stem
+    for suffix in ("_train", "_val", "_obs"):
+        if stem.endswith(suffix):
+            return stem[: -len(suffix)]
+    return stem
+
+
+def read_table(path: str | os.PathLike) -> CaseTable:
+    """Parse one INTERACTION track CSV (checked: header, types, NaNs) into a ``CaseTable``."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as handle:
+            header = tuple(h.strip() for h in handle.readline().decode("utf-8").strip().split(","))
+    except UnicodeDecodeError as error:
+        raise ReaderError(f"{path}: line 1: not a text CSV ({error})") from error
+    except OSError as error:
+        raise ReaderError(f"{path}: cannot be read: {error}") from error
+    if header[: len(COLUMNS)] != COLUMNS or not set(header[len(COLUMNS):]) <= set(TEST_COLUMNS):
+        raise ReaderError(f"{path}: line 1: header {','.join(header)[:160]!r}, expected {','.join(COLUMNS)!r}"
+                          f" (test files add {','.join(TEST_COLUMNS)})")
+    test = "track_to_predict" in header
+    floats = {name: pa.float64() for name in ("case_id", "x", "y", "vx", "vy", "psi_rad", "length", "width")}
+    ints = {name: pa.int64() for name in ("track_id", "frame_id", "timestamp_ms") + tuple(h for h in header if h in TEST_COLUMNS)}
+    try:
+        table = pacsv.read_csv(
+            path,
+            read_options=pacsv.ReadOptions(use_threads=True),
+            convert_options=pacsv.ConvertOptions(column_types={**floats, **ints, "agent_type": pa.string()}),
+        )
+    except (pa.ArrowInvalid, UnicodeDecodeError) as error:
+        raise ReaderError(f"{path}: malformed CSV: {str(error).splitlines()[0][:300]}") from error
+    if table.num_rows == 0:
+        raise ReaderError(f"{path}: no data rows")
+    for name in ("track_id", "frame_id", "agent_type") + tuple(h for h in header if h in TEST_COLUMNS):
+        column = table.column(name)
+        if column.null_count:
+            row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
+            raise ReaderError(f"{path}: line {csv_line(row)}: empty {name} (truncated file?)")
+    case = table.column("case_id").to_numpy(zero_copy_only=False)
+    values = np.stack([table.column(n).to_numpy(zero_copy_only=False) for n in ("x", "y", "vx", "vy", "psi_rad", "length", "width")], axis=1)
+    kinds = table.column("agent_type").combine_chunks().dictionary_encode()
+    names = kinds.dictionary.to_pylist()
+    lookup = {"car": 0, "pedestrian/bicycle": 1}
+    for name in names:
+        if name not in lookup:
+            row = int(np.flatnonzero(np.asarray(kinds.indices.to_numpy(zero_copy_only=False)) == names.index(name))[0])
+            raise ReaderError(f"{path}: line {csv_line(row)}: agent_type {name!r}, expected 'car' or 'pedestrian/bicycle'")
+    kind = np.array([lookup[n] for n in names], dtype=np.int8)[kinds.indices.to_numpy(zero_copy_only=False)]
+    needed = np.isfinite(case) & np.isfinite(values[:, :4]).all(axis=1)
+    needed &= (kind != 0) | np.isfinite(values[:, 4:]).all(axis=1)  # cars must have psi, length, width
+    if not needed.all():
+        row = int(np.flatnonzero(~needed)[0])
+        raise ReaderError(f"{path}: line {csv_line(row)}: NaN or missing case_id/x/y/vx/vy (or a car's psi_rad/length/width)"
+                          f" ({int((~needed).sum())} rows; truncated file?)")
+    if (case != np.round(case)).any():
+        row = int(np.flatnonzero(case != np.round(case))[0])
+        raise ReaderError(f"{path}: line {csv_line(row)}: case_id {case[row]} is not a whole number")
+    case = case.astype(np.int64)
+    track = table.column("track_id").to_numpy().astype(np.int64)
+    frame = table.column("frame_id").to_numpy().astype(np.int64)
+    frames = HISTORY_FRAMES if test else FRAMES
+    if frame.min() < 1 or frame.max() > frames:
+        row = int(np.flatnonzero((frame < 1) | (frame > frames))[0])
+        raise ReaderError(f"{path}: line {csv_line(row)}: frame_id {frame[row]} outside 1..{frames}")
+    predict = table.column("track_to_predict").to_numpy().astype(bool) if test else np.zeros(len(case), bool)
+    order = np.lexsort((frame, track, case))
+    case, track, frame, kind, values, predict = case[order], track[order], frame[order], kind[order], values[order], predict[order]
+    ids, starts = np.unique(case, return_index=True)
+    stops = np.append(starts[1:], len(case))
+    cases = {int(c): (int(a), int(b)) for c, a, b in zip(ids, starts, stops)}
+    return CaseTable(path, test, cases, track, frame, kind, values, predict, order)
+
+
+@functools.lru_cache(maxsize=2)
+def _cached_table(path: str) -> CaseTable:  # consecutive items of a shard share one file
+    return read_table(path)
+
+
+def case_ids(path: str | os.PathLike) -> list[int]:
+    """The case ids of one track file, in order (reads the ``case_id`` column only)."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    try:
+        table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(include_columns=["case_id"],
+                                                                          column_types={"case_id": pa.float64()}))
+    except (pa.ArrowInvalid, KeyError, UnicodeDecodeError) as error:
+        raise ReaderError(f"{path}: cannot read the case_id column: {str(error).splitlines()[0][:200]}") from error
+    values = table.column("case_id").to_numpy(zero_copy_only=False)
+    values = values[np.isfinite(values)]
+    return [int(c) for c in np.unique(values)]
+
+
+def build_case(
+    table: CaseTable,
+    case: int,
+    map_index: PolylineIndex | None,
+    *,
+    sample_rate_hz: float = 10.0,
+    map_radius: float | None = DEFAULT_MAP_RADIUS,
+    split: str = "",
+) -> Scenario:
+    """One case of a ``CaseTable`` -> ``Scenario`` (map from ``map_index``, cropped around the focal agent)."""
+    path = table.path
+    if case not in table.cases:
+        raise ReaderError(f"{path}: no case_id {case}")
+    start, stop = table.cases[case]
+    time_step, history, future = horizons(sample_rate_hz)
+    track, frame = table.track[start:stop], table.frame[start:stop]
+    values, kind = table.values[start:stop], table.kind[start:stop]
+    predict, rows = table.predict[start:stop], table.source_row[start:stop]
+    if sample_rate_hz == 5:  # keep frames 2, 4, ..., 40 so the current frame 10 stays
+        keep = frame % 2 == 0
+        track, frame, values, kind, predict, rows = track[keep], frame[keep], values[keep], kind[keep], predict[keep], rows[keep]
+        step = frame // 2 - 1
+    else:
+        step = frame - 1
+    ids, agent = np.unique(track, return_inverse=True)
+    n, total = len(ids), history + future
+    if n == 0:
+        raise ReaderError(f"{path}: case {case}: no rows at {sample_rate_hz} Hz")
+    if len(np.unique(agent * total + step)) != len(step):
+        raise ReaderError(f"{path}: case {case}: a track has two rows for one frame_id")
+    states = np.zeros((n, total, 7), dtype=np.float64)
+    valid = np.zeros((n, total), dtype=bool)
+    states[agent, step, X] = values[:, 0]
+    states[agent, step, Y] = values[:, 1]
+    states[agent, step, VX] = values[:, 2]
+    states[agent, step, VY] = values[:, 3]
+    valid[agent, step] = True
+    is_car = np.zeros(n, dtype=bool)
+    is_car[agent] = kind == 0
+    speed = np.zeros(n)
+    np.add.at(speed, agent, np.hypot(values[:, 2], values[:, 3]))
+    speed /= np.maximum(valid.sum(axis=1), 1)
+    agent_type = np.where(is_car, int(AgentType.VEHICLE),
+                          np.where(speed > CYCLIST_SPEED, int(AgentType.CYCLIST), int(AgentType.PEDESTRIAN))).astype(np.int8)
+    states[..., HEADING] = heading_from_positions(states[..., [X, Y]], valid)
+    car_rows = kind == 0
+    states[agent[car_rows], step[car_rows], HEADING] = values[car_rows, 4]
+    states[agent[car_rows], step[car_rows], LENGTH] = values[car_rows, 5]
+    states[agent[car_rows], step[car_rows], WIDTH] = values[car_rows, 6]
+    for t in (AgentType.PEDESTRIAN, AgentType.CYCLIST):
+        mask = agent_type == int(t)
+        states[mask, :, LENGTH], states[mask, :, WIDTH] = DEFAULT_SIZE[t]
+    states[~valid] = 0.0
+
+    current = history - 1
+    if table.test:
+        scored = np.zeros(n, dtype=bool)
+        scored[agent[predict]] = True
+    else:
+        scored = is_car & valid[:, current] & valid[:, -1]
+    candidates = np.flatnonzero(scored)
+    if len(candidates) == 0:
+        candidates = np.flatnonzero(valid[:, current])
+    if len(candidates) == 0:
+        raise ReaderError(f"{path}: case {case}: no focal agent (no track is present at the current frame {HISTORY_FRAMES})")
+    focal = int(candidates[0])
+
+    if map_index is not None:
+        map_points, map_valid, map_type = map_index.query(states[focal, current, X], states[focal, current, Y], map_radius)
+    else:
+        map_points, map_valid, map_type = np.zeros((0, 1, 2), np.float32), np.zeros((0, 1), bool), np.zeros(0, np.int8)
+    scenario = _scenario_name(path)
+    return Scenario(
+        scenario_id=f"{scenario}_{split or path.parent.name}_{case}",
+        source=SOURCE,
+        states=states.astype(np.float32),
+        valid=valid,
+        agent_type=agent_type,
+        track_ids=np.asarray([str(i) for i in ids]),
+        ego_index=focal,
+        focal_index=focal,
+        scored=scored,
+        history_steps=history,
+        future_steps=future,
+        time_step=time_step,
+        map_points=map_points,
+        map_valid=map_valid,
+        map_type=map_type,
+        metadata={"scenario": scenario, "case_id": case, "test": table.test, "file": str(path),
+                  "first_line": csv_line(int(rows.min()))},
+    )
+
+
+def read_cases(
+    path: str | os.PathLike,
+    map_path: str | os.PathLike | None = None,
+    *,
+    sample_rate_hz: float = 10.0,
+    map_radius: float | None = DEFAULT_MAP_RADIUS,
+    with_map: bool = True,
+) -> Iterator[Scenario]:
+    """Every case of one track file as a ``Scenario`` (map default: ``<root>/maps/<Scenario>.osm_xy``)."""
+    path = Path(path)
+    table = read_table(path)
+    index = None
+    if with_map:
+        map_file = Path(map_path) if map_path is not None else find_map(path.parent.parent, _scenario_name(path))
+        index = _map_index(str(map_file))
+    for case in table.cases:
+        yield build_case(table, case, index, sample_rate_hz=sample_rate_hz, map_radius=map_radius)
+
+
+# ----------------------------------------------------------------------------- batch
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseItem:
+    """One work unit: one case of one track file, with its map and options."""
+
+    path: str
+    case_id: int
+    map_path: str
+    split: str
+    sample_rate_hz: float = 10.0
+    map_radius: float | None = DEFAULT_MAP_RADIUS
+
+    def __str__(self) -> str:
+        return f"{self.path}#case_{self.case_id}"
+
+
+def convert_item(item: CaseItem) -> Iterator[Scenario]:
+    """``write_cache`` convert function: one case -> one scenario (the file is parsed once per process)."""
+    table = _cached_table(item.path)
+    index = _map_index(item.map_path)
+    yield build_case(table, item.case_id, index, sample_rate_hz=item.sample_rate_hz, map_radius=item.map_radius, split=item.split)
+
+
+def plan(
+    in_dir: Path,
+    split: str,
+    limit: int | None = None,
+    sample_rate_hz: float = 10.0,
+    map_radius: float | None = DEFAULT_MAP_RADIUS,
+    **_: Any,
+) -> DatasetPlan:
+    """Work items: every case of ``<in_dir>/<split folder>/*<suffix>.csv`` (sorted by file, then case id)."""
+    if split not in SPLITS:
+        raise ReaderError(f"unknown INTERACTION split {split!r}; expected one of {sorted(SPLITS)}")
+    time_step, history, future = horizons(float(sample_rate_hz))
+    folder_name, suffix = SPLITS[split]
+    folder = Path(in_dir) / folder_name
+    files = sorted(folder.glob(f"*{suffix}.csv"))
+    if not files:
+        raise ReaderError(f"{folder}: no *{suffix}.csv track files")
+    items: list[CaseItem] = []
+    for path in files:
+        map_path = find_map(in_dir, _scenario_name(path))
+        for case in case_ids(path):
+            items.append(CaseItem(str(path), case, str(map_path), split, float(sample_rate_hz), map_radius))
+            if limit is not None and len(items) >= limit:
+                break
+        if limit is not None and len(items) >= limit:
+            break
+    return DatasetPlan(SOURCE, split, take_limit(items, limit), convert_item, time_step, history, future,
+                       items_per_shard=512, extra={"sample_rate_hz": float(sample_rate_hz)})
