@@ -180,7 +180,7 @@ class SimulationRun:
 
 SPLIT_CODES: dict[str, int] = {split: code for code, split in enumerate(SPLITS)}
 RUNS_PER_SPLIT_LIMIT = 100_000
-EGOS_PER_START = 4  # windows planned per start time when sizing a run's duration
+EGOS_PER_START = 5  # windows planned per start time when sizing a run's duration
 
 
 def run_seed(seed: int, split: str, index: int) -> int:
