@@ -299,6 +299,34 @@ def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack([np.interp(target, arc, points[:, 0]), np.interp(target, arc, points[:, 1])], axis=1)
 
 
+def _resample_lines(flat: np.ndarray, sizes: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Resample many polylines (concatenated ``flat`` [sum P_i, 2], ``sizes`` [L]) at ``spacing``.
+
+    Vectorised over all lines; each keeps both ends. Returns the new flat points and sizes.
+    """
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    seg = np.zeros(len(flat))
+    seg[1:] = np.linalg.norm(np.diff(flat, axis=0), axis=1)
+    seg[starts] = 0.0  # no segment joins two lines
+    arc = np.cumsum(seg)
+    arc -= np.repeat(arc[starts], sizes)
+    total = arc[starts + sizes - 1]
+    counts = np.where(total > 0, np.maximum(np.ceil(total / spacing).astype(np.int64) + 1, 2), 1)
+    offset = np.concatenate([[0.0], np.cumsum(total + 1.0)[:-1]])  # keeps the global key increasing
+    key = arc + np.repeat(offset, sizes)
+    line = np.repeat(np.arange(len(sizes)), counts)
+    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    fraction = within / np.maximum(counts[line] - 1, 1)
+    target = offset[line] + total[line] * fraction
+    first, last = starts[line], starts[line] + sizes[line] - 1
+    low = np.clip(np.searchsorted(key, target, side="right") - 1, first, np.maximum(last - 1, first))
+    high = np.minimum(low + 1, last)
+    span = key[high] - key[low]
+    weight = np.clip(np.where(span > 0, (target - key[low]) / np.where(span > 0, span, 1.0), 0.0), 0.0, 1.0)
+    points = flat[low] + weight[:, None] * (flat[high] - flat[low])
+    return points, counts
+
+
 def pack_polylines(
     polylines: list[np.ndarray],
     types: list[int],
@@ -309,29 +337,26 @@ def pack_polylines(
 
     Each polyline is resampled at ``spacing`` metres (``None`` keeps the source's points) and cut
     into pieces of at most ``points_per_polyline`` points that share their end points, so no
-    segment of the road is lost. Returns ``map_points`` [S, P, 2], ``map_valid`` [S, P], ``map_type`` [S].
+    segment of the road is lost. Vectorised over all polylines.
+    Returns ``map_points`` [S, P, 2], ``map_valid`` [S, P], ``map_type`` [S].
     """
-    pieces: list[np.ndarray] = []
-    piece_types: list[int] = []
-    step = points_per_polyline - 1
-    for line, kind in zip(polylines, types):
-        line = np.asarray(line, dtype=np.float64)[:, :2]
-        line = line[np.isfinite(line).all(axis=1)]
-        if len(line) == 0:
-            continue
-        if spacing is not None:
-            line = resample_polyline(line, spacing)
-        if len(line) <= points_per_polyline:
-            pieces.append(line)
-            piece_types.append(int(kind))
-            continue
-        for start in range(0, len(line) - 1, step):
-            pieces.append(line[start : start + points_per_polyline])
-            piece_types.append(int(kind))
-    count = len(pieces)
-    map_points = np.zeros((count, points_per_polyline, 2), dtype=np.float32)
-    map_valid = np.zeros((count, points_per_polyline), dtype=bool)
-    for i, piece in enumerate(pieces):
-        map_points[i, : len(piece)] = piece
-        map_valid[i, : len(piece)] = True
-    return map_points, map_valid, np.asarray(piece_types, dtype=np.int8)
+    p = points_per_polyline
+    lines = [np.asarray(line, dtype=np.float64)[:, :2] for line in polylines]
+    lines = [line[np.isfinite(line).all(axis=1)] for line in lines]
+    kinds = np.asarray([int(k) for k, line in zip(types, lines) if len(line)], dtype=np.int8)
+    lines = [line for line in lines if len(line)]
+    if not lines:
+        return np.zeros((0, p, 2), np.float32), np.zeros((0, p), bool), np.zeros(0, np.int8)
+    flat = np.concatenate(lines)
+    sizes = np.array([len(line) for line in lines])
+    if spacing is not None:
+        flat, sizes = _resample_lines(flat, sizes, spacing)
+    starts = np.cumsum(sizes) - sizes
+    pieces = np.where(sizes <= p, 1, -(-(sizes - 1) // (p - 1)))  # ceil((n - 1) / (p - 1))
+    owner = np.repeat(np.arange(len(sizes)), pieces)
+    rank = np.arange(pieces.sum()) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    first = starts[owner] + rank * (p - 1)
+    index = first[:, None] + np.arange(p)[None]  # [S, P]
+    map_valid = index < (starts + sizes)[owner][:, None]
+    map_points = np.where(map_valid[..., None], flat[np.minimum(index, len(flat) - 1)], 0.0).astype(np.float32)
+    return map_points, map_valid, kinds[owner]

@@ -137,19 +137,24 @@ def write_av1_dataset(root: Path, split: str = "train", count: int = 3, city: st
 AV2_TYPES = ("vehicle", "pedestrian", "cyclist", "bus", "static")
 
 
-def av2_tracks() -> list[tuple[Track, int]]:
-    """(track, object_category): the AV, a focal vehicle, a scored pedestrian, a partial cyclist, a static fragment."""
+def av2_tracks(extra: int = 0) -> list[tuple[Track, int]]:
+    """(track, object_category): the AV, a focal vehicle, a scored pedestrian, a partial cyclist, a static
+    fragment, then ``extra`` unscored vehicles (benchmarks)."""
+    rng = np.random.default_rng(extra)
+    more = [(Track(str(2000 + k), "vehicle", (float(rng.uniform(50, 150)), float(rng.uniform(20, 80))),
+                   (float(rng.uniform(-10, 10)), float(rng.uniform(-10, 10))), int(rng.integers(0, 30)), int(rng.integers(60, 110))), 1)
+            for k in range(extra)]
     return [
         (Track("AV", "vehicle", (100.0, 50.0), (10.0, 0.0)), 1),
         (Track("1001", "vehicle", (110.0, 54.0), (6.0, 2.0)), 3),
         (Track("1002", "pedestrian", (90.0, 60.0), (0.0, 1.2)), 2),
         (Track("1003", "cyclist", (120.0, 40.0), (-3.0, 0.0), 10, 80), 1),
         (Track("1004", "static", (95.0, 45.0), (0.0, 0.0), 0, 4), 0),
-    ]
+    ] + more
 
 
 def write_av2_scenario(folder: Path, scenario_id: str, test: bool = False, tracks: list[tuple[Track, int]] | None = None,
-                       with_map: bool = True) -> Path:
+                       with_map: bool = True, lane_copies: int = 1) -> Path:
     """``<folder>/<id>/scenario_<id>.parquet`` (+ ``log_map_archive_<id>.json``) with the release's columns and dtypes."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -198,7 +203,7 @@ def write_av2_scenario(folder: Path, scenario_id: str, test: bool = False, track
     out.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, out / f"scenario_{scenario_id}.parquet")
     if with_map:
-        write_av2_map(out / f"log_map_archive_{scenario_id}.json")
+        write_av2_map(out / f"log_map_archive_{scenario_id}.json", lane_copies)
     return out / f"scenario_{scenario_id}.parquet"
 
 
@@ -216,9 +221,11 @@ def av2_lane_boundaries() -> list[tuple[np.ndarray, np.ndarray]]:
     return [(left, right), (left2, right2)]
 
 
-def write_av2_map(path: Path) -> Path:
+def write_av2_map(path: Path, copies: int = 1) -> Path:
+    """The two lanes of ``av2_lane_boundaries`` (``copies`` > 1 adds shifted copies, for benchmarks)."""
     lanes = {}
-    for k, (left, right) in enumerate(av2_lane_boundaries()):
+    pairs = [(l + [0.0, 6.0 * c], r + [0.0, 6.0 * c]) for c in range(copies) for l, r in av2_lane_boundaries()]
+    for k, (left, right) in enumerate(pairs):
         lane_id = 4000 + k
         lanes[str(lane_id)] = {
             "id": lane_id, "is_intersection": False, "lane_type": "VEHICLE",

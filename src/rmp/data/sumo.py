@@ -148,12 +148,18 @@ class NetworkSpec:
 # Braunschweig (OSM import of the city centre), an Autobahn junction (A10, OSM) and the RiLSA
 # example junction.
 NETWORKS: tuple[NetworkSpec, ...] = (
-    NetworkSpec("grid", generator="grid", vehicle_period=0.9, bicycle_period=6.0, pedestrian_period=2.5, fringe_factor=3.0),
-    NetworkSpec("spider", generator="spider", vehicle_period=0.9, bicycle_period=6.0, pedestrian_period=2.5, fringe_factor=3.0),
-    NetworkSpec("rand", generator="rand", vehicle_period=0.9, bicycle_period=6.0, pedestrian_period=2.5),
-    NetworkSpec("braunschweig", path="tools/game/bs3d/bs.net.xml", vehicle_period=0.6, bicycle_period=4.0, pedestrian_period=2.0, min_trip_distance=300.0),
+    NetworkSpec("grid", "grid", vehicle_period=0.9, bicycle_period=6.0, pedestrian_period=2.5, fringe_factor=3.0),
+    NetworkSpec("spider", "spider", vehicle_period=0.9, bicycle_period=6.0, pedestrian_period=2.5, fringe_factor=3.0),
+    NetworkSpec("rand", "rand", vehicle_period=0.9, bicycle_period=6.0, pedestrian_period=2.5),
+    NetworkSpec(
+        "braunschweig", path="tools/game/bs3d/bs.net.xml",
+        vehicle_period=0.6, bicycle_period=4.0, pedestrian_period=2.0, min_trip_distance=300.0,
+    ),
     NetworkSpec("a10", path="tools/game/A10KW/osm.net.xml", vehicle_period=0.5, fringe_factor=10.0, min_trip_distance=500.0),
-    NetworkSpec("rilsa", path="tools/sumolib/scenario/scenarios/RealWorld/RiLSA_example1/net.net.xml", vehicle_period=0.8, bicycle_period=8.0, fringe_factor=10.0),
+    NetworkSpec(
+        "rilsa", path="tools/sumolib/scenario/scenarios/RealWorld/RiLSA_example1/net.net.xml",
+        vehicle_period=0.8, bicycle_period=8.0, fringe_factor=10.0,
+    ),
 )
 
 
@@ -208,7 +214,8 @@ def plan_runs(
     """Split ``windows`` of one split over simulation runs, cycling through ``networks``.
 
     Every network gets at least one run; a run's duration (seconds) covers the warm-up, then
-    enough start times for its quota at ``EGOS_PER_START`` windows each (at least ``min_span`` s).
+    enough start times for its quota at ``EGOS_PER_START`` windows each (at least ``min_span``
+    seconds, or one start per window when the quota is smaller).
     """
     if windows <= 0:
         return []
@@ -221,7 +228,8 @@ def plan_runs(
         quota = base + (1 if index < extra else 0)
         if quota == 0:
             continue
-        span = max(min_span, math.ceil(quota / EGOS_PER_START) * stride)
+        # at least one start time per window up to min_span, for variety in small runs
+        span = max(min(min_span, quota * stride), math.ceil(quota / EGOS_PER_START) * stride)
         duration = warmup + span + WINDOW_STEPS * TIME_STEP
         network = networks[index % len(networks)]
         runs.append(SimulationRun(split, index, network, run_seed(seed, split, index), float(duration), quota, warmup, stride))
@@ -348,6 +356,11 @@ def read_route_types(paths: Sequence[Path]) -> dict[str, str]:
     return types
 
 
+def sub_seed(seed: int, purpose: int) -> int:
+    """An independent 31-bit seed for one purpose (one trip file...) of the run with ``seed``."""
+    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0] >> 1)
+
+
 def make_demand(spec: NetworkSpec, network: Path, seed: int, duration: float, workdir: Path) -> tuple[list[Path], dict[str, str]]:
     """Random trips for vehicles (and bicycles, pedestrians where ``spec`` asks for them).
 
@@ -356,18 +369,20 @@ def make_demand(spec: NetworkSpec, network: Path, seed: int, duration: float, wo
     files = []
     vehicles = workdir / "vehicles.trips.xml"
     extra = ["--fringe-factor", f"{spec.fringe_factor:g}", "--min-distance", f"{spec.min_trip_distance:g}", "--vclass", "passenger"]
-    _random_trips(network, vehicles, seed, duration, spec.vehicle_period, "veh", "car", extra, spec.name, workdir)
+    _random_trips(network, vehicles, sub_seed(seed, 10), duration, spec.vehicle_period, "veh", "car", extra, spec.name, workdir)
     _assign_vehicle_types(vehicles, np.random.default_rng([seed, 2]))
     files.append(vehicles)
     if spec.bicycle_period is not None:
         bicycles = workdir / "bicycles.trips.xml"
         extra = ["--vclass", "bicycle", "--min-distance", "100"]
-        _random_trips(network, bicycles, seed + 1, duration, spec.bicycle_period, "bike", BICYCLE_TYPE.type_id, extra, spec.name, workdir)
+        period = spec.bicycle_period
+        _random_trips(network, bicycles, sub_seed(seed, 11), duration, period, "bike", BICYCLE_TYPE.type_id, extra, spec.name, workdir)
         files.append(bicycles)
     if spec.pedestrian_period is not None:
         pedestrians = workdir / "pedestrians.trips.xml"
         extra = ["--pedestrians", "--min-distance", "50", "--max-distance", "600"]
-        _random_trips(network, pedestrians, seed + 2, duration, spec.pedestrian_period, "ped", PEDESTRIAN_TYPE.type_id, extra, spec.name, workdir)
+        period, type_id = spec.pedestrian_period, PEDESTRIAN_TYPE.type_id
+        _random_trips(network, pedestrians, sub_seed(seed, 12), duration, period, "ped", type_id, extra, spec.name, workdir)
         files.append(pedestrians)
     types = read_route_types(files)
     if not types:

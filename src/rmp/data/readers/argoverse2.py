@@ -27,7 +27,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, resample_count, take_limit
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, resample_count, resample_many, take_limit
 from rmp.scenario import DEFAULT_SIZE, HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario
 
 SOURCE = "argoverse2"
@@ -86,16 +86,17 @@ def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
         raise ReaderError(f"{path}: not valid map JSON: {error}") from error
     if not isinstance(payload, dict) or "lane_segments" not in payload:
         raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
-    lines: list[np.ndarray] = []
-    types: list[int] = []
+    lefts: list[np.ndarray] = []
+    rights: list[np.ndarray] = []
     for key, lane in payload["lane_segments"].items():
         where = f"lane_segments[{key}]"
         if not isinstance(lane, dict):
             raise ReaderError(f"{path}: {where} is not an object")
-        left = _points(lane.get("left_lane_boundary"), path, f"{where}.left_lane_boundary")
-        right = _points(lane.get("right_lane_boundary"), path, f"{where}.right_lane_boundary")
-        lines += [centerline(left, right)[:, :2], left[:, :2], right[:, :2]]
-        types += [LANE, BOUNDARY, BOUNDARY]
+        lefts.append(_points(lane.get("left_lane_boundary"), path, f"{where}.left_lane_boundary"))
+        rights.append(_points(lane.get("right_lane_boundary"), path, f"{where}.right_lane_boundary"))
+    centers = (resample_many(lefts, CENTERLINE_POINTS) + resample_many(rights, CENTERLINE_POINTS)) / 2.0
+    lines: list[np.ndarray] = [c[:, :2] for c in centers] + [b[:, :2] for b in lefts] + [b[:, :2] for b in rights]
+    types: list[int] = [LANE] * len(centers) + [BOUNDARY] * (len(lefts) + len(rights))
     for key, area in (payload.get("drivable_areas") or {}).items():
         lines.append(closed(_points(area.get("area_boundary"), path, f"drivable_areas[{key}]")[:, :2]))
         types.append(EDGE)

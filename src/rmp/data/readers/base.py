@@ -52,6 +52,27 @@ def scatter_grid(
     return states, valid
 
 
+def carry_forward(raw: np.ndarray, reliable: np.ndarray) -> np.ndarray:
+    """Per agent, each cell takes ``raw`` [N, T] at the last ``reliable`` [N, T] cell up to it
+    (before the first reliable cell: the first one's value; agents with none: 0)."""
+    n, t = reliable.shape
+    steps = np.where(reliable, np.arange(t), -1)
+    last = np.maximum.accumulate(steps, axis=1)
+    first = np.argmax(reliable, axis=1)
+    last = np.where(last < 0, first[:, None], last)
+    out = np.take_along_axis(raw, last, axis=1)
+    out[~reliable.any(axis=1)] = 0.0
+    return out
+
+
+def heading_from_velocity(velocity: np.ndarray, valid: np.ndarray, min_speed: float = 0.2) -> np.ndarray:
+    """Heading [N, T] (rad) = direction of ``velocity`` [N, T, 2] (m/s) where the speed is at least
+    ``min_speed``, carried over slower cells (pedestrians standing still keep their last heading)."""
+    raw = np.arctan2(velocity[..., 1], velocity[..., 0])
+    reliable = valid & (np.hypot(velocity[..., 0], velocity[..., 1]) >= min_speed)
+    return carry_forward(raw, reliable)
+
+
 def resample_count(points: np.ndarray, count: int) -> np.ndarray:
     """Resample a [P, D] polyline to ``count`` points evenly spaced along its (D-dimensional) arc length.
 
@@ -68,6 +89,39 @@ def resample_count(points: np.ndarray, count: int) -> np.ndarray:
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     target = np.linspace(0.0, arc[-1], count)
     return np.stack([np.interp(target, arc, points[:, d]) for d in range(points.shape[1])], axis=1)
+
+
+def resample_many(lines: Sequence[np.ndarray], count: int) -> np.ndarray:
+    """``resample_count`` for many [P_i, D] polylines at once (vectorised): [L, count, D].
+
+    Targets are evenly spaced along each line's arc length; zero-length segments are skipped over.
+    """
+    if len(lines) == 0:
+        return np.zeros((0, count, 2))
+    arrays = [np.asarray(line, dtype=np.float64) for line in lines]
+    sizes = np.array([len(a) for a in arrays])
+    if (sizes == 0).any():
+        raise ValueError("cannot resample an empty polyline")
+    flat = np.concatenate(arrays)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    seg = np.zeros(len(flat))
+    seg[1:] = np.linalg.norm(np.diff(flat, axis=0), axis=1)
+    seg[starts] = 0.0  # no segment across two lines
+    arc = np.cumsum(seg)
+    arc -= np.repeat(arc[starts], sizes)  # arc length from each line's start
+    total = arc[starts + sizes - 1]
+    offset = np.concatenate([[0.0], np.cumsum(total + 1.0)[:-1]])  # keeps the global key increasing
+    key = arc + np.repeat(offset, sizes)
+    fraction = np.linspace(0.0, 1.0, count)
+    target = offset[:, None] + total[:, None] * fraction[None]  # [L, count]
+    low = np.searchsorted(key, target, side="right") - 1
+    first, last = starts[:, None], (starts + sizes - 1)[:, None]
+    low = np.clip(low, first, np.maximum(last - 1, first))
+    high = np.minimum(low + 1, last)
+    span = key[high] - key[low]
+    weight = np.where(span > 0, (target - key[low]) / np.where(span > 0, span, 1.0), 0.0)
+    weight = np.clip(weight, 0.0, 1.0)
+    return flat[low] + weight[..., None] * (flat[high] - flat[low])
 
 
 def closed(points: np.ndarray) -> np.ndarray:
@@ -95,23 +149,34 @@ class PolylineIndex:
             line = np.asarray(line, dtype=np.float64)
             if line.ndim != 2 or len(line) == 0:
                 continue
-            line = line[:, :2]
-            starts = range(0, max(len(line) - 1, 1), step) if len(line) > max_points else [0]
-            for start in starts:
-                pieces.append(line[start : start + max_points])
+            if len(line) <= max_points:
+                pieces.append(line[:, :2])
                 piece_types.append(int(kind))
                 owner.append(index)
-        width = max((len(p) for p in pieces), default=1)
+                continue
+            for start in range(0, len(line) - 1, step):
+                pieces.append(line[start : start + max_points, :2])
+                piece_types.append(int(kind))
+                owner.append(index)
+        lengths = np.array([len(p) for p in pieces], dtype=np.int64)
+        width = int(lengths.max()) if len(pieces) else 1
         self.points = np.zeros((len(pieces), width, 2), dtype=np.float32)
         self.valid = np.zeros((len(pieces), width), dtype=bool)
         self.boxes = np.zeros((len(pieces), 4), dtype=np.float64)
-        for i, piece in enumerate(pieces):
-            self.points[i, : len(piece)] = piece
-            self.valid[i, : len(piece)] = True
-            self.boxes[i] = (piece[:, 0].min(), piece[:, 1].min(), piece[:, 0].max(), piece[:, 1].max())
+        if pieces:  # one scatter for all pieces instead of a loop
+            flat = np.concatenate(pieces)
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+            rows = np.repeat(np.arange(len(pieces)), lengths)
+            cols = np.arange(len(flat)) - np.repeat(starts, lengths)
+            self.points[rows, cols] = flat
+            self.valid[rows, cols] = True
+            self.boxes[:, 0] = np.minimum.reduceat(flat[:, 0], starts)
+            self.boxes[:, 1] = np.minimum.reduceat(flat[:, 1], starts)
+            self.boxes[:, 2] = np.maximum.reduceat(flat[:, 0], starts)
+            self.boxes[:, 3] = np.maximum.reduceat(flat[:, 1], starts)
         self.types = np.asarray(piece_types, dtype=np.int8)
         self.owner = np.asarray(owner, dtype=np.int64)
-        self.lengths = self.valid.sum(axis=1)
+        self.lengths = lengths
 
     def __len__(self) -> int:
         return len(self.types)

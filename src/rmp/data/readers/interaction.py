@@ -6,7 +6,8 @@ Grid: each ``case_id`` is one scenario of 40 frames at 10 Hz (0.1 s): 10 history
 
 Agents: ``car`` -> VEHICLE with the file's ``psi_rad``, ``length``, ``width``;
 ``pedestrian/bicycle`` (no heading or size in the files) -> CYCLIST when its mean speed is above
-3 m/s, else PEDESTRIAN, with ``DEFAULT_SIZE`` and the heading derived from its positions.
+3 m/s, else PEDESTRIAN, with ``DEFAULT_SIZE`` and the heading of its velocity (kept while it
+moves slower than 0.2 m/s).
 Velocities are the files' ``vx``, ``vy``. The data come from drones, so there is no ego vehicle:
 the focal agent is used as ego (documented choice). Scored: test -> ``track_to_predict == 1``;
 train / val -> cars valid at the current step (frame 10) and at the last step. Focal: the first
@@ -35,7 +36,17 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, csv_line, resample_count, take_limit
+from rmp.data.readers.base import (
+    BOUNDARY,
+    CROSSWALK,
+    EDGE,
+    LANE,
+    PolylineIndex,
+    csv_line,
+    heading_from_velocity,
+    resample_count,
+    take_limit,
+)
 from rmp.scenario import (
     DEFAULT_SIZE,
     HEADING,
@@ -47,7 +58,6 @@ from rmp.scenario import (
     Y,
     AgentType,
     Scenario,
-    heading_from_positions,
 )
 
 SOURCE = "interaction"
@@ -359,7 +369,7 @@ def build_case(
     speed /= np.maximum(valid.sum(axis=1), 1)
     agent_type = np.where(is_car, int(AgentType.VEHICLE),
                           np.where(speed > CYCLIST_SPEED, int(AgentType.CYCLIST), int(AgentType.PEDESTRIAN))).astype(np.int8)
-    states[..., HEADING] = heading_from_positions(states[..., [X, Y]], valid)
+    states[..., HEADING] = heading_from_velocity(states[..., [VX, VY]], valid)
     car_rows = kind == 0
     states[agent[car_rows], step[car_rows], HEADING] = values[car_rows, 4]
     states[agent[car_rows], step[car_rows], LENGTH] = values[car_rows, 5]
@@ -472,7 +482,11 @@ def plan(
     items: list[CaseItem] = []
     for path in files:
         map_path = find_map(in_dir, _scenario_name(path))
-        for case in case_ids(path):
+        try:
+            cases = case_ids(path)
+        except ReaderError:
+            cases = [-1]  # listed so that the conversion reports this file's error as a skipped item
+        for case in cases:
             items.append(CaseItem(str(path), case, str(map_path), split, float(sample_rate_hz), map_radius))
             if limit is not None and len(items) >= limit:
                 break

@@ -1,0 +1,129 @@
+"""Reader throughput: sequences per second on one core, on format-exact generated files.
+
+    python benchmarks/readers.py [--count 300] [--readers argoverse1 argoverse2 ...] [--cache]
+
+Files are written by ``tests/readers/reader_fixtures.py`` into a temporary folder, sized like the real
+data where it matters for speed (Argoverse 1: ~30 agents per sequence and a city map of 20,000 lanes;
+Argoverse 2: ~40 tracks and ~100 lane segments per scenario). Each reader's ``convert`` runs in this
+one process; the one-time costs (city map index, nuScenes tables, INTERACTION file) are paid by a
+warm-up item and reported apart. ``--cache`` also times the whole ``write_cache`` path (encode + shards).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "readers"))
+import reader_fixtures as F  # noqa: E402
+
+from rmp.data.readers import DatasetPlan, plan_dataset  # noqa: E402
+
+
+def city_lanes(count: int = 20000, seed: int = 0) -> list[np.ndarray]:
+    """Lanes of 10 nodes (~30 m) scattered over a 4 x 4 km city, plus the fixture's lanes at the scene."""
+    rng = np.random.default_rng(seed)
+    lanes = F.av1_lanes()
+    starts = rng.uniform([0.0, -1500.0], [4000.0, 2500.0], size=(count, 2))
+    angles = rng.uniform(-np.pi, np.pi, size=count)
+    steps = np.linspace(0.0, 30.0, 10)
+    for start, angle in zip(starts, angles):
+        lanes.append(start + steps[:, None] * np.array([np.cos(angle), np.sin(angle)]))
+    return lanes
+
+
+def make_argoverse1(root: Path, count: int) -> tuple[str, str]:
+    for k in range(count):
+        F.write_av1_csv(root / "train" / "data" / f"{k + 1}.csv", F.av1_tracks(k, others=28), 50)
+    F.write_av1_map(root / "map_files", "PIT", city_lanes())
+    return "argoverse1", "train"
+
+
+def make_argoverse2(root: Path, count: int) -> tuple[str, str]:
+    for k in range(count):
+        F.write_av2_scenario(root / "train", f"scenario-{k:05d}", tracks=F.av2_tracks(extra=35 + k % 10), lane_copies=50)
+    return "argoverse2", "train"
+
+
+def make_interaction(root: Path, count: int) -> tuple[str, str]:
+    def tracks_of(case: int) -> list[F.Track]:
+        rng = np.random.default_rng(case)
+        base = F.interaction_tracks(case)
+        return base + [F.Track(str(10 + j), "car", (float(rng.uniform(960, 1060)), float(rng.uniform(960, 1010))),
+                               (float(rng.uniform(-8, 8)), float(rng.uniform(-8, 8))), int(rng.integers(0, 10)), 39)
+                       for j in range(16)]
+
+    F.write_interaction_csv(root / "train" / f"{F.INTERACTION_SCENARIO}_train.csv", count, tracks_of=tracks_of)
+    F.write_interaction_map(root / "maps" / f"{F.INTERACTION_SCENARIO}.osm_xy")
+    return "interaction", "train"
+
+
+def make_nuscenes(root: Path, count: int) -> tuple[str, str]:
+    tokens = F.write_nuscenes(root)
+    pairs = [f"{tokens['instances']['a']}_{tokens['samples'][4 + k % 12]}" for k in range(count)]
+    import json
+
+    (root / "maps" / "prediction" / "prediction_scenes.json").write_text(json.dumps({"scene-0103": pairs}))
+    return "nuscenes", "mini_val"
+
+
+def make_scenarionet(root: Path, count: int) -> tuple[str, str]:
+    F.write_scenarionet(root, count)
+    return "scenarionet", "train"
+
+
+MAKERS: dict[str, Callable[[Path, int], tuple[str, str]]] = {
+    "argoverse1": make_argoverse1,
+    "argoverse2": make_argoverse2,
+    "interaction": make_interaction,
+    "nuscenes": make_nuscenes,
+    "scenarionet": make_scenarionet,
+}
+
+
+def measure(plan: DatasetPlan) -> tuple[float, float, int]:
+    """(first item s, steady sequences/s, agents per sequence) of one plan, in this process."""
+    start = time.perf_counter()
+    first = list(plan.convert(plan.items[0]))
+    warm = time.perf_counter() - start
+    start = time.perf_counter()
+    count = 0
+    for item in plan.items[1:]:
+        count += len(list(plan.convert(item)))
+    elapsed = time.perf_counter() - start
+    return warm, count / max(elapsed, 1e-9), first[0].num_agents
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--count", type=int, default=300, help="sequences per reader")
+    parser.add_argument("--readers", nargs="*", default=list(MAKERS), choices=list(MAKERS))
+    parser.add_argument("--cache", action="store_true", help="also time write_cache (one worker)")
+    args = parser.parse_args()
+    print(f"{'reader':<12} {'seq/s/core':>10} {'first item s':>12} {'agents':>7}" + ("  write_cache seq/s" if args.cache else ""))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.readers:
+            root = Path(tmp) / name
+            source, split = MAKERS[name](root, args.count)
+            plan = plan_dataset(source, root, split)
+            warm, rate, agents = measure(plan)
+            line = f"{name:<12} {rate:>10.0f} {warm:>12.3f} {agents:>7}"
+            if args.cache:
+                from rmp.data.cache import write_cache
+
+                start = time.perf_counter()
+                summary = write_cache(Path(tmp) / f"cache-{name}", plan.items, plan.convert, source=source, split=split,
+                                      time_step=plan.time_step, history_steps=plan.history_steps,
+                                      future_steps=plan.future_steps, progress=False)
+                line += f"  {summary.count / (time.perf_counter() - start):>17.0f}"
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()

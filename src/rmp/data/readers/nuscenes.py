@@ -1,0 +1,477 @@
+"""nuScenes prediction challenge, read from the JSON tables directly (the devkit pins numpy < 2).
+
+Files: ``<root>/<version>/{scene,sample,sample_annotation,instance,category,log}.json``,
+``<root>/maps/prediction/prediction_scenes.json`` (scene name -> ``"<instance>_<sample>"``) and the
+map expansion ``<root>/maps/expansion/<location>.json``.
+
+Grid: keyframes at 2 Hz (0.5 s). The challenge gives 2 s of history and predicts 6 s: the devkit's
+``get_past_for_agent(seconds=2)`` returns up to 4 past annotations, *not* counting the current one,
+so the grid holds 4 past + the current step = 5 history steps, then 12 future steps (17 in all).
+Step k is the k-th sample of the scene's ``prev`` / ``next`` chain counted from the current sample;
+a sample whose timestamp is more than 0.25 s off ``k * 0.5 s`` leaves its step invalid (the devkit
+also drops annotations outside its time window).
+
+Agents: every instance annotated in any of those samples (partial tracks included). Types from the
+category name: ``vehicle.bicycle`` / ``vehicle.motorcycle`` -> CYCLIST, other ``vehicle.*`` -> VEHICLE,
+``human.pedestrian.*`` -> PEDESTRIAN, ``animal`` -> OTHER; ``movable_object.*`` and
+``static_object.*`` are dropped unless ``include_static=True`` (OTHER). State: ``translation`` x, y;
+heading = yaw of the ``rotation`` quaternion [w, x, y, z]; length, width = ``size`` [1], [0];
+velocity by finite differences over 0.5 s (as the devkit's helper does). Focal = the pair's
+instance, the only scored agent. nuScenes tables hold no ego track per sample (the ego poses hang
+off ``sample_data``, a table of millions of rows), so the focal agent is used as ego.
+
+Map (required unless ``require_map=False``): from the map expansion, lane and lane-connector
+centrelines from their ``arcline_path_3`` (sampled every metre), ``lane_divider`` and
+``road_divider`` lines (LANE_BOUNDARY), ``drivable_area`` polygon outlines (ROAD_EDGE) and
+``ped_crossing`` polygons (CROSSWALK), indexed once per location and process; a scenario keeps
+those within ``map_radius`` (default 80 m) of the focal agent's current position.
+
+Splits: ``mini_train`` / ``mini_val`` (built in), ``train`` / ``train_val`` / ``val`` (the scene
+lists of the nuScenes devkit, read from its ``nuscenes/utils/splits.py`` *as text* when the devkit is
+installed, or from ``scene_split_file``: JSON ``{split: [scene names]}``; ``train_val`` is the first
+200 scenes of train, ``train`` the rest, as in the devkit), and ``all`` (every pair of the version).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import importlib.util
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from rmp.data.readers import DatasetPlan, ReaderError
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, take_limit
+from rmp.scenario import HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario, velocity_from_positions
+
+SOURCE = "nuscenes"
+TIME_STEP = 0.5
+PAST_STEPS = 4
+HISTORY_STEPS = PAST_STEPS + 1  # the current step included
+FUTURE_STEPS = 12
+TIME_TOLERANCE = 0.25  # s
+DEFAULT_MAP_RADIUS = 80.0
+NUM_IN_TRAIN_VAL = 200
+ARC_SPACING = 1.0  # m between sampled centreline points
+MINI_SPLITS = {
+    "mini_train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094", "scene-1100"],
+    "mini_val": ["scene-0103", "scene-0916"],
+}
+SPLITS = ("mini_train", "mini_val", "train", "train_val", "val", "all")
+TABLES = ("scene", "sample", "sample_annotation", "instance", "category", "log")
+
+
+def agent_type(category: str) -> AgentType | None:
+    """AgentType of a nuScenes category name; None for static objects (cones, barriers, debris...)."""
+    if category in ("vehicle.bicycle", "vehicle.motorcycle"):
+        return AgentType.CYCLIST
+    if category.startswith("vehicle."):
+        return AgentType.VEHICLE
+    if category.startswith("human.pedestrian"):
+        return AgentType.PEDESTRIAN
+    if category.startswith("animal"):
+        return AgentType.OTHER
+    return None
+
+
+def quaternion_yaw(q: np.ndarray) -> np.ndarray:
+    """Yaw (rad, about +z) of [..., 4] quaternions [w, x, y, z]."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _load_json(path: Path) -> Any:
+    if not path.is_file():
+        raise ReaderError(f"{path}: nuScenes table not found")
+    try:
+        return json.loads(path.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ReaderError(f"{path}: not valid JSON: {error}") from error
+
+
+@dataclasses.dataclass
+class Tables:
+    """The tables a prediction scenario needs, indexed by token. Annotation arrays: [A, ...]."""
+
+    folder: Path
+    sample_time: dict[str, float]  # s
+    sample_prev: dict[str, str]
+    sample_next: dict[str, str]
+    sample_scene: dict[str, str]
+    scene_location: dict[str, str]
+    scene_names: dict[str, str]  # scene name -> token
+    sample_annotations: dict[str, list[int]]
+    ann_instance: list[str]
+    translation: np.ndarray  # [A, 3] m
+    size: np.ndarray  # [A, 3] w, l, h m
+    rotation: np.ndarray  # [A, 4] w, x, y, z
+    instance_category: dict[str, str]
+
+
+def load_tables(root: str | os.PathLike, version: str) -> Tables:
+    """Read and index the JSON tables of ``<root>/<version>`` (checked: fields, NaNs)."""
+    folder = Path(root) / version
+    raw = {name: _load_json(folder / f"{name}.json") for name in TABLES}
+    for name, rows in raw.items():
+        if not isinstance(rows, list):
+            raise ReaderError(f"{folder / (name + '.json')}: expected a list of records")
+    try:
+        logs = {r["token"]: r["location"] for r in raw["log"]}
+        scenes = raw["scene"]
+        scene_location = {s["token"]: logs.get(s["log_token"], "") for s in scenes}
+        scene_names = {s["name"]: s["token"] for s in scenes}
+        sample_time = {s["token"]: float(s["timestamp"]) * 1e-6 for s in raw["sample"]}
+        sample_prev = {s["token"]: s["prev"] for s in raw["sample"]}
+        sample_next = {s["token"]: s["next"] for s in raw["sample"]}
+        sample_scene = {s["token"]: s["scene_token"] for s in raw["sample"]}
+        categories = {c["token"]: c["name"] for c in raw["category"]}
+        instance_category = {i["token"]: categories.get(i["category_token"], "") for i in raw["instance"]}
+    except (KeyError, TypeError) as error:
+        raise ReaderError(f"{folder}: a table record lacks field {error}") from error
+    annotations = raw["sample_annotation"]
+    path = folder / "sample_annotation.json"
+    try:
+        translation = np.array([a["translation"] for a in annotations], dtype=np.float64).reshape(-1, 3)
+        size = np.array([a["size"] for a in annotations], dtype=np.float64).reshape(-1, 3)
+        rotation = np.array([a["rotation"] for a in annotations], dtype=np.float64).reshape(-1, 4)
+        ann_instance = [a["instance_token"] for a in annotations]
+        ann_sample = [a["sample_token"] for a in annotations]
+    except (KeyError, TypeError, ValueError) as error:
+        raise ReaderError(f"{path}: malformed annotation record: {error!r}") from error
+    bad = ~(np.isfinite(translation).all(1) & np.isfinite(size).all(1) & np.isfinite(rotation).all(1))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ReaderError(f"{path}: record {k} (token {annotations[k].get('token')}): NaN translation, size or rotation")
+    sample_annotations: dict[str, list[int]] = {}
+    for k, sample in enumerate(ann_sample):
+        sample_annotations.setdefault(sample, []).append(k)
+    return Tables(folder, sample_time, sample_prev, sample_next, sample_scene, scene_location, scene_names,
+                  sample_annotations, ann_instance, translation, size, rotation, instance_category)
+
+
+@functools.lru_cache(maxsize=2)
+def _tables(root: str, version: str) -> Tables:  # once per process
+    return load_tables(root, version)
+
+
+def find_version(root: str | os.PathLike) -> str:
+    """The table folder under ``root``: the one of v1.0-trainval, v1.0-mini, v1.0-test that exists."""
+    for version in ("v1.0-trainval", "v1.0-mini", "v1.0-test"):
+        if (Path(root) / version / "sample_annotation.json").is_file():
+            return version
+    raise ReaderError(f"{root}: no v1.0-trainval / v1.0-mini / v1.0-test folder with sample_annotation.json")
+
+
+# ----------------------------------------------------------------------------- map
+
+
+def arcline_points(path: dict[str, Any], spacing: float = ARC_SPACING) -> np.ndarray:
+    """Sample one ``arcline_path_3`` record (start pose, three L/S/R segments) every ``spacing`` m: [P, 2]."""
+    x, y, yaw = (float(v) for v in path["start_pose"])
+    radius = float(path["radius"])
+    points = [(x, y)]
+    for letter, length in zip(path["shape"], path["segment_length"]):
+        length = float(length)
+        if length <= 0:
+            continue
+        count = max(int(math.ceil(length / spacing)), 1)
+        ds = length / count
+        turn = {"L": 1.0, "R": -1.0, "S": 0.0}.get(letter)
+        if turn is None:
+            raise ValueError(f"arcline shape letter {letter!r}, expected L, S or R")
+        for _ in range(count):
+            if turn == 0.0 or radius <= 0:
+                x, y = x + ds * math.cos(yaw), y + ds * math.sin(yaw)
+            else:
+                new_yaw = yaw + turn * ds / radius
+                x += turn * radius * (math.sin(new_yaw) - math.sin(yaw))
+                y -= turn * radius * (math.cos(new_yaw) - math.cos(yaw))
+                yaw = new_yaw
+            points.append((x, y))
+    return np.asarray(points, dtype=np.float64)
+
+
+def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
+    """Polylines ([P, 2] m, global frame) and ``PolylineType`` of one map-expansion JSON."""
+    path = Path(path)
+    payload = _load_json(path) if path.is_file() else None
+    if payload is None:
+        raise ReaderError(f"{path}: nuScenes map expansion not found")
+    if not isinstance(payload, dict) or "node" not in payload:
+        raise ReaderError(f"{path}: not a nuScenes map expansion (no 'node' layer)")
+    try:
+        nodes = {n["token"]: (float(n["x"]), float(n["y"])) for n in payload["node"]}
+        lines_by_token = {l["token"]: l["node_tokens"] for l in payload.get("line", [])}
+        polygons = {p["token"]: p["exterior_node_tokens"] for p in payload.get("polygon", [])}
+
+        def coords(tokens: list[str]) -> np.ndarray:
+            return np.asarray([nodes[t] for t in tokens], dtype=np.float64).reshape(-1, 2)
+
+        lines: list[np.ndarray] = []
+        types: list[int] = []
+        arclines = payload.get("arcline_path_3", {})
+        for record in list(payload.get("lane", [])) + list(payload.get("lane_connector", [])):
+            parts = [arcline_points(p) for p in arclines.get(record["token"], [])]
+            if parts:
+                lines.append(np.concatenate([parts[0]] + [p[1:] for p in parts[1:]]))
+                types.append(LANE)
+        for layer in ("lane_divider", "road_divider"):
+            for record in payload.get(layer, []):
+                lines.append(coords(lines_by_token[record["line_token"]]))
+                types.append(BOUNDARY)
+        for record in payload.get("drivable_area", []):
+            for token in record.get("polygon_tokens", []):
+                lines.append(closed(coords(polygons[token])))
+                types.append(EDGE)
+        for record in payload.get("ped_crossing", []):
+            lines.append(closed(coords(polygons[record["polygon_token"]])))
+            types.append(CROSSWALK)
+    except (KeyError, TypeError, ValueError) as error:
+        raise ReaderError(f"{path}: malformed map record: {error!r}") from error
+    for k, line in enumerate(lines):
+        if not np.isfinite(line).all():
+            raise ReaderError(f"{path}: NaN coordinate in polyline {k}")
+    return lines, types
+
+
+@functools.lru_cache(maxsize=4)
+def _map_index(path: str) -> PolylineIndex:  # once per location and process
+    lines, types = read_map(path)
+    return PolylineIndex(lines, types)
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+
+def _chain(tables: Tables, sample: str) -> list[str | None]:
+    """Sample tokens of steps -4..12 around ``sample`` (None past the scene's ends or off the 2 Hz grid)."""
+    steps: list[str | None] = [None] * (HISTORY_STEPS + FUTURE_STEPS)
+    t0 = tables.sample_time[sample]
+    steps[PAST_STEPS] = sample
+    token = sample
+    for k in range(PAST_STEPS - 1, -1, -1):
+        token = tables.sample_prev.get(token, "") if token else ""
+        steps[k] = token or None
+    token = sample
+    for k in range(HISTORY_STEPS, HISTORY_STEPS + FUTURE_STEPS):
+        token = tables.sample_next.get(token, "") if token else ""
+        steps[k] = token or None
+    for k, token in enumerate(steps):
+        if token is not None:
+            offset = tables.sample_time[token] - t0
+            if abs(offset - (k - PAST_STEPS) * TIME_STEP) > TIME_TOLERANCE:
+                steps[k] = None
+    return steps
+
+
+def build_scenario(
+    tables: Tables,
+    instance: str,
+    sample: str,
+    map_root: str | os.PathLike | None,
+    *,
+    map_radius: float | None = DEFAULT_MAP_RADIUS,
+    include_static: bool = False,
+    require_map: bool = True,
+) -> Scenario:
+    """The scenario of one (instance, sample) prediction pair, in the global frame."""
+    where = f"{tables.folder}: pair {instance}_{sample}"
+    if sample not in tables.sample_time:
+        raise ReaderError(f"{where}: sample not in sample.json")
+    steps = _chain(tables, sample)
+    cells: list[tuple[int, int]] = []  # (annotation, step)
+    for k, token in enumerate(steps):
+        if token is not None:
+            cells += [(a, k) for a in tables.sample_annotations.get(token, [])]
+    ids: dict[str, int] = {}
+    kinds: list[int] = []
+    rows, cols, anns = [], [], []
+    for ann, k in cells:
+        inst = tables.ann_instance[ann]
+        kind = agent_type(tables.instance_category.get(inst, ""))
+        if kind is None:
+            if not include_static and inst != instance:
+                continue
+            kind = AgentType.OTHER
+        if inst not in ids:
+            ids[inst] = len(ids)
+            kinds.append(int(kind))
+        rows.append(ids[inst])
+        cols.append(k)
+        anns.append(ann)
+    if instance not in ids or not any(c == PAST_STEPS and r == ids[instance] for r, c in zip(rows, cols)):
+        raise ReaderError(f"{where}: no focal agent: the instance has no annotation in the sample")
+    n, total = len(ids), HISTORY_STEPS + FUTURE_STEPS
+    rows_a, cols_a, anns_a = np.asarray(rows), np.asarray(cols), np.asarray(anns)
+    states = np.zeros((n, total, 7), dtype=np.float64)
+    valid = np.zeros((n, total), dtype=bool)
+    states[rows_a, cols_a, X] = tables.translation[anns_a, 0]
+    states[rows_a, cols_a, Y] = tables.translation[anns_a, 1]
+    states[rows_a, cols_a, HEADING] = quaternion_yaw(tables.rotation[anns_a])
+    states[rows_a, cols_a, LENGTH] = tables.size[anns_a, 1]
+    states[rows_a, cols_a, WIDTH] = tables.size[anns_a, 0]
+    valid[rows_a, cols_a] = True
+    states[..., [VX, VY]] = velocity_from_positions(states[..., [X, Y]], valid, TIME_STEP)
+    states[~valid] = 0.0
+    focal = ids[instance]
+    scored = np.zeros(n, dtype=bool)
+    scored[focal] = True
+
+    location = tables.scene_location.get(tables.sample_scene.get(sample, ""), "")
+    map_file = Path(map_root if map_root is not None else tables.folder.parent) / "maps" / "expansion" / f"{location}.json"
+    if map_file.is_file() or require_map:
+        index = _map_index(str(map_file))
+        map_points, map_valid, map_type = index.query(states[focal, PAST_STEPS, X], states[focal, PAST_STEPS, Y], map_radius)
+    else:
+        map_points, map_valid, map_type = np.zeros((0, 1, 2), np.float32), np.zeros((0, 1), bool), np.zeros(0, np.int8)
+    return Scenario(
+        scenario_id=f"{instance}_{sample}",
+        source=SOURCE,
+        states=states.astype(np.float32),
+        valid=valid,
+        agent_type=np.asarray(kinds, dtype=np.int8),
+        track_ids=np.asarray(list(ids)),
+        ego_index=focal,
+        focal_index=focal,
+        scored=scored,
+        history_steps=HISTORY_STEPS,
+        future_steps=FUTURE_STEPS,
+        time_step=TIME_STEP,
+        map_points=map_points,
+        map_valid=map_valid,
+        map_type=map_type,
+        metadata={"location": location, "instance_token": instance, "sample_token": sample,
+                  "timestamp": tables.sample_time[sample]},
+    )
+
+
+def read_pair(root: str | os.PathLike, pair: str, version: str | None = None, **options: Any) -> Scenario:
+    """One ``"<instance>_<sample>"`` pair of the dataset at ``root`` (tables cached per process)."""
+    version = version or find_version(root)
+    instance, _, sample = pair.partition("_")
+    return build_scenario(_tables(str(root), version), instance, sample, root, **options)
+
+
+# ----------------------------------------------------------------------------- splits
+
+
+def devkit_scene_lists() -> dict[str, list[str]]:
+    """Scene-name lists of the installed nuScenes devkit's ``utils/splits.py``, read without importing it."""
+    try:
+        spec = importlib.util.find_spec("nuscenes")
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.submodule_search_locations:
+        return {}
+    source = Path(list(spec.submodule_search_locations)[0]) / "utils" / "splits.py"
+    if not source.is_file():
+        return {}
+    lists: dict[str, list[str]] = {}
+    for node in ast.parse(source.read_text()).body:
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.List) and len(node.targets) == 1:
+            target = node.targets[0]
+            if isinstance(target, ast.Name):
+                try:
+                    lists[target.id] = [str(v) for v in ast.literal_eval(node.value)]
+                except ValueError:
+                    continue
+    return lists
+
+
+def split_scenes(split: str, scene_split_file: str | os.PathLike | None = None) -> list[str] | None:
+    """Scene names of a prediction split (None for ``all``)."""
+    if split == "all":
+        return None
+    if split in MINI_SPLITS:
+        return MINI_SPLITS[split]
+    base = "train" if split in ("train", "train_val") else split
+    lists: dict[str, list[str]] = {}
+    if scene_split_file is not None:
+        loaded = _load_json(Path(scene_split_file))
+        if not isinstance(loaded, dict):
+            raise ReaderError(f"{scene_split_file}: expected {{split: [scene names]}}")
+        lists = {str(k): list(v) for k, v in loaded.items()}
+    else:
+        lists = devkit_scene_lists()
+    if base not in lists:
+        raise ReaderError(f"nuScenes split {split!r} needs the scene lists: install the nuscenes devkit (only its "
+                          f"splits.py is read, not imported) or pass scene_split_file=JSON {{'{base}': [...]}}")
+    scenes = lists[base]
+    if split == "train":
+        return scenes[NUM_IN_TRAIN_VAL:]
+    if split == "train_val":
+        return scenes[:NUM_IN_TRAIN_VAL]
+    return scenes
+
+
+# ----------------------------------------------------------------------------- batch
+
+
+@dataclasses.dataclass(frozen=True)
+class PairItem:
+    """One work unit: an (instance, sample) pair of the dataset at ``root``."""
+
+    root: str
+    version: str
+    instance: str
+    sample: str
+    map_radius: float | None = DEFAULT_MAP_RADIUS
+    include_static: bool = False
+    require_map: bool = True
+
+    def __str__(self) -> str:
+        return f"{self.root}/{self.version}#{self.instance}_{self.sample}"
+
+
+def convert_item(item: PairItem) -> Iterator[Scenario]:
+    """``write_cache`` convert function: one pair -> one scenario (tables loaded once per process)."""
+    tables = _tables(item.root, item.version)
+    yield build_scenario(tables, item.instance, item.sample, item.root, map_radius=item.map_radius,
+                         include_static=item.include_static, require_map=item.require_map)
+
+
+def plan(
+    in_dir: Path,
+    split: str,
+    limit: int | None = None,
+    version: str | None = None,
+    map_radius: float | None = DEFAULT_MAP_RADIUS,
+    include_static: bool = False,
+    require_map: bool = True,
+    scene_split_file: str | os.PathLike | None = None,
+    **_: Any,
+) -> DatasetPlan:
+    """Work items: the pairs of ``maps/prediction/prediction_scenes.json`` for the split's scenes (file order)."""
+    if split not in SPLITS:
+        raise ReaderError(f"unknown nuScenes prediction split {split!r}; expected one of {list(SPLITS)}")
+    version = version or find_version(in_dir)
+    mapping = _load_json(Path(in_dir) / "maps" / "prediction" / "prediction_scenes.json")
+    if not isinstance(mapping, dict):
+        raise ReaderError(f"{in_dir}/maps/prediction/prediction_scenes.json: expected {{scene name: [pairs]}}")
+    scenes = split_scenes(split, scene_split_file)
+    if scenes is None:
+        present = set(json_names(Path(in_dir) / version / "scene.json"))
+        scenes = [name for name in mapping if name in present]
+    items: list[PairItem] = []
+    for scene in scenes:
+        for pair in mapping.get(scene, []):
+            instance, _, sample = str(pair).partition("_")
+            items.append(PairItem(str(in_dir), version, instance, sample, map_radius, include_static, require_map))
+    if not items:
+        raise ReaderError(f"{in_dir}: no prediction pairs for split {split!r} in version {version}")
+    return DatasetPlan(SOURCE, split, take_limit(items, limit), convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS,
+                       items_per_shard=512, extra={"version": version})
+
+
+def json_names(path: Path) -> list[str]:
+    rows = _load_json(path)
+    return [str(r.get("name")) for r in rows if isinstance(r, dict)]

@@ -1,0 +1,248 @@
+"""Motion-prediction metrics as torchmetrics: minADE_K, minFDE_K, MR_K, brier-minFDE_K, and the
+scene-level (joint) minADE / minFDE where one mode is chosen for all agents of a scene.
+
+Inputs to every ``update``: ``prediction`` [B, K, N, Tf, 2] (future steps, metres), ``probability``
+[B, K] (one distribution per scene) or [B, N, K] (per agent) or None (modes in given order,
+uniform), ``target`` [B, N, Tf, 2], ``valid`` [B, N, Tf] and optionally ``agent_mask`` [B, N] (the
+agents to score: the focal one, the scored ones, all valid...). An agent counts if it is selected and
+has at least one valid future step. With an ego prediction (N = 1) and N > 1 targets, row 0 is used.
+
+Partially valid futures: ADE is the mean over the valid steps, FDE the error at the *last valid*
+step, the nuScenes miss test the max over valid steps. Both official tools assume full futures, so
+on full futures these are exactly their numbers.
+
+Top-K: the K most probable modes (stable sort, ties keep the given order), probabilities
+renormalised over them (as argoverse-api's ``get_pruned_guesses``). ``k`` above the number of modes
+uses all of them (as nuScenes' ``desired_number_of_modes``).
+
+Conventions (``convention=``):
+
+* ``'argoverse'`` (argoverse-api ``compute_forecasting_metrics``): best = argmin_k FDE_k (first in
+  probability order on ties); minFDE = FDE_best, minADE = ADE_best (the *same* mode);
+  miss = FDE_best > 2.0 m; brier-minFDE = FDE_best + (1 - p_best)^2.
+* ``'nuscenes'`` (nuscenes-devkit ``MinADEK``, ``MinFDEK``, ``MissRateTopK``): minADE = min_k ADE_k
+  and minFDE = min_k FDE_k, independently; miss = min_k max_t ||pred_kt - gt_t|| >= 2.0 m (every
+  top-K mode strays at least ``miss_threshold`` somewhere; nuScenes uses ``>=``); brier-minFDE, not a
+  nuScenes metric, uses the argoverse formula on the min-FDE mode.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torchmetrics import Metric
+
+Convention = Literal["argoverse", "nuscenes"]
+
+
+def top_k_modes(
+    prediction: torch.Tensor, probability: torch.Tensor | None, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` most probable modes of each agent.
+
+    ``prediction`` [B, K, N, T, 2], ``probability`` [B, K], [B, N, K] or None. Returns predictions
+    [B, k', N, T, 2] sorted by probability (per agent) and renormalised probabilities [B, N, k'],
+    k' = min(k, K).
+    """
+    batch, modes, agents = prediction.shape[:3]
+    k = min(k, modes)
+    if probability is None:
+        probability = prediction.new_full((batch, agents, modes), 1.0 / modes)
+    elif probability.ndim == 2:
+        probability = probability[:, None, :].expand(batch, agents, modes)  # [B, N, K]
+    if probability.shape != (batch, agents, modes):
+        raise ValueError(f"probability has shape {tuple(probability.shape)}, expected [B, K] or [B, N, K] = {(batch, agents, modes)}")
+    order = torch.sort(probability.float(), dim=-1, descending=True, stable=True).indices[..., :k]  # [B, N, k]
+    picked = probability.float().gather(-1, order)  # [B, N, k]
+    picked = picked / picked.sum(-1, keepdim=True).clamp(min=1e-12)
+    index = order.permute(0, 2, 1)[..., None, None].expand(-1, -1, -1, *prediction.shape[3:])  # [B, k, N, T, 2]
+    return prediction.gather(1, index), picked
+
+
+def displacement_errors(
+    prediction: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per mode and agent, over the valid steps: ADE, FDE (last valid step), max pointwise error.
+
+    ``prediction`` [B, K, N, T, 2], ``target`` [B, N, T, 2], ``valid`` [B, N, T]. Returns ``ade``,
+    ``fde``, ``max_error`` [B, K, N] (metres) and ``has_valid`` [B, N].
+    """
+    distance = torch.linalg.vector_norm(prediction.float() - target[:, None].float(), dim=-1)  # [B, K, N, T]
+    valid = valid.bool()
+    cells = valid[:, None].to(distance.dtype)  # [B, 1, N, T]
+    counts = valid.sum(-1)  # [B, N]
+    ade = (distance * cells).sum(-1) / counts.clamp(min=1)[:, None]  # [B, K, N]
+    steps = torch.arange(valid.shape[-1], device=valid.device)
+    last = torch.where(valid, steps, -1).amax(-1).clamp(min=0)  # [B, N]
+    fde = distance.gather(-1, last[:, None, :, None].expand(-1, distance.shape[1], -1, 1)).squeeze(-1)  # [B, K, N]
+    max_error = distance.masked_fill(~valid[:, None], 0.0).amax(-1)  # [B, K, N]
+    return ade, fde, max_error, counts > 0
+
+
+def selected_agents(has_valid: torch.Tensor, agent_mask: torch.Tensor | None) -> torch.Tensor:
+    """[B, N] agents to score: selected by ``agent_mask`` (all when None) and with a valid future step."""
+    return has_valid if agent_mask is None else has_valid & agent_mask.bool()
+
+
+def _match_agents(
+    prediction: torch.Tensor,
+    probability: torch.Tensor | None,
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    agent_mask: torch.Tensor | None,
+) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """An ego prediction (N = 1) is scored against the focal row 0 of the targets."""
+    decoded = prediction.shape[2]
+    if target.shape[1] == decoded:
+        return probability, target, valid, agent_mask
+    if decoded != 1:
+        raise ValueError(f"prediction has {decoded} agents, target {target.shape[1]}")
+    if probability is not None and probability.ndim == 3:
+        probability = probability[:, :1]
+    return probability, target[:, :1], valid[:, :1], None if agent_mask is None else agent_mask[:, :1]
+
+
+class _DisplacementMetric(Metric):
+    """Mean of a per-agent value over the scored agents; subclasses say what the value is."""
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(self, k: int = 6, convention: Convention = "argoverse", miss_threshold: float = 2.0, **kwargs):
+        super().__init__(**kwargs)
+        if convention not in ("argoverse", "nuscenes"):
+            raise ValueError(f"convention must be 'argoverse' or 'nuscenes', got {convention!r}")
+        self.k = k
+        self.convention: Convention = convention
+        self.miss_threshold = miss_threshold
+        self.add_state("total", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("count", default=torch.tensor(0, dtype=torch.int64), dist_reduce_fx="sum")
+
+    def update(
+        self,
+        prediction: torch.Tensor,
+        probability: torch.Tensor | None,
+        target: torch.Tensor,
+        valid: torch.Tensor,
+        agent_mask: torch.Tensor | None = None,
+    ) -> None:
+        probability, target, valid, agent_mask = _match_agents(prediction, probability, target, valid, agent_mask)
+        prediction, probability = top_k_modes(prediction, probability, self.k)  # [B, k, N, T, 2], [B, N, k]
+        ade, fde, max_error, has_valid = displacement_errors(prediction, target, valid)  # [B, k, N]
+        value, scored = self._values(ade, fde, max_error, probability, selected_agents(has_valid, agent_mask))
+        self.total += value[scored].double().sum()
+        self.count += scored.sum()
+
+    def _values(
+        self, ade: torch.Tensor, fde: torch.Tensor, max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def _best_by_fde(self, fde: torch.Tensor) -> torch.Tensor:
+        return fde.argmin(dim=1, keepdim=True)  # [B, 1, N], first minimum in probability order
+
+    def compute(self) -> torch.Tensor:
+        if self.count == 0:
+            return torch.tensor(float("nan"))
+        return (self.total / self.count).float()
+
+
+class MinADE(_DisplacementMetric):
+    """minADE_K (metres): argoverse - ADE of the min-FDE mode; nuscenes - min over modes of ADE."""
+
+    def _values(self, ade, fde, max_error, probability, scored):
+        if self.convention == "argoverse":
+            return ade.gather(1, self._best_by_fde(fde)).squeeze(1), scored  # [B, N]
+        return ade.amin(dim=1), scored
+
+
+class MinFDE(_DisplacementMetric):
+    """minFDE_K (metres): min over the top-K modes of the error at the last valid step."""
+
+    def _values(self, ade, fde, max_error, probability, scored):
+        return fde.amin(dim=1), scored  # [B, N]
+
+
+class MissRate(_DisplacementMetric):
+    """MR_K: argoverse - minFDE > threshold; nuscenes - every top-K mode has max error >= threshold."""
+
+    higher_is_better = False
+
+    def _values(self, ade, fde, max_error, probability, scored):
+        if self.convention == "argoverse":
+            return (fde.amin(dim=1) > self.miss_threshold).double(), scored  # [B, N]
+        return (max_error.amin(dim=1) >= self.miss_threshold).double(), scored
+
+
+class BrierMinFDE(_DisplacementMetric):
+    """brier-minFDE_K (metres): minFDE + (1 - p)^2, p the renormalised top-K probability of the min-FDE mode."""
+
+    def _values(self, ade, fde, max_error, probability, scored):
+        best = self._best_by_fde(fde)  # [B, 1, N]
+        best_probability = probability.gather(-1, best.permute(0, 2, 1)).squeeze(-1)  # [B, N]
+        return fde.gather(1, best).squeeze(1) + (1.0 - best_probability) ** 2, scored
+
+
+class _JointDisplacementMetric(_DisplacementMetric):
+    """Scene-level: one mode for all scored agents of a scene; averages over scenes with a scored agent.
+
+    Per mode, ADE_k and FDE_k are the means over the scene's scored agents (Argoverse 2 multi-world
+    avgMinADE / avgMinFDE). ``probability`` must be one distribution per scene [B, K].
+    """
+
+    def update(
+        self,
+        prediction: torch.Tensor,
+        probability: torch.Tensor | None,
+        target: torch.Tensor,
+        valid: torch.Tensor,
+        agent_mask: torch.Tensor | None = None,
+    ) -> None:
+        if probability is not None and probability.ndim != 2:
+            raise ValueError(f"joint metrics need one mode distribution per scene [B, K], got {tuple(probability.shape)}")
+        prediction, _ = top_k_modes(prediction, probability, self.k)  # [B, k, N, T, 2]
+        ade, fde, _, has_valid = displacement_errors(prediction, target, valid)  # [B, k, N]
+        scored = selected_agents(has_valid, agent_mask)  # [B, N]
+        weight = scored[:, None].to(ade.dtype)  # [B, 1, N]
+        agents = weight.sum(-1).clamp(min=1)  # [B, 1]
+        scene_ade = (ade * weight).sum(-1) / agents  # [B, k]
+        scene_fde = (fde * weight).sum(-1) / agents  # [B, k]
+        value = self._scene_value(scene_ade, scene_fde)  # [B]
+        scenes = scored.any(-1)  # [B]
+        self.total += value[scenes].double().sum()
+        self.count += scenes.sum()
+
+    def _scene_value(self, scene_ade: torch.Tensor, scene_fde: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class JointMinADE(_JointDisplacementMetric):
+    """Scene-level minADE_K: argoverse - the mean ADE of the mode with least mean FDE; nuscenes - min over modes."""
+
+    def _scene_value(self, scene_ade, scene_fde):
+        if self.convention == "argoverse":
+            return scene_ade.gather(1, scene_fde.argmin(dim=1, keepdim=True)).squeeze(1)
+        return scene_ade.amin(dim=1)
+
+
+class JointMinFDE(_JointDisplacementMetric):
+    """Scene-level minFDE_K: min over modes of the mean FDE of the scene's scored agents."""
+
+    def _scene_value(self, scene_ade, scene_fde):
+        return scene_fde.amin(dim=1)
+
+
+def motion_metrics(k: int = 6, convention: Convention = "argoverse", joint: bool = False, miss_threshold: float = 2.0) -> dict[str, Metric]:
+    """The usual set, named ``min_ade``, ``min_fde``, ``mr``, ``brier_min_fde`` (+ ``joint_min_ade`` / ``joint_min_fde``)."""
+    metrics: dict[str, Metric] = {
+        "min_ade": MinADE(k, convention, miss_threshold),
+        "min_fde": MinFDE(k, convention, miss_threshold),
+        "mr": MissRate(k, convention, miss_threshold),
+        "brier_min_fde": BrierMinFDE(k, convention, miss_threshold),
+    }
+    if joint:
+        metrics["joint_min_ade"] = JointMinADE(k, convention, miss_threshold)
+        metrics["joint_min_fde"] = JointMinFDE(k, convention, miss_threshold)
+    return metrics

@@ -1,0 +1,368 @@
+"""AutoBot backbones (Girgis et al., ICLR 2022, "Latent Variable Sequential Set Transformers").
+
+Written from the paper for random-mask pretraining: the input grid covers history *and* future
+(T = history_steps + future_steps) with hidden cells zeroed, and the decoder reconstructs all T
+steps of every agent; pretraining scores the masked cells, fine-tuning the future cells (the loss
+target mask decides, the model does not know the task).
+
+Layout of the parameters (a fine-tuning model takes the first two by prefix):
+
+* ``encoder.``      agents: embedding, then axial blocks of temporal attention (along each track)
+                    and social attention (across agents at each step).
+* ``map_encoder.``  polylines: per-point MLP, max-pool per polyline, once per scene.
+* ``decoder.``      K learned mode seeds decoded for all T steps, with temporal attention, cross-
+                    attention to the agent's encoded track and to the map, social attention across
+                    agents (joint); bivariate Gaussian per step; mode probabilities from K learned
+                    queries attending to the encoded scene.
+
+Modes are folded into the batch dimension; decoder activations are laid out [B, N, K, T, D] so the
+temporal, context and map attentions are plain views and only social attention needs a transpose.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rmp.models.layers import (
+    MLP,
+    CrossAttentionLayer,
+    FeedForwardLayer,
+    SelfAttentionBlock,
+    SelfAttentionLayer,
+    SinusoidalEncoding,
+)
+from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType, PolylineType
+
+# x, y, cos heading, sin heading, vx, vy, length, width, shown flag
+AGENT_INPUT_FEATURES = 9
+# x, y, direction to the next point (dx, dy), valid flag
+MAP_POINT_FEATURES = 5
+
+
+def _type_index(types: torch.Tensor, num_types: int) -> torch.Tensor:
+    """Agent / polyline types with -1 padding -> embedding rows (padding is the last row)."""
+    return torch.where((types >= 0) & (types < num_types), types, num_types)
+
+
+class AgentEncoder(nn.Module):
+    """Embeds every shown cell and runs axial (temporal, then social) attention blocks.
+
+    ``forward(input_states [B, N, T, F], shown [B, N, T], agent_type [B, N], agent_mask [B, N])``
+    returns the encoded cells [B, N, T, D]. Keys are restricted to shown cells of real agents; a
+    query always sees itself, so agents with no shown cell stay finite.
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int = 128,
+        num_blocks: int = 2,
+        num_heads: int = 16,
+        feedforward_dim: int = 384,
+        dropout: float = 0.1,
+        num_agent_types: int = len(AgentType),
+        max_steps: int = 256,
+        position_scale: float = 10.0,
+        velocity_scale: float = 10.0,
+        size_scale: float = 5.0,
+    ):
+        super().__init__()
+        self.num_agent_types = num_agent_types
+        self.position_scale = position_scale
+        self.velocity_scale = velocity_scale
+        self.size_scale = size_scale
+        self.input_projection = nn.Linear(AGENT_INPUT_FEATURES, hidden_dim)
+        self.type_embedding = nn.Embedding(num_agent_types + 1, hidden_dim)
+        self.time_encoding = SinusoidalEncoding(hidden_dim, max_steps)
+        self.temporal_blocks = nn.ModuleList(
+            SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) for _ in range(num_blocks)
+        )
+        self.social_blocks = nn.ModuleList(
+            SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) for _ in range(num_blocks)
+        )
+
+    def features(self, input_states: torch.Tensor, shown: torch.Tensor) -> torch.Tensor:
+        """[B, N, T, F] states (FEATURES order) -> [B, N, T, 9] scaled inputs, zero where hidden."""
+        flag = shown.to(input_states.dtype)  # [B, N, T]
+        heading = input_states[..., HEADING]
+        features = torch.stack(
+            [
+                input_states[..., X] / self.position_scale,
+                input_states[..., Y] / self.position_scale,
+                torch.cos(heading),
+                torch.sin(heading),
+                input_states[..., VX] / self.velocity_scale,
+                input_states[..., VY] / self.velocity_scale,
+                input_states[..., LENGTH] / self.size_scale,
+                input_states[..., WIDTH] / self.size_scale,
+                torch.ones_like(heading),
+            ],
+            dim=-1,
+        )  # [B, N, T, 9]
+        return features * flag[..., None]
+
+    def forward(
+        self, input_states: torch.Tensor, shown: torch.Tensor, agent_type: torch.Tensor, agent_mask: torch.Tensor
+    ) -> torch.Tensor:
+        batch, agents, steps, _ = input_states.shape
+        shown = shown & agent_mask[:, :, None]  # [B, N, T]
+        x = self.input_projection(self.features(input_states, shown))  # [B, N, T, D]
+        x = x + self.type_embedding(_type_index(agent_type, self.num_agent_types))[:, :, None]
+        x = x + self.time_encoding(steps)  # [B, N, T, D]
+        dim = x.shape[-1]
+        temporal_keys = shown.reshape(batch * agents, steps)  # [B * N, T]
+        social_keys = shown.transpose(1, 2).reshape(batch * steps, agents)  # [B * T, N]
+        for temporal, social in zip(self.temporal_blocks, self.social_blocks):
+            x = temporal(x.reshape(batch * agents, steps, dim), temporal_keys)  # [B * N, T, D]
+            x = x.view(batch, agents, steps, dim).transpose(1, 2).reshape(batch * steps, agents, dim)  # [B * T, N, D]
+            x = social(x, social_keys)  # [B * T, N, D]
+            x = x.view(batch, steps, agents, dim).transpose(1, 2)  # [B, N, T, D]
+        return x.contiguous()  # [B, N, T, D]
+
+
+class MapEncoder(nn.Module):
+    """Polylines -> one vector each: per-point MLP, max-pool over valid points, type embedding, FFN.
+
+    ``forward(map_points [B, S, P, 2], map_valid [B, S, P], map_type [B, S])`` returns features
+    [B, S, D] and the polyline mask [B, S] (some valid point). Runs once per scene.
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int = 128,
+        feedforward_dim: int = 384,
+        dropout: float = 0.1,
+        num_polyline_types: int = len(PolylineType),
+        position_scale: float = 10.0,
+    ):
+        super().__init__()
+        self.num_polyline_types = num_polyline_types
+        self.position_scale = position_scale
+        self.point_mlp = MLP(MAP_POINT_FEATURES, (hidden_dim,), hidden_dim, norm=True)
+        self.type_embedding = nn.Embedding(num_polyline_types + 1, hidden_dim)
+        self.norm = nn.LayerNorm(hidden_dim)
+        self.feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
+
+    def forward(
+        self, map_points: torch.Tensor, map_valid: torch.Tensor, map_type: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        valid = map_valid[..., None].to(map_points.dtype)  # [B, S, P, 1]
+        points = map_points / self.position_scale * valid  # [B, S, P, 2]
+        step_valid = valid[:, :, 1:] * valid[:, :, :-1]  # [B, S, P - 1, 1]
+        direction = F.pad((points[:, :, 1:] - points[:, :, :-1]) * step_valid, (0, 0, 0, 1))  # [B, S, P, 2]
+        x = self.point_mlp(torch.cat([points, direction, valid], dim=-1))  # [B, S, P, D]
+        x = x.masked_fill(~map_valid[..., None], float("-inf")).amax(dim=2)  # [B, S, D]
+        polyline_mask = map_valid.any(dim=-1)  # [B, S]
+        x = torch.where(polyline_mask[..., None], x, torch.zeros((), dtype=x.dtype, device=x.device))
+        x = self.norm(x + self.type_embedding(_type_index(map_type, self.num_polyline_types)))  # [B, S, D]
+        return self.feed_forward(x), polyline_mask
+
+
+class DecoderBlock(nn.Module):
+    """One decoder block on [B, N, K, T, D]: temporal self-attention, cross-attention to the agent's
+    encoded track and to the map, FFN, then (``social``) attention across agents at each step and FFN."""
+
+    def __init__(self, hidden_dim: int, num_heads: int, feedforward_dim: int, dropout: float, social: bool):
+        super().__init__()
+        self.temporal = SelfAttentionLayer(hidden_dim, num_heads, dropout)
+        self.context = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.map = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
+        self.social = SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) if social else None
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor,
+        context_mask: torch.Tensor,
+        map_features: torch.Tensor,
+        map_mask: torch.Tensor,
+        agent_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        batch, agents, modes, steps, dim = x.shape
+        x = self.temporal(x.reshape(batch * agents * modes, steps, dim))  # [B * N * K, T, D]
+        x = self.context(x.view(batch * agents, modes * steps, dim), context, context_mask)  # [B * N, K * T, D]
+        x = self.map(x.view(batch, agents * modes * steps, dim), map_features, map_mask)  # [B, N * K * T, D]
+        x = self.feed_forward(x).view(batch, agents, modes, steps, dim)
+        if self.social is None:
+            return x
+        y = x.permute(0, 2, 3, 1, 4).reshape(batch * modes * steps, agents, dim)  # [B * K * T, N, D]
+        keys = agent_mask[:, None, None, :].expand(batch, modes, steps, agents).reshape(-1, agents)  # [B * K * T, N]
+        y = self.social(y, keys)  # [B * K * T, N, D]
+        return y.view(batch, modes, steps, agents, dim).permute(0, 3, 1, 2, 4)  # [B, N, K, T, D]
+
+
+class AutoBotDecoder(nn.Module):
+    """K mode seeds -> per-step bivariate Gaussians for every decoded agent, and K mode logits.
+
+    ``forward`` takes the encoded tracks of the decoded agents ``context`` [B, N', T, D] with their
+    ``context_mask`` (shown cells) [B, N', T], ``agent_type`` / ``agent_mask`` [B, N'], the map
+    (``map_features`` [B, S, D], ``map_mask`` [B, S]) and the memory the mode queries attend to
+    (``scene`` [B, M, D], ``scene_mask`` [B, M]).
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int = 128,
+        num_blocks: int = 2,
+        num_heads: int = 16,
+        feedforward_dim: int = 384,
+        dropout: float = 0.1,
+        num_modes: int = 6,
+        num_agent_types: int = len(AgentType),
+        max_steps: int = 256,
+        social: bool = True,
+        position_scale: float = 10.0,
+        min_scale: float = 0.01,
+        max_correlation: float = 0.95,
+    ):
+        super().__init__()
+        self.num_agent_types = num_agent_types
+        self.position_scale = position_scale
+        self.min_scale = min_scale
+        self.max_correlation = max_correlation
+        self.mode_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
+        self.type_embedding = nn.Embedding(num_agent_types + 1, hidden_dim)
+        self.time_encoding = SinusoidalEncoding(hidden_dim, max_steps)
+        self.blocks = nn.ModuleList(
+            DecoderBlock(hidden_dim, num_heads, feedforward_dim, dropout, social) for _ in range(num_blocks)
+        )
+        self.output = MLP(hidden_dim, (hidden_dim,), 5)
+        self.probability_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
+        self.probability_attention = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.probability_feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
+        self.probability_output = nn.Linear(hidden_dim, 1)
+
+    def forward(
+        self,
+        context: torch.Tensor,
+        context_mask: torch.Tensor,
+        agent_type: torch.Tensor,
+        agent_mask: torch.Tensor,
+        map_features: torch.Tensor,
+        map_mask: torch.Tensor,
+        scene: torch.Tensor,
+        scene_mask: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        batch, agents, steps, dim = context.shape
+        modes = self.mode_seeds.shape[0]
+        type_embedding = self.type_embedding(_type_index(agent_type, self.num_agent_types))  # [B, N, D]
+        x = (
+            type_embedding[:, :, None, None]
+            + self.mode_seeds[None, None, :, None]
+            + self.time_encoding(steps)[None, None, None]
+        )  # [B, N, K, T, D]
+        context = context.reshape(batch * agents, steps, dim)  # [B * N, T, D]
+        context_mask = context_mask.reshape(batch * agents, steps)  # [B * N, T]
+        for block in self.blocks:
+            x = block(x, context, context_mask, map_features, map_mask, agent_mask)  # [B, N, K, T, D]
+        raw = self.output(x).permute(0, 2, 1, 3, 4)  # [B, K, N, T, 5]
+        loc = raw[..., 0:2] * self.position_scale  # [B, K, N, T, 2], metres
+        scale = F.softplus(raw[..., 2:4]) * self.position_scale + self.min_scale  # [B, K, N, T, 2], metres
+        rho = torch.tanh(raw[..., 4]) * self.max_correlation  # [B, K, N, T]
+
+        queries = self.probability_seeds.expand(batch, modes, dim)  # [B, K, D]
+        queries = self.probability_attention(queries, scene, scene_mask)  # [B, K, D]
+        mode_logits = self.probability_output(self.probability_feed_forward(queries)).squeeze(-1)  # [B, K]
+        return {"loc": loc, "scale": scale, "rho": rho, "mode_logits": mode_logits}
+
+
+class AutoBot(nn.Module):
+    """AutoBot-Joint (``joint=True``: all agents, scene-level modes) or AutoBot-Ego (the focal agent, row 0).
+
+    ``forward(batch)`` reads ``input_states`` [B, N, T, F] (FEATURES order, zero where hidden),
+    ``shown`` [B, N, T] bool, ``agent_mask`` [B, N], ``agent_type`` [B, N] (-1 padding),
+    ``map_points`` [B, S, P, 2], ``map_valid`` [B, S, P], ``map_type`` [B, S] and returns, for
+    N' = N (joint) or 1 (ego) decoded agents and all T steps, in scene-frame metres:
+
+    * ``loc``   [B, K, N', T, 2]  Gaussian means
+    * ``scale`` [B, K, N', T, 2]  standard deviations (> 0)
+    * ``rho``   [B, K, N', T]     correlations in (-max_correlation, max_correlation)
+    * ``mode_logits`` [B, K]      unnormalised mode log-probabilities (scene-level for joint)
+    """
+
+    encoder_prefixes: tuple[str, ...] = ("encoder.", "map_encoder.")
+
+    def __init__(
+        self,
+        joint: bool = True,
+        hidden_dim: int = 128,
+        num_encoder_blocks: int = 2,
+        num_decoder_blocks: int = 2,
+        num_heads: int = 16,
+        feedforward_dim: int = 384,
+        dropout: float = 0.1,
+        num_modes: int = 6,
+        num_agent_types: int = len(AgentType),
+        num_polyline_types: int = len(PolylineType),
+        max_steps: int = 256,
+        position_scale: float = 10.0,
+        velocity_scale: float = 10.0,
+        size_scale: float = 5.0,
+        min_scale: float = 0.01,
+        max_correlation: float = 0.95,
+    ):
+        super().__init__()
+        self.joint = joint
+        self.num_modes = num_modes
+        self.encoder = AgentEncoder(
+            hidden_dim, num_encoder_blocks, num_heads, feedforward_dim, dropout, num_agent_types, max_steps,
+            position_scale, velocity_scale, size_scale,
+        )  # fmt: skip
+        self.map_encoder = MapEncoder(hidden_dim, feedforward_dim, dropout, num_polyline_types, position_scale)
+        self.decoder = AutoBotDecoder(
+            hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
+            max_steps, joint, position_scale, min_scale, max_correlation,
+        )  # fmt: skip
+
+    def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        input_states, shown, agent_mask, agent_type = _check_inputs(batch)
+        context = self.encoder(input_states, shown, agent_type, agent_mask)  # [B, N, T, D]
+        map_features, map_mask = self.map_encoder(batch["map_points"], batch["map_valid"], batch["map_type"])
+        shown = shown & agent_mask[:, :, None]  # [B, N, T]
+        batch_size, _, _, dim = context.shape
+        if self.joint:
+            decoded = slice(None)
+            scene, scene_mask = context.reshape(batch_size, -1, dim), shown.reshape(batch_size, -1)  # [B, N * T, D]
+        else:  # the focal agent is row 0 (see rmp.data.loader)
+            decoded = slice(0, 1)
+            scene, scene_mask = context[:, 0], shown[:, 0]  # [B, T, D]
+        return self.decoder(
+            context[:, decoded], shown[:, decoded], agent_type[:, decoded], agent_mask[:, decoded],
+            map_features, map_mask, scene, scene_mask,
+        )  # fmt: skip
+
+
+class AutoBotJoint(AutoBot):
+    """AutoBot-Joint: decodes every agent with scene-level modes."""
+
+    def __init__(self, **config):
+        super().__init__(joint=True, **config)
+
+
+class AutoBotEgo(AutoBot):
+    """AutoBot-Ego: decodes the focal agent (row 0) only; social attention in the encoder only."""
+
+    def __init__(self, **config):
+        super().__init__(joint=False, **config)
+
+
+def _check_inputs(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The agent tensors of a batch, with a clear error when one is missing or misshapen."""
+    missing = [key for key in ("input_states", "shown", "agent_mask", "agent_type", "map_points", "map_valid", "map_type") if key not in batch]
+    if missing:
+        raise KeyError(f"AutoBot needs batch keys {missing} (input_states / shown come from rmp.masking)")
+    input_states, shown = batch["input_states"], batch["shown"]
+    agent_mask, agent_type = batch["agent_mask"], batch["agent_type"]
+    if input_states.ndim != 4 or input_states.shape[-1] != NUM_FEATURES:
+        raise ValueError(f"input_states has shape {tuple(input_states.shape)}, expected [B, N, T, {NUM_FEATURES}]")
+    if shown.shape != input_states.shape[:3]:
+        raise ValueError(f"shown has shape {tuple(shown.shape)}, expected {tuple(input_states.shape[:3])}")
+    if agent_mask.shape != input_states.shape[:2] or agent_type.shape != input_states.shape[:2]:
+        raise ValueError(
+            f"agent_mask {tuple(agent_mask.shape)} / agent_type {tuple(agent_type.shape)} do not match [B, N] = {tuple(input_states.shape[:2])}"
+        )
+    return input_states, shown.bool(), agent_mask.bool(), agent_type

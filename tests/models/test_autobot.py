@@ -1,0 +1,176 @@
+"""AutoBot-Joint / AutoBot-Ego: output contract, masking safety, parameter layout, a tiny overfit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rmp.data.synthetic import random_scenario
+from rmp.losses import AutoBotLoss
+from rmp.models import AutoBot, create_model, list_models
+from rmp.models.layers import SelfAttention
+from rmp.scenario import normalize
+
+TINY = dict(hidden_dim=32, num_encoder_blocks=1, num_decoder_blocks=1, num_heads=4, feedforward_dim=64, dropout=0.0)
+
+
+def make_batch(
+    batch_size: int = 2,
+    num_agents: int = 4,
+    history_steps: int = 5,
+    future_steps: int = 6,
+    num_polylines: int = 5,
+    points: int = 4,
+    seed: int = 0,
+    shown_fraction: float = 0.6,
+) -> dict[str, torch.Tensor]:
+    """A batch in the loader's format plus a random ``shown`` mask and the ``input_states`` it leaves."""
+    scenarios = [
+        normalize(random_scenario(seed + i, num_agents, history_steps, future_steps, num_polylines=num_polylines, points=points))
+        for i in range(batch_size)
+    ]
+    states = torch.from_numpy(np.stack([s.states for s in scenarios]))
+    valid = torch.from_numpy(np.stack([s.valid for s in scenarios]))
+    generator = torch.Generator().manual_seed(seed)
+    shown = valid & (torch.rand(valid.shape, generator=generator) < shown_fraction)
+    shown[:, 0, history_steps - 1] = valid[:, 0, history_steps - 1]
+    return {
+        "agent_states": states,
+        "agent_valid": valid,
+        "agent_mask": valid.any(-1),
+        "agent_type": torch.from_numpy(np.stack([s.agent_type for s in scenarios])).long(),
+        "map_points": torch.from_numpy(np.stack([s.map_points for s in scenarios])),
+        "map_valid": torch.from_numpy(np.stack([s.map_valid for s in scenarios])),
+        "map_type": torch.from_numpy(np.stack([s.map_type for s in scenarios])).long(),
+        "shown": shown,
+        "input_states": states * shown[..., None],
+    }
+
+
+def _assert_contract(output: dict[str, torch.Tensor], batch: int, modes: int, agents: int, steps: int) -> None:
+    assert output["loc"].shape == (batch, modes, agents, steps, 2)
+    assert output["scale"].shape == (batch, modes, agents, steps, 2)
+    assert output["rho"].shape == (batch, modes, agents, steps)
+    assert output["mode_logits"].shape == (batch, modes)
+    for value in output.values():
+        assert torch.isfinite(value).all()
+    assert (output["scale"] > 0).all()
+    assert (output["rho"].abs() < 1).all()
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+@pytest.mark.parametrize("num_agents,num_modes,history_steps,future_steps", [(1, 1, 3, 4), (3, 2, 5, 7), (5, 6, 2, 1)])
+def test_output_shapes(name: str, num_agents: int, num_modes: int, history_steps: int, future_steps: int) -> None:
+    model = create_model(name, num_modes=num_modes, **TINY)
+    batch = make_batch(2, num_agents, history_steps, future_steps, seed=num_agents)
+    output = model(batch)
+    decoded = num_agents if name == "autobot_joint" else 1
+    _assert_contract(output, 2, num_modes, decoded, history_steps + future_steps)
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+def test_unshown_padded_agents_and_empty_map_are_finite(name: str) -> None:
+    model = create_model(name, num_modes=3, **TINY)
+    batch = make_batch(3, 4, 4, 4)
+    batch["shown"][0, 1] = False  # a real agent never shown (no valid history either)
+    batch["shown"][1] = False  # a scene where nothing is shown
+    for key in ("agent_mask", "agent_valid", "shown"):
+        batch[key][2, 3] = False  # a padding row
+    batch["agent_type"][2, 3] = -1
+    batch["map_valid"][2] = False  # no map at all
+    batch["map_type"][2] = -1
+    batch["input_states"] = batch["agent_states"] * batch["shown"][..., None]
+    output = model(batch)
+    _assert_contract(output, 3, 3, 4 if name == "autobot_joint" else 1, 8)
+    sum(value.sum() for value in output.values()).backward()
+    for parameter in model.parameters():
+        assert parameter.grad is None or torch.isfinite(parameter.grad).all()
+
+
+def test_hidden_cells_do_not_leak() -> None:
+    model = create_model("autobot_joint", num_modes=2, **TINY).eval()
+    batch = make_batch(2, 3, 4, 4)
+    reference = model(batch)
+    changed = dict(batch)
+    noise = torch.randn_like(batch["agent_states"]) * 50
+    changed["input_states"] = torch.where(batch["shown"][..., None], batch["input_states"], noise)
+    output = model(changed)
+    for key in reference:
+        torch.testing.assert_close(output[key], reference[key])
+
+
+def test_padding_rows_do_not_change_real_agents() -> None:
+    model = create_model("autobot_joint", num_modes=2, **TINY).eval()
+    batch = make_batch(2, 3, 4, 4)
+    padded = {}
+    for key, value in batch.items():
+        if value.ndim >= 2 and value.shape[1] == 3 and key.startswith(("agent", "input", "shown")):
+            fill = -1 if key == "agent_type" else 0
+            value = torch.cat([value, torch.full_like(value[:, :1], fill)], dim=1)
+        padded[key] = value
+    reference, output = model(batch), model(padded)
+    torch.testing.assert_close(output["loc"][:, :, :3], reference["loc"], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(output["mode_logits"], reference["mode_logits"], rtol=1e-4, atol=1e-4)
+
+
+def test_packed_self_attention_matches_unpacked() -> None:
+    torch.manual_seed(0)
+    packed = SelfAttention(16, 4, pack_length=32)
+    plain = SelfAttention(16, 4, pack_length=0)
+    plain.load_state_dict(packed.state_dict())
+    x = torch.randn(13, 5, 16)  # 13 sequences: not a multiple of the pack size
+    keys = torch.rand(13, 5) > 0.5
+    keys[0] = False  # no key at all: each query still sees itself
+    torch.testing.assert_close(packed(x, keys), plain(x, keys), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(packed(x), plain(x), rtol=1e-5, atol=1e-5)
+
+
+def test_parameter_prefixes_and_registry() -> None:
+    assert {"autobot_joint", "autobot_ego"} <= set(list_models())
+    model = create_model("autobot_joint")
+    assert isinstance(model, AutoBot) and model.joint
+    assert model.encoder_prefixes == ("encoder.", "map_encoder.")
+    names = [name for name, _ in model.named_parameters()]
+    assert all(name.startswith(("encoder.", "map_encoder.", "decoder.")) for name in names)
+    ego = create_model("autobot_ego")
+    encoder_state = {k: v for k, v in model.state_dict().items() if k.startswith(model.encoder_prefixes)}
+    missing, unexpected = ego.load_state_dict(encoder_state, strict=False)
+    assert not unexpected and all(name.startswith("decoder.") for name in missing)
+    with pytest.raises(KeyError, match="unknown model"):
+        create_model("autobot_nope")
+
+
+def test_bad_inputs_raise_clear_errors() -> None:
+    model = create_model("autobot_joint", **TINY)
+    batch = make_batch()
+    with pytest.raises(KeyError, match="shown"):
+        model({k: v for k, v in batch.items() if k != "shown"})
+    with pytest.raises(ValueError, match="input_states"):
+        model({**batch, "input_states": batch["input_states"][..., :5]})
+
+
+def test_tiny_batch_overfits() -> None:
+    torch.manual_seed(0)
+    model = create_model("autobot_joint", num_modes=2, **TINY)
+    batch = make_batch(2, 3, 4, 6, num_polylines=4, points=4, shown_fraction=0.5)
+    target_mask = batch["agent_valid"] & ~batch["shown"]  # reconstruct what is hidden
+    loss_fn = AutoBotLoss()
+    steps = 300
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=3e-3, total_steps=steps, pct_start=0.1)
+    losses = []
+    for _ in range(steps):
+        terms = loss_fn(model(batch), batch["agent_states"][..., :2], target_mask)
+        optimizer.zero_grad()
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # the summed NLL has sharp spikes
+        optimizer.step()
+        schedule.step()
+        losses.append(terms["total"].item())
+    with torch.no_grad():
+        output = model.eval()(batch)
+    distance = torch.linalg.vector_norm(output["loc"] - batch["agent_states"][:, None, ..., :2], dim=-1)  # [B, K, N, T]
+    ade = (distance * target_mask[:, None]).sum((2, 3)) / target_mask[:, None].sum((2, 3))  # [B, K]
+    assert losses[-1] < losses[0] - 0.5 * abs(losses[0])
+    assert ade.amin(dim=1).max() < 0.35, ade  # metres; the tracks span tens of metres

@@ -1,0 +1,129 @@
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import reader_fixtures as F
+from reader_checks import round_trip, segment_distance
+
+from rmp.data.readers import ReaderError, convert_dataset
+from rmp.data.readers import argoverse2 as av2
+from rmp.scenario import DEFAULT_SIZE, HEADING, LENGTH, VX, VY, X, Y, AgentType, PolylineType
+
+
+@pytest.fixture()
+def root(tmp_path):
+    F.write_av2_scenario(tmp_path / "train", "s1")
+    F.write_av2_scenario(tmp_path / "train", "s2")
+    F.write_av2_scenario(tmp_path / "test", "t1", test=True)
+    return tmp_path
+
+
+def test_values_and_roles(root):
+    scenario = av2.read_scenario(root / "train/s1").validate()
+    assert scenario.states.shape == (5, 110, 7)
+    assert (scenario.history_steps, scenario.future_steps, scenario.time_step) == (50, 60, 0.1)
+    ids = list(scenario.track_ids)
+    assert ids[scenario.ego_index] == "AV" and ids[scenario.focal_index] == "1001"
+    assert scenario.scored.tolist() == [False, True, True, False, False]
+    assert scenario.agent_type.tolist() == [AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN,
+                                            AgentType.CYCLIST, AgentType.OTHER]
+    focal = scenario.states[scenario.focal_index]
+    assert focal[70, X] == pytest.approx(110.0 + 6.0 * 7.0) and focal[70, Y] == pytest.approx(54.0 + 2.0 * 7.0)
+    assert np.allclose(focal[:, HEADING], math.atan2(2.0, 6.0)) and np.allclose(focal[:, [VX, VY]], [6.0, 2.0])
+    ped = scenario.states[2]
+    assert ped[0, LENGTH] == pytest.approx(DEFAULT_SIZE[AgentType.PEDESTRIAN][0])
+
+
+def test_partial_tracks(root):
+    scenario = av2.read_scenario(root / "train/s1")
+    cyclist = scenario.valid[3]
+    assert cyclist[10:81].all() and not cyclist[:10].any() and not cyclist[81:].any()
+    assert scenario.valid[4].sum() == 5
+
+
+def test_map(root):
+    scenario = av2.read_scenario(root / "train/s1")
+    kinds = scenario.map_type.tolist()
+    assert kinds.count(PolylineType.LANE_CENTERLINE) == 2
+    assert kinds.count(PolylineType.LANE_BOUNDARY) == 4
+    assert kinds.count(PolylineType.ROAD_EDGE) == 1 and kinds.count(PolylineType.CROSSWALK) == 1
+    lane = scenario.map_points[kinds.index(PolylineType.LANE_CENTERLINE)][scenario.map_valid[kinds.index(0)]]
+    # straight lane between y=52 and y=48: 10 evenly spaced points on y=50 from x=80 to x=160
+    assert len(lane) == 10
+    np.testing.assert_allclose(lane[:, 1], 50.0, atol=1e-5)
+    np.testing.assert_allclose(lane[:, 0], np.linspace(80.0, 160.0, 10), atol=1e-4)
+    # curved lane: the midpoint of arcs of radius 20 and 24 lies near radius 22 (chords bend inwards)
+    curved = scenario.map_points[1][scenario.map_valid[1]] if kinds[1] == 0 else scenario.map_points[3][scenario.map_valid[3]]
+    radius = np.linalg.norm(curved - np.array([100.0, 80.0]), axis=1)
+    assert np.all(np.abs(radius - 22.0) < 0.5)
+    crossing = scenario.map_points[kinds.index(PolylineType.CROSSWALK)][scenario.map_valid[kinds.index(3)]]
+    assert segment_distance(np.array([[122.0, 40.0], [124.0, 50.0]]), [crossing]).max() < 1e-6
+
+
+def test_centerline_matches_definition():
+    left = np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [10.0, 1.0, 0.0]])
+    right = np.array([[0.0, -1.0, 0.0], [10.0, -1.0, 0.0]])
+    line = av2.centerline(left, right)
+    np.testing.assert_allclose(line[:, 0], np.linspace(0, 10, 10))
+    np.testing.assert_allclose(line[:, 1], 0.0, atol=1e-12)
+
+
+def test_test_split(root):
+    scenario = av2.read_scenario(root / "test/t1").validate()
+    assert scenario.valid[:, :50].any() and not scenario.valid[:, 50:].any()
+    assert av2.plan(root, "test").items[0].test
+
+
+def test_round_trip(root, tmp_path):
+    plan = av2.plan(root, "train")
+    scenario = av2.read_scenario(plan.items[0].path)
+    round_trip(tmp_path / "cache", plan.items[:1], plan.convert, scenario, source="argoverse2")
+
+
+def _rewrite(path, **changes):
+    table = pq.read_table(path)
+    for name, values in changes.items():
+        table = table.set_column(table.schema.get_field_index(name), name, pa.array(values))
+    pq.write_table(table, path)
+
+
+def test_bad_inputs(root):
+    path = root / "train/s1/scenario_s1.parquet"
+    n = pq.read_table(path).num_rows
+    _rewrite(path, position_x=[float("nan")] + [1.0] * (n - 1))
+    with pytest.raises(ReaderError, match="row 0: NaN"):
+        av2.read_scenario(path)
+    _rewrite(path, position_x=[1.0] * n, focal_track_id=["9999"] * n)
+    with pytest.raises(ReaderError, match="no focal agent"):
+        av2.read_scenario(path)
+    path.write_bytes(path.read_bytes()[: n // 2])
+    with pytest.raises(ReaderError, match="scenario_s1.parquet"):
+        av2.read_scenario(path)
+    path.write_bytes(b"garbage" * 100)
+    with pytest.raises(ReaderError, match="not a readable"):
+        av2.read_scenario(path)
+    pq.write_table(pa.table({"observed": [True], "x": [1.0]}), path)
+    with pytest.raises(ReaderError, match="not a readable"):
+        av2.read_scenario(path)
+
+
+def test_bad_maps(root):
+    map_path = root / "train/s2/log_map_archive_s2.json"
+    payload = json.loads(map_path.read_text())
+    payload["lane_segments"]["4000"]["left_lane_boundary"][0]["x"] = float("nan")
+    map_path.write_text(json.dumps(payload))
+    with pytest.raises(ReaderError, match="NaN"):
+        av2.read_scenario(root / "train/s2")
+    map_path.write_text('{"lane_segments": {')
+    with pytest.raises(ReaderError, match="not valid map JSON"):
+        av2.read_scenario(root / "train/s2")
+    map_path.unlink()
+    with pytest.raises(ReaderError, match="map file not found"):
+        av2.read_scenario(root / "train/s2")
+    summary = convert_dataset("argoverse2", root, root / "out", "train", progress=False)
+    assert summary.count == 1 and "s2" in summary.skipped[0]["item"]

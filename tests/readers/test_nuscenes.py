@@ -1,0 +1,116 @@
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import reader_fixtures as F
+from reader_checks import round_trip
+
+from rmp.data.readers import ReaderError, convert_dataset
+from rmp.data.readers import nuscenes as nusc
+from rmp.scenario import HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, PolylineType
+
+
+@pytest.fixture()
+def root(tmp_path):
+    nusc._tables.cache_clear()
+    nusc._map_index.cache_clear()
+    tokens = F.write_nuscenes(tmp_path)
+    return tmp_path, tokens
+
+
+def test_values_and_frames(root):
+    path, tokens = root
+    scenario = nusc.read_pair(path, tokens["pairs"][0]).validate()  # instance a at sample 6
+    assert (scenario.history_steps, scenario.future_steps, scenario.time_step) == (5, 12, 0.5)
+    focal = scenario.states[scenario.focal_index]
+    track = F.nuscenes_tracks()[0][0]
+    for step in range(17):
+        x, y = track.position(6 - 4 + step, 0.5)
+        assert focal[step, X] == pytest.approx(x, abs=1e-3) and focal[step, Y] == pytest.approx(y, abs=1e-3)
+    assert np.allclose(focal[:, HEADING], math.atan2(2, 4), atol=1e-5)
+    assert np.allclose(focal[1:, [VX, VY]], [4.0, 2.0], atol=1e-3)
+    assert np.allclose(focal[:, [LENGTH, WIDTH]], [4.6, 1.9])
+
+
+def test_roles_types_partial(root):
+    path, tokens = root
+    scenario = nusc.read_pair(path, tokens["pairs"][1])  # instance b (pedestrian, samples 3..15) at sample 8
+    ids = list(scenario.track_ids)
+    assert ids[scenario.focal_index] == tokens["instances"]["b"] == ids[scenario.ego_index]
+    assert scenario.scored.sum() == 1 and scenario.scored[scenario.focal_index]
+    kinds = dict(zip(ids, scenario.agent_type.tolist()))
+    assert kinds[tokens["instances"]["a"]] == AgentType.VEHICLE
+    assert kinds[tokens["instances"]["b"]] == AgentType.PEDESTRIAN
+    assert kinds[tokens["instances"]["c"]] == AgentType.CYCLIST
+    assert tokens["instances"]["d"] not in ids  # traffic cone dropped by default
+    valid_b = scenario.valid[scenario.focal_index]
+    assert valid_b[:12].all() and not valid_b[12:].any()  # samples 4..15 of 4..20; scene ends at 19
+    with_static = nusc.build_scenario(nusc._tables(str(path), "v1.0-mini"), tokens["instances"]["b"],
+                                      tokens["samples"][8], path, include_static=True)
+    assert tokens["instances"]["d"] in list(with_static.track_ids)
+
+
+def test_map(root):
+    path, tokens = root
+    scenario = nusc.read_pair(path, tokens["pairs"][0])
+    kinds = scenario.map_type.tolist()
+    assert kinds.count(PolylineType.LANE_CENTERLINE) == 1
+    assert kinds.count(PolylineType.LANE_BOUNDARY) == 2
+    assert kinds.count(PolylineType.ROAD_EDGE) == 1 and kinds.count(PolylineType.CROSSWALK) == 1
+    lane = scenario.map_points[kinds.index(0)][scenario.map_valid[kinds.index(0)]]
+    assert lane[0] == pytest.approx([380.0, 1100.0]) and lane[-1] == pytest.approx([430.0, 1110.0], abs=1e-4)
+    arc = lane[lane[:, 0] > 420.0]
+    np.testing.assert_allclose(np.linalg.norm(arc - [420.0, 1110.0], axis=1), 10.0, atol=1e-4)
+
+
+def test_splits_and_plan(root):
+    path, tokens = root
+    plan = nusc.plan(path, "mini_val")  # the fixture's scene is scene-0103, a mini_val scene
+    assert [f"{i.instance}_{i.sample}" for i in plan.items] == tokens["pairs"]
+    with pytest.raises(ReaderError, match="no prediction pairs"):
+        nusc.plan(path, "mini_train")
+    assert len(nusc.plan(path, "all").items) == 3
+    split_file = path / "splits.json"
+    split_file.write_text(json.dumps({"train": [f"other-{k}" for k in range(200)] + ["scene-0103"]}))
+    assert len(nusc.plan(path, "train", scene_split_file=split_file).items) == 3
+    with pytest.raises(ReaderError, match="no prediction pairs"):
+        nusc.plan(path, "train_val", scene_split_file=split_file)
+
+
+def test_round_trip(root, tmp_path):
+    path, _ = root
+    plan = nusc.plan(path, "mini_val")
+    scenario = next(iter(plan.convert(plan.items[0])))
+    round_trip(tmp_path / "cache", plan.items[:1], plan.convert, scenario, source="nuscenes", split="mini_val")
+
+
+def test_bad_inputs(root, tmp_path):
+    path, tokens = root
+    instance_a = tokens["instances"]["a"]
+    with pytest.raises(ReaderError, match="no focal agent"):
+        nusc.read_pair(path, f"{tokens['instances']['b']}_{tokens['samples'][1]}")  # b appears from sample 3
+    table = path / "v1.0-mini" / "sample_annotation.json"
+    rows = json.loads(table.read_text())
+    rows[3]["translation"][0] = float("nan")
+    table.write_text(json.dumps(rows))
+    nusc._tables.cache_clear()
+    with pytest.raises(ReaderError, match="record 3 .*NaN"):
+        nusc.read_pair(path, f"{instance_a}_{tokens['samples'][6]}")
+    table.write_text(json.dumps(rows)[:1000])
+    nusc._tables.cache_clear()
+    with pytest.raises(ReaderError, match="sample_annotation.json: not valid JSON"):
+        nusc.read_pair(path, f"{instance_a}_{tokens['samples'][6]}")
+
+
+def test_missing_map(root, tmp_path):
+    path, tokens = root
+    (path / "maps" / "expansion" / "singapore-onenorth.json").unlink()
+    with pytest.raises(ReaderError, match="map expansion not found"):
+        nusc.read_pair(path, tokens["pairs"][0])
+    scenario = nusc.read_pair(path, tokens["pairs"][0], require_map=False)
+    assert len(scenario.map_type) == 0
+    summary = convert_dataset("nuscenes", path, tmp_path / "out", "mini_val", progress=False)
+    assert summary.count == 0 and len(summary.skipped) == 3

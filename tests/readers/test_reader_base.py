@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rmp.data.readers import ReaderError, available_readers, get_reader, plan_dataset
+from rmp.data.readers.base import PolylineIndex, carry_forward, resample_count, resample_many
+
+
+def test_resample_many_matches_one_by_one():
+    rng = np.random.default_rng(0)
+    lines = [rng.normal(size=(k, 3)).cumsum(0) for k in (2, 3, 7, 1, 5)] + [np.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0]])]
+    for line, got in zip(lines, resample_many(lines, 10)):
+        np.testing.assert_allclose(got, resample_count(line, 10), atol=1e-9)
+
+
+def test_polyline_index_cuts_long_lines_and_queries():
+    long = np.stack([np.arange(300.0), np.zeros(300)], axis=1)
+    index = PolylineIndex([long, np.array([[1000.0, 1000.0], [1001.0, 1000.0]])], [0, 2], max_points=128)
+    assert len(index) == 4 and index.owner.tolist() == [0, 0, 0, 1]
+    assert index.points[1, 0, 0] == 127.0  # pieces share their end points
+    points, valid, types = index.query(1000.0, 1000.0, 5.0)
+    assert types.tolist() == [2] and valid.sum() == 2
+
+
+def test_carry_forward():
+    raw = np.array([[1.0, 2.0, 3.0, 4.0]])
+    np.testing.assert_array_equal(carry_forward(raw, np.array([[False, True, False, True]])), [[2.0, 2.0, 2.0, 4.0]])
+
+
+def test_registry():
+    assert available_readers() == ["argoverse1", "argoverse2", "interaction", "nuscenes", "scenarionet"]
+    for name in available_readers():
+        assert callable(get_reader(name).plan)
+    with pytest.raises(ValueError, match="unknown source"):
+        get_reader("waymo")
+    with pytest.raises(ReaderError, match="does not exist"):
+        plan_dataset("argoverse1", "/nonexistent/folder", "train")

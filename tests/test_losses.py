@@ -1,0 +1,129 @@
+"""AutoBotLoss against hand computation, and its edge cases."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from rmp.losses import AutoBotLoss, bivariate_gaussian_nll
+
+
+def _nll(x: float, y: float, mx: float, my: float, sx: float, sy: float, rho: float) -> float:
+    dx, dy = (x - mx) / sx, (y - my) / sy
+    quadratic = (dx * dx + dy * dy - 2 * rho * dx * dy) / (2 * (1 - rho * rho))
+    return math.log(2 * math.pi) + math.log(sx) + math.log(sy) + 0.5 * math.log(1 - rho * rho) + quadratic
+
+
+def _tiny_case() -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """One agent, two modes, two steps."""
+    prediction = {
+        "loc": torch.tensor([[[[[1.0, 0.0], [2.0, 0.0]]], [[[0.0, 0.0], [2.0, 1.0]]]]]),  # [1, 2, 1, 2, 2]
+        "scale": torch.tensor([[[[[1.0, 1.0], [1.0, 2.0]]], [[[2.0, 1.0], [1.0, 1.0]]]]]),
+        "rho": torch.tensor([[[[0.0, 0.5]], [[0.0, 0.0]]]]),  # [1, 2, 1, 2]
+        "mode_logits": torch.tensor([[0.0, math.log(3.0)]]),  # prior (0.25, 0.75)
+    }
+    target = torch.tensor([[[[1.0, 0.0], [2.0, 1.0]]]])  # [1, 1, 2, 2]
+    return prediction, target, torch.ones(1, 1, 2, dtype=torch.bool)
+
+
+def test_loss_matches_hand_computation() -> None:
+    prediction, target, mask = _tiny_case()
+    terms = AutoBotLoss(kl_weight=20.0, entropy_weight=40.0, ade_fde_weight=1.0)(prediction, target, mask)
+
+    mode_nll = [
+        _nll(1, 0, 1, 0, 1, 1, 0.0) + _nll(2, 1, 2, 0, 1, 2, 0.5),
+        _nll(1, 0, 0, 0, 2, 1, 0.0) + _nll(2, 1, 2, 1, 1, 1, 0.0),
+    ]
+    prior = [0.25, 0.75]
+    unnormalised = [p * math.exp(-n) for p, n in zip(prior, mode_nll)]
+    posterior = [u / sum(unnormalised) for u in unnormalised]
+    nll = sum(q * n for q, n in zip(posterior, mode_nll))
+    kl = sum(q * math.log(q / p) for q, p in zip(posterior, prior))
+    entropy = -sum(p * math.log(p) for p in prior)
+    # mode 0 errors (0, 1): ADE 0.5 + FDE 1; mode 1 errors (1, 0): ADE 0.5 + FDE 0
+    ade_fde = min(0.5 + 1.0, 0.5 + 0.0)
+    total = nll + 20 * kl - 40 * entropy + ade_fde
+
+    for name, expected in [("nll", nll), ("kl", kl), ("entropy", entropy), ("ade_fde", ade_fde), ("total", total)]:
+        assert terms[name].item() == pytest.approx(expected, rel=1e-5, abs=1e-6), name
+    torch.testing.assert_close(terms["posterior"], torch.tensor([posterior]))
+    assert not terms["posterior"].requires_grad
+
+
+def test_gaussian_entropy_variant() -> None:
+    prediction, target, mask = _tiny_case()
+    terms = AutoBotLoss(entropy_target="gaussians")(prediction, target, mask)
+    # per mode: sum over the two cells of 1 + log(2 pi) + log sx + log sy + 0.5 log(1 - rho^2)
+    base = 1 + math.log(2 * math.pi)
+    mode0 = 2 * base + math.log(2.0) + 0.5 * math.log(0.75)
+    mode1 = 2 * base + math.log(2.0)
+    assert terms["entropy"].item() == pytest.approx(max(mode0, mode1), rel=1e-6)
+    expected = terms["nll"] + 20 * terms["kl"] + 40 * terms["entropy"] + terms["ade_fde"]
+    assert terms["total"].item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_nll_matches_torch_distributions() -> None:
+    torch.manual_seed(0)
+    loc, target = torch.randn(50, 2), torch.randn(50, 2)
+    scale, rho = torch.rand(50, 2) + 0.2, torch.rand(50) * 1.8 - 0.9
+    covariance = torch.stack(
+        [
+            torch.stack([scale[:, 0] ** 2, rho * scale[:, 0] * scale[:, 1]], -1),
+            torch.stack([rho * scale[:, 0] * scale[:, 1], scale[:, 1] ** 2], -1),
+        ],
+        -2,
+    )
+    expected = -torch.distributions.MultivariateNormal(loc, covariance).log_prob(target)
+    torch.testing.assert_close(bivariate_gaussian_nll(target, loc, scale, rho), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_joint_posterior_is_scene_level() -> None:
+    torch.manual_seed(1)
+    prediction = {
+        "loc": torch.randn(1, 3, 2, 4, 2),
+        "scale": torch.rand(1, 3, 2, 4, 2) + 0.5,
+        "rho": torch.zeros(1, 3, 2, 4),
+        "mode_logits": torch.randn(1, 3),
+    }
+    target = torch.randn(1, 2, 4, 2)
+    mask = torch.rand(1, 2, 4) > 0.3
+    terms = AutoBotLoss()(prediction, target, mask)
+    cell = bivariate_gaussian_nll(target[:, None], prediction["loc"], prediction["scale"], prediction["rho"])
+    mode_nll = (cell * mask[:, None]).sum((2, 3))  # one sum over both agents
+    expected = torch.softmax(torch.log_softmax(prediction["mode_logits"], -1) - mode_nll, -1)
+    torch.testing.assert_close(terms["posterior"], expected)
+
+
+def test_no_target_cell_contributes_nothing() -> None:
+    prediction, target, mask = _tiny_case()
+    doubled = {key: torch.cat([value, value]).requires_grad_(True) for key, value in prediction.items()}
+    masks = torch.cat([mask, torch.zeros_like(mask)])
+    targets = torch.cat([target, torch.full_like(target, 1e6)])  # garbage where nothing is a target
+    per_sample = AutoBotLoss(reduction="none")(doubled, targets, masks)
+    single = AutoBotLoss()(prediction, target, mask)
+    assert per_sample["total"].shape == (2,)
+    assert per_sample["total"][1].item() == 0.0
+    assert per_sample["total"][0].item() == pytest.approx(single["total"].item(), rel=1e-6)
+    mean = AutoBotLoss()(doubled, targets, masks)
+    assert mean["total"].item() == pytest.approx(single["total"].item(), rel=1e-6)
+
+    empty = AutoBotLoss()(doubled, targets, torch.zeros_like(masks))
+    assert empty["total"].item() == 0.0
+    empty["total"].backward()
+    assert all(torch.isfinite(value.grad).all() for value in doubled.values())
+
+
+def test_reductions_and_ego_selection() -> None:
+    prediction, target, mask = _tiny_case()
+    crowd = torch.cat([target, torch.randn(1, 2, 2, 2) * 100], dim=1)  # focal row 0 + two others
+    crowd_mask = torch.ones(1, 3, 2, dtype=torch.bool)
+    ego = AutoBotLoss()(prediction, crowd, crowd_mask)
+    focal = AutoBotLoss()(prediction, target, mask)
+    assert ego["total"].item() == pytest.approx(focal["total"].item(), rel=1e-6)
+    doubled = {key: torch.cat([value, value]) for key, value in prediction.items()}
+    summed = AutoBotLoss(reduction="sum")(doubled, torch.cat([target, target]), torch.cat([mask, mask]))
+    assert summed["nll"].item() == pytest.approx(2 * focal["nll"].item(), rel=1e-6)
+    with pytest.raises(ValueError, match="reduction"):
+        AutoBotLoss(reduction="median")  # type: ignore[arg-type]

@@ -1,0 +1,154 @@
+"""Metrics against hand-built cases and against re-statements of the official evaluation code.
+
+The reference functions restate, in plain Python, what argoverse-api
+(``evaluation/eval_forecasting.get_displacement_errors_and_miss_rate``) and nuscenes-devkit
+(``eval/prediction/metrics``: ``min_ade_k``, ``min_fde_k``, ``miss_rate_top_k``) compute for one
+agent with a full future:
+
+* argoverse: keep the K most probable guesses (stable sort), renormalise their probabilities,
+  best = first guess with the smallest FDE; minFDE = FDE_best, minADE = ADE_best,
+  miss = minFDE > 2.0, brier-minFDE = minFDE + (1 - p_best)^2.
+* nuScenes: sort modes by probability, ADE / FDE / (max_t error >= 2.0) per mode, then the running
+  min over the sorted modes, read at K: minADE_K = min ADE, minFDE_K = min FDE, MR_K = all K miss.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rmp.metrics import BrierMinFDE, JointMinADE, JointMinFDE, MinADE, MinFDE, MissRate, motion_metrics, top_k_modes
+
+
+def argoverse_reference(trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray, k: int) -> dict[str, float]:
+    order = np.argsort(-probabilities, kind="stable")[:k]
+    kept = probabilities[order] / probabilities[order].sum()
+    best, best_fde = 0, math.inf
+    for j, index in enumerate(order):
+        fde = math.hypot(*(trajectories[index, -1] - truth[-1]))
+        if fde < best_fde:
+            best, best_fde = j, fde
+    ade = float(np.mean(np.linalg.norm(trajectories[order[best]] - truth, axis=-1)))
+    return {"min_ade": ade, "min_fde": best_fde, "mr": float(best_fde > 2.0), "brier_min_fde": best_fde + (1 - kept[best]) ** 2}
+
+
+def nuscenes_reference(trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray, k: int) -> dict[str, float]:
+    error = np.linalg.norm(trajectories - truth[None], axis=-1)  # [K, T]
+    order = np.flip(probabilities.argsort())
+    k = min(k, len(probabilities))
+    ade = np.minimum.accumulate(error.mean(-1)[order])[k - 1]
+    fde = np.minimum.accumulate(error[:, -1][order])[k - 1]
+    miss = np.minimum.accumulate((error.max(-1) >= 2.0)[order])[k - 1]
+    return {"min_ade": float(ade), "min_fde": float(fde), "mr": float(miss)}
+
+
+def _hand_case() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Two agents, two modes (p = 0.6, 0.4), three future steps."""
+    truth = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])  # [N, T, 2]
+    mode_a = torch.tensor([[[0.0, 0.0], [1.0, 3.0], [2.0, 0.5]], [[0.0, 0.0], [3.0, 0.0], [0.0, 0.0]]])
+    mode_b = torch.tensor([[[0.0, 1.0], [1.0, 1.0], [2.0, 1.0]], [[2.5, 0.0], [2.5, 0.0], [2.5, 0.0]]])
+    # agent 0: A errors (0, 3, 0.5) -> ADE 7/6, FDE 0.5, max 3; B errors (1, 1, 1)
+    # agent 1: A errors (0, 3, 0) -> ADE 1, FDE 0, max 3;     B errors (2.5, 2.5, 2.5)
+    prediction = torch.stack([mode_a, mode_b])[None]  # [1, 2, 2, 3, 2]
+    probability = torch.tensor([[0.6, 0.4]])
+    return prediction, probability, truth[None], torch.ones(1, 2, 3, dtype=torch.bool)
+
+
+def _compute(metric, *args, **kwargs) -> float:
+    metric.update(*args, **kwargs)
+    return metric.compute().item()
+
+
+def test_hand_case_argoverse() -> None:
+    args = _hand_case()
+    assert _compute(MinADE(2, "argoverse"), *args) == pytest.approx((7 / 6 + 1) / 2)
+    assert _compute(MinFDE(2, "argoverse"), *args) == pytest.approx(0.25)
+    assert _compute(MissRate(2, "argoverse"), *args) == 0.0
+    assert _compute(BrierMinFDE(2, "argoverse"), *args) == pytest.approx(((0.5 + 0.16) + (0 + 0.16)) / 2)
+    # top-1 keeps mode A only: its probability renormalises to 1
+    assert _compute(BrierMinFDE(1, "argoverse"), *args) == pytest.approx(0.25)
+
+
+def test_hand_case_nuscenes() -> None:
+    args = _hand_case()
+    assert _compute(MinADE(2, "nuscenes"), *args) == pytest.approx((1.0 + 1.0) / 2)  # independent minima
+    assert _compute(MinFDE(2, "nuscenes"), *args) == pytest.approx(0.25)
+    # agent 1: every mode strays >= 2 m somewhere (3 and 2.5) although mode A ends on the truth
+    assert _compute(MissRate(2, "nuscenes"), *args) == pytest.approx(0.5)
+    assert _compute(MissRate(1, "nuscenes"), *args) == pytest.approx(1.0)
+    assert _compute(MinADE(1, "nuscenes"), *args) == pytest.approx((7 / 6 + 1) / 2)
+
+
+def test_agent_selection_and_per_agent_probabilities() -> None:
+    prediction, probability, truth, valid = _hand_case()
+    only_first = torch.tensor([[True, False]])
+    assert _compute(MinADE(2, "argoverse"), prediction, probability, truth, valid, only_first) == pytest.approx(7 / 6)
+    per_agent = torch.tensor([[[0.6, 0.4], [0.3, 0.7]]])  # agent 1 prefers mode B
+    assert _compute(MinFDE(1, "argoverse"), prediction, per_agent, truth, valid) == pytest.approx((0.5 + 2.5) / 2)
+    # an ego prediction (one agent) against a crowd of targets scores the focal row 0
+    ego = prediction[:, :, :1]
+    assert _compute(MinADE(2, "argoverse"), ego, probability, truth, valid) == pytest.approx(7 / 6)
+
+
+def test_partial_future_uses_valid_steps() -> None:
+    prediction, probability, truth, valid = _hand_case()
+    valid = valid.clone()
+    valid[0, 0, 2] = False  # agent 0 ends at step 1
+    valid[0, 1] = False  # agent 1 has no future: not scored
+    # agent 0 over steps 0, 1: A errors (0, 3) -> FDE 3, ADE 1.5; B errors (1, 1) -> FDE 1, ADE 1
+    assert _compute(MinFDE(2, "argoverse"), prediction, probability, truth, valid) == pytest.approx(1.0)
+    assert _compute(MinADE(2, "argoverse"), prediction, probability, truth, valid) == pytest.approx(1.0)
+    assert _compute(MissRate(2, "nuscenes"), prediction, probability, truth, valid) == 0.0
+    nothing = MinADE(2)
+    nothing.update(prediction, probability, truth, torch.zeros_like(valid))
+    assert math.isnan(nothing.compute().item())
+
+
+def test_joint_metrics() -> None:
+    args = _hand_case()
+    # mean over agents per mode: A ADE (7/6 + 1) / 2, FDE 0.25; B ADE 1.75, FDE 1.75
+    assert _compute(JointMinFDE(2, "argoverse"), *args) == pytest.approx(0.25)
+    assert _compute(JointMinADE(2, "argoverse"), *args) == pytest.approx((7 / 6 + 1) / 2)
+    prediction, probability, truth, valid = args
+    swapped = prediction.clone()
+    swapped[0, 1, :, -1] = truth[0, :, -1]  # mode B ends exactly on the truth: best by FDE, worse ADE
+    assert _compute(JointMinFDE(2, "argoverse"), swapped, probability, truth, valid) == pytest.approx(0.0)
+    ade_b = ((1 + 1 + 0) / 3 + (2.5 + 2.5 + 0) / 3) / 2
+    assert _compute(JointMinADE(2, "argoverse"), swapped, probability, truth, valid) == pytest.approx(ade_b)
+    assert _compute(JointMinADE(2, "nuscenes"), swapped, probability, truth, valid) == pytest.approx(min(ade_b, (7 / 6 + 1) / 2))
+    with pytest.raises(ValueError, match="per scene"):
+        JointMinADE(2).update(prediction, probability[:, None].expand(1, 2, 2), truth, valid)
+
+
+@pytest.mark.parametrize("k", [1, 3, 6, 10])
+def test_random_cases_match_references(k: int) -> None:
+    generator = torch.Generator().manual_seed(k)
+    batch, modes, steps = 40, 6, 8
+    truth = torch.cumsum(torch.randn(batch, 1, steps, 2, generator=generator), dim=2)
+    prediction = truth[:, None] + torch.randn(batch, modes, 1, steps, 2, generator=generator) * 1.5
+    probability = torch.softmax(torch.randn(batch, modes, generator=generator), dim=-1)
+    valid = torch.ones(batch, 1, steps, dtype=torch.bool)
+    for convention, reference, names in [
+        ("argoverse", argoverse_reference, ("min_ade", "min_fde", "mr", "brier_min_fde")),
+        ("nuscenes", nuscenes_reference, ("min_ade", "min_fde", "mr")),
+    ]:
+        metrics = motion_metrics(k, convention)
+        expected = {name: 0.0 for name in names}
+        for b in range(batch):
+            values = reference(prediction[b, :, 0].double().numpy(), probability[b].double().numpy(), truth[b, 0].double().numpy(), k)
+            for name in names:
+                expected[name] += values[name] / batch
+        for name in names:
+            metrics[name].update(prediction[: batch // 2], probability[: batch // 2], truth[: batch // 2], valid[: batch // 2])
+            metrics[name].update(prediction[batch // 2 :], probability[batch // 2 :], truth[batch // 2 :], valid[batch // 2 :])
+            assert metrics[name].compute().item() == pytest.approx(expected[name], rel=1e-5, abs=1e-6), (convention, name)
+
+
+def test_top_k_modes_sorts_and_renormalises() -> None:
+    prediction = torch.arange(3.0).view(1, 3, 1, 1, 1).expand(1, 3, 1, 1, 2)
+    picked, probability = top_k_modes(prediction, torch.tensor([[0.2, 0.5, 0.3]]), 2)
+    assert picked[0, :, 0, 0, 0].tolist() == [1.0, 2.0]
+    torch.testing.assert_close(probability, torch.tensor([[[0.625, 0.375]]]))
