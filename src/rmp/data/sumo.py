@@ -822,6 +822,11 @@ DEFAULT_VAL_WINDOWS = 3_000
 DEFAULT_TEST_WINDOWS = 3_000
 
 
+# Stored per window (the loader reads at most these): SUMO windows average 18 agents, 95th percentile 47.
+DEFAULT_MAX_AGENTS = 32
+DEFAULT_MAX_POLYLINES = 128
+
+
 def generate_benchmark(
     out_dir: str | os.PathLike,
     train_windows: int = DEFAULT_TRAIN_WINDOWS,
@@ -857,7 +862,7 @@ def generate_benchmark(
             time_step=TIME_STEP,
             history_steps=HISTORY_STEPS,
             future_steps=FUTURE_STEPS,
-            config=config,
+            config=config or CacheConfig(max_agents=DEFAULT_MAX_AGENTS, max_polylines=DEFAULT_MAX_POLYLINES),
             items_per_shard=1,
             workers=workers,
             extra={"seed": seed, "windows": windows, "networks": [spec.name for spec in networks]},
@@ -877,6 +882,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--test-windows", type=int, default=DEFAULT_TEST_WINDOWS, help="test windows (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; the same seed gives the same data")
     parser.add_argument("--workers", type=int, default=2, help="simulations run in parallel")
+    parser.add_argument("--max-agents", type=int, default=DEFAULT_MAX_AGENTS, help="agents stored per window, nearest first")
+    parser.add_argument("--max-polylines", type=int, default=DEFAULT_MAX_POLYLINES, help="map polylines stored per window, nearest first")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -891,6 +898,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         progress=not getattr(args, "no_progress", False),
+        config=CacheConfig(max_agents=args.max_agents, max_polylines=args.max_polylines),
     )
     elapsed = time.perf_counter() - began
     total = sum(summary.count for summary in summaries.values())

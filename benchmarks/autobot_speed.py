@@ -1,0 +1,195 @@
+"""AutoBot-Joint speed on the 2-core CPU: training scenes/s, one-scene latency, FLOP/s, peak memory.
+
+Reference shapes: batch 16, 20 + 30 steps, 8 agents, 100 polylines x 10 points, d=128, 2 + 2
+blocks, 16 heads, K=6. Targets: training >= 4.5 scenes/s (forward + loss + backward + Adam step) and
+one-scene inference <= 25 ms, in fp32. Each configuration runs in a fresh process so its peak
+resident memory (``ru_maxrss``) is its own.
+
+    python benchmarks/autobot_speed.py                      # fp32 and bf16, joint
+    python benchmarks/autobot_speed.py --model autobot_ego --dtypes fp32 --repeats 10
+
+FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, plus a formula for the
+CPU flash-attention kernel, which the counter does not know); they are the FLOPs *executed*, so the
+block-diagonal zeros of packed social attention count. The peak is a large ``torch.mm``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import statistics
+import time
+from contextlib import nullcontext
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_backward_flop_count, sdpa_flop_count
+
+from rmp.data.synthetic import random_scenario
+from rmp.losses import AutoBotLoss
+from rmp.models import create_model
+from rmp.scenario import normalize
+
+THREADS = 2
+
+
+def _register_cpu_attention_flops() -> None:
+    try:
+        @register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
+        def _forward(query, key, value, *args, out_shape=None, **kwargs) -> int:
+            return sdpa_flop_count(query, key, value)
+
+        @register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward)
+        def _backward(grad_out, query, key, value, *args, out_shape=None, **kwargs) -> int:
+            return sdpa_backward_flop_count(grad_out, query, key, value)
+    except (AttributeError, RuntimeError, ValueError):  # already registered, or a torch without the op
+        pass
+
+
+def make_batch(batch_size: int, agents: int, history: int, future: int, polylines: int, points: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Synthetic scenes in the loader's format, half of the valid cells shown."""
+    scenes = [normalize(random_scenario(seed + i, agents, history, future, num_polylines=polylines, points=points)) for i in range(batch_size)]
+    states = torch.from_numpy(np.stack([s.states for s in scenes]))
+    valid = torch.from_numpy(np.stack([s.valid for s in scenes]))
+    shown = valid & (torch.rand(valid.shape, generator=torch.Generator().manual_seed(seed)) < 0.5)
+    return {
+        "agent_states": states,
+        "agent_valid": valid,
+        "agent_mask": valid.any(-1),
+        "agent_type": torch.from_numpy(np.stack([s.agent_type for s in scenes])).long(),
+        "map_points": torch.from_numpy(np.stack([s.map_points for s in scenes])),
+        "map_valid": torch.from_numpy(np.stack([s.map_valid for s in scenes])),
+        "map_type": torch.from_numpy(np.stack([s.map_type for s in scenes])).long(),
+        "shown": shown,
+        "input_states": states * shown[..., None],
+        "target_mask": valid & ~shown,
+    }
+
+
+def _timed(step: Callable[[], Any], warmup: int, repeats: int) -> list[float]:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def _autocast(dtype: str):
+    return torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else nullcontext()
+
+
+def run_config(config: dict[str, Any]) -> dict[str, Any]:
+    """One (mode, dtype) measurement; meant to run in its own process."""
+    torch.set_num_threads(THREADS)
+    torch.manual_seed(0)
+    _register_cpu_attention_flops()
+    model = create_model(config["model"], **config["model_config"])
+    loss_fn = AutoBotLoss()
+    dtype, mode = config["dtype"], config["mode"]
+    shapes = config["shapes"]
+    if mode == "train":
+        batch = make_batch(shapes["batch"], shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"])
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+        model.train()
+
+        def step() -> None:
+            with _autocast(dtype):
+                output = model(batch)
+            terms = loss_fn(output, batch["agent_states"][..., :2], batch["target_mask"])
+            optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            optimizer.step()
+
+        def counted() -> None:
+            with _autocast(dtype):
+                output = model(batch)
+            loss_fn(output, batch["agent_states"][..., :2], batch["target_mask"])["total"].backward()
+
+        scenes = shapes["batch"]
+        context = nullcontext()
+    else:
+        batch = make_batch(1, shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"])
+        model.eval()
+
+        def step() -> None:
+            with torch.inference_mode(), _autocast(dtype):
+                model(batch)
+
+        counted = step
+        scenes = 1
+    times = _timed(step, config["warmup"], config["repeats"])
+    with FlopCounterMode(display=False) as counter:
+        counted()
+    flops = counter.get_total_flops()
+    best = min(times)
+    return {
+        "model": config["model"],
+        "mode": mode,
+        "dtype": dtype,
+        "best_s": best,
+        "median_s": statistics.median(times),
+        "scenes_per_s": scenes / best,
+        "flops": flops,
+        "flops_per_s": flops / best,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def matmul_peak(dtype: str, size: int = 2048, repeats: int = 10) -> float:
+    torch.set_num_threads(THREADS)
+    kind = torch.bfloat16 if dtype == "bf16" else torch.float32
+    a, b = torch.randn(size, size, dtype=kind), torch.randn(size, size, dtype=kind)
+    best = min(_timed(lambda: a @ b, 3, repeats))
+    return 2 * size**3 / best
+
+
+def _child(config: dict[str, Any], queue: Any) -> None:
+    queue.put(run_config(config))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="autobot_joint", choices=["autobot_joint", "autobot_ego"])
+    parser.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    parser.add_argument("--repeats", type=int, default=8, help="timed steps per configuration (the best is reported)")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--json", help="also write the results here")
+    args = parser.parse_args()
+    shapes = dict(batch=args.batch, agents=8, history=20, future=30, polylines=100, points=10)
+    model_config = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=16, feedforward_dim=384, dropout=0.1, num_modes=6)
+    context = mp.get_context("spawn")
+    results: list[dict[str, Any]] = []
+    for dtype in args.dtypes:
+        peak = matmul_peak(dtype)
+        for mode in ("train", "infer"):
+            config = dict(model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, warmup=args.warmup, repeats=args.repeats)
+            queue = context.Queue()
+            process = context.Process(target=_child, args=(config, queue))
+            process.start()
+            result = queue.get()
+            process.join()
+            result["matmul_peak_flops_per_s"] = peak
+            results.append(result)
+            if mode == "train":
+                line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"
+            else:
+                line = f"infer {result['best_s'] * 1e3:6.1f} ms / scene (best; median {result['median_s'] * 1e3:.1f} ms)      "
+            print(
+                f"{args.model} {dtype}  {line}  {result['flops'] / 1e9:6.1f} GFLOP  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s"
+                f" = {100 * result['flops_per_s'] / peak:4.1f}% of mm peak {peak / 1e9:.0f}  peak RSS {result['peak_rss_mib']:.0f} MiB",
+                flush=True,
+            )
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump(results, handle, indent=2)
+
+
+if __name__ == "__main__":
+    main()
