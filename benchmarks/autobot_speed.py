@@ -7,6 +7,7 @@ resident memory (``ru_maxrss``) is its own.
 
     python benchmarks/autobot_speed.py                      # fp32 and bf16, joint
     python benchmarks/autobot_speed.py --model autobot_ego --dtypes fp32 --repeats 10
+    python benchmarks/autobot_speed.py --num-heads 4          # same parameters, head dim 32
 
 FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, plus a formula for the
 CPU flash-attention kernel, which the counter does not know); they are the FLOPs *executed*, so the
@@ -112,7 +113,6 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
             loss_fn(output, batch["agent_states"][..., :2], batch["target_mask"])["total"].backward()
 
         scenes = shapes["batch"]
-        context = nullcontext()
     else:
         batch = make_batch(1, shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"])
         model.eval()
@@ -121,7 +121,10 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
             with torch.inference_mode(), _autocast(dtype):
                 model(batch)
 
-        counted = step
+        def counted() -> None:  # grad mode on: the counter's module hooks fail without autograd
+            with _autocast(dtype):
+                model(batch)
+
         scenes = 1
     times = _timed(step, config["warmup"], config["repeats"])
     with FlopCounterMode(display=False) as counter:
@@ -150,7 +153,11 @@ def matmul_peak(dtype: str, size: int = 2048, repeats: int = 10) -> float:
 
 
 def _child(config: dict[str, Any], queue: Any) -> None:
-    queue.put(run_config(config))
+    try:
+        queue.put(run_config(config))
+    except BaseException as error:  # report instead of leaving the parent waiting
+        queue.put({"error": f"{type(error).__name__}: {error}"})
+        raise
 
 
 def main() -> None:
@@ -160,10 +167,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=8, help="timed steps per configuration (the best is reported)")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--num-heads", type=int, default=16, help="16 is the paper's; head dim 8 is slow in the CPU kernel")
     parser.add_argument("--json", help="also write the results here")
     args = parser.parse_args()
     shapes = dict(batch=args.batch, agents=8, history=20, future=30, polylines=100, points=10)
-    model_config = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=16, feedforward_dim=384, dropout=0.1, num_modes=6)
+    model_config = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=args.num_heads, feedforward_dim=384, dropout=0.1, num_modes=6)
     context = mp.get_context("spawn")
     results: list[dict[str, Any]] = []
     for dtype in args.dtypes:
@@ -175,6 +183,8 @@ def main() -> None:
             process.start()
             result = queue.get()
             process.join()
+            if "error" in result:
+                raise RuntimeError(f"{dtype} {mode} failed: {result['error']}")
             result["matmul_peak_flops_per_s"] = peak
             results.append(result)
             if mode == "train":
@@ -182,7 +192,7 @@ def main() -> None:
             else:
                 line = f"infer {result['best_s'] * 1e3:6.1f} ms / scene (best; median {result['median_s'] * 1e3:.1f} ms)      "
             print(
-                f"{args.model} {dtype}  {line}  {result['flops'] / 1e9:6.1f} GFLOP  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s"
+                f"{args.model} h{args.num_heads} {dtype}  {line}  {result['flops'] / 1e9:6.1f} GFLOP  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s"
                 f" = {100 * result['flops_per_s'] / peak:4.1f}% of mm peak {peak / 1e9:.0f}  peak RSS {result['peak_rss_mib']:.0f} MiB",
                 flush=True,
             )

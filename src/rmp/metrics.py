@@ -152,7 +152,9 @@ class _DisplacementMetric(Metric):
 class MinADE(_DisplacementMetric):
     """minADE_K (metres): argoverse - ADE of the min-FDE mode; nuscenes - min over modes of ADE."""
 
-    def _values(self, ade, fde, max_error, probability, scored):
+    def _values(
+        self, ade: torch.Tensor, fde: torch.Tensor, max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         if self.convention == "argoverse":
             return ade.gather(1, self._best_by_fde(fde)).squeeze(1), scored  # [B, N]
         return ade.amin(dim=1), scored
@@ -161,7 +163,9 @@ class MinADE(_DisplacementMetric):
 class MinFDE(_DisplacementMetric):
     """minFDE_K (metres): min over the top-K modes of the error at the last valid step."""
 
-    def _values(self, ade, fde, max_error, probability, scored):
+    def _values(
+        self, ade: torch.Tensor, fde: torch.Tensor, max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         return fde.amin(dim=1), scored  # [B, N]
 
 
@@ -170,7 +174,9 @@ class MissRate(_DisplacementMetric):
 
     higher_is_better = False
 
-    def _values(self, ade, fde, max_error, probability, scored):
+    def _values(
+        self, ade: torch.Tensor, fde: torch.Tensor, max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         if self.convention == "argoverse":
             return (fde.amin(dim=1) > self.miss_threshold).double(), scored  # [B, N]
         return (max_error.amin(dim=1) >= self.miss_threshold).double(), scored
@@ -179,7 +185,9 @@ class MissRate(_DisplacementMetric):
 class BrierMinFDE(_DisplacementMetric):
     """brier-minFDE_K (metres): minFDE + (1 - p)^2, p the renormalised top-K probability of the min-FDE mode."""
 
-    def _values(self, ade, fde, max_error, probability, scored):
+    def _values(
+        self, ade: torch.Tensor, fde: torch.Tensor, max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         best = self._best_by_fde(fde)  # [B, 1, N]
         best_probability = probability.gather(-1, best.permute(0, 2, 1)).squeeze(-1)  # [B, N]
         return fde.gather(1, best).squeeze(1) + (1.0 - best_probability) ** 2, scored
@@ -221,7 +229,7 @@ class _JointDisplacementMetric(_DisplacementMetric):
 class JointMinADE(_JointDisplacementMetric):
     """Scene-level minADE_K: argoverse - the mean ADE of the mode with least mean FDE; nuscenes - min over modes."""
 
-    def _scene_value(self, scene_ade, scene_fde):
+    def _scene_value(self, scene_ade: torch.Tensor, scene_fde: torch.Tensor) -> torch.Tensor:
         if self.convention == "argoverse":
             return scene_ade.gather(1, scene_fde.argmin(dim=1, keepdim=True)).squeeze(1)
         return scene_ade.amin(dim=1)
@@ -230,7 +238,7 @@ class JointMinADE(_JointDisplacementMetric):
 class JointMinFDE(_JointDisplacementMetric):
     """Scene-level minFDE_K: min over modes of the mean FDE of the scene's scored agents."""
 
-    def _scene_value(self, scene_ade, scene_fde):
+    def _scene_value(self, scene_ade: torch.Tensor, scene_fde: torch.Tensor) -> torch.Tensor:
         return scene_fde.amin(dim=1)
 
 

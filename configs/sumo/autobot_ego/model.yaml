@@ -2,11 +2,11 @@ base: ../data.yaml
 # Paper-size AutoBot (Girgis et al., ICLR 2022): d = 128, 2 + 2 blocks, 16 heads, K = 6.
 model:
   name: autobot_ego
-  d_model: 128
+  hidden_dim: 128
   num_heads: 16
-  encoder_layers: 2
-  decoder_layers: 2
-  feedforward: 384
+  num_encoder_blocks: 2
+  num_decoder_blocks: 2
+  feedforward_dim: 384
   dropout: 0.1
   num_modes: 6
 optim:
@@ -17,6 +17,6 @@ optim:
   gamma: 0.5
 trainer:
   max_epochs: 25
-  precision: bf16-mixed
+  precision: 32-true  # bf16-mixed: see benchmarks/autobot_speed.py; it helps on GPUs
 eval:
   agents: focal

@@ -11,8 +11,9 @@ Layout of the parameters (a fine-tuning model takes the first two by prefix):
                     and social attention (across agents at each step).
 * ``map_encoder.``  polylines: per-point MLP, max-pool per polyline, once per scene.
 * ``decoder.``      K learned mode seeds decoded for all T steps, with temporal attention, cross-
-                    attention to the agent's encoded track and to the map, social attention across
-                    agents (joint); bivariate Gaussian per step; mode probabilities from K learned
+                    attention to the agent's encoded track, social attention across agents (joint)
+                    and, in the last block (every block with ``map_in_every_block``), cross-attention
+                    to the map; bivariate Gaussian per step; mode probabilities from K learned
                     queries attending to the encoded scene.
 
 Modes are folded into the batch dimension; decoder activations are laid out [B, N, K, T, D] so the
@@ -163,13 +164,16 @@ class MapEncoder(nn.Module):
 
 class DecoderBlock(nn.Module):
     """One decoder block on [B, N, K, T, D]: temporal self-attention, cross-attention to the agent's
-    encoded track and to the map, FFN, then (``social``) attention across agents at each step and FFN."""
+    encoded track and (``map_attention``) to the map, FFN, then (``social``) attention across agents
+    at each step and FFN."""
 
-    def __init__(self, hidden_dim: int, num_heads: int, feedforward_dim: int, dropout: float, social: bool):
+    def __init__(
+        self, hidden_dim: int, num_heads: int, feedforward_dim: int, dropout: float, social: bool, map_attention: bool
+    ):
         super().__init__()
         self.temporal = SelfAttentionLayer(hidden_dim, num_heads, dropout)
         self.context = CrossAttentionLayer(hidden_dim, num_heads, dropout)
-        self.map = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.map = CrossAttentionLayer(hidden_dim, num_heads, dropout) if map_attention else None
         self.feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
         self.social = SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) if social else None
 
@@ -181,11 +185,16 @@ class DecoderBlock(nn.Module):
         map_features: torch.Tensor,
         map_mask: torch.Tensor,
         agent_mask: torch.Tensor,
+        temporal_done: bool = False,
     ) -> torch.Tensor:
+        """``x`` [B, N, K, T, D] -> [B, N, K, T, D]; ``temporal_done``: the caller already applied ``self.temporal``."""
         batch, agents, modes, steps, dim = x.shape
-        x = self.temporal(x.reshape(batch * agents * modes, steps, dim))  # [B * N * K, T, D]
+        if not temporal_done:
+            x = self.temporal(x.reshape(batch * agents * modes, steps, dim))  # [B * N * K, T, D]
         x = self.context(x.view(batch * agents, modes * steps, dim), context, context_mask)  # [B * N, K * T, D]
-        x = self.map(x.view(batch, agents * modes * steps, dim), map_features, map_mask)  # [B, N * K * T, D]
+        x = x.view(batch, agents * modes * steps, dim)  # [B, N * K * T, D]
+        if self.map is not None:
+            x = self.map(x, map_features, map_mask)
         x = self.feed_forward(x).view(batch, agents, modes, steps, dim)
         if self.social is None:
             return x
@@ -218,6 +227,7 @@ class AutoBotDecoder(nn.Module):
         position_scale: float = 10.0,
         min_scale: float = 0.01,
         max_correlation: float = 0.95,
+        map_in_every_block: bool = False,
     ):
         super().__init__()
         self.num_agent_types = num_agent_types
@@ -227,8 +237,12 @@ class AutoBotDecoder(nn.Module):
         self.mode_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
         self.type_embedding = nn.Embedding(num_agent_types + 1, hidden_dim)
         self.time_encoding = SinusoidalEncoding(hidden_dim, max_steps)
+        # AutoBots attends to the map once, before its last decoder layer; every block is an option
         self.blocks = nn.ModuleList(
-            DecoderBlock(hidden_dim, num_heads, feedforward_dim, dropout, social) for _ in range(num_blocks)
+            DecoderBlock(
+                hidden_dim, num_heads, feedforward_dim, dropout, social, map_in_every_block or index == num_blocks - 1
+            )
+            for index in range(num_blocks)
         )
         self.output = MLP(hidden_dim, (hidden_dim,), 5)
         self.probability_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
@@ -249,16 +263,20 @@ class AutoBotDecoder(nn.Module):
     ) -> dict[str, torch.Tensor]:
         batch, agents, steps, dim = context.shape
         modes = self.mode_seeds.shape[0]
-        type_embedding = self.type_embedding(_type_index(agent_type, self.num_agent_types))  # [B, N, D]
-        x = (
-            type_embedding[:, :, None, None]
-            + self.mode_seeds[None, None, :, None]
-            + self.time_encoding(steps)[None, None, None]
-        )  # [B, N, K, T, D]
+        # The decoder input depends only on (agent type, mode, step), so the first block's temporal
+        # self-attention is computed once per (type, mode) and gathered: the same numbers for
+        # (types + 1) * K sequences instead of B * N * K.
+        seeds = (
+            self.type_embedding.weight[:, None, None]
+            + self.mode_seeds[None, :, None]
+            + self.time_encoding(steps)[None, None]
+        )  # [A + 1, K, T, D]
+        first = self.blocks[0].temporal(seeds.view(-1, steps, dim)).view_as(seeds)  # [A + 1, K, T, D]
+        x = first[_type_index(agent_type, self.num_agent_types)]  # [B, N, K, T, D]
         context = context.reshape(batch * agents, steps, dim)  # [B * N, T, D]
         context_mask = context_mask.reshape(batch * agents, steps)  # [B * N, T]
-        for block in self.blocks:
-            x = block(x, context, context_mask, map_features, map_mask, agent_mask)  # [B, N, K, T, D]
+        for index, block in enumerate(self.blocks):
+            x = block(x, context, context_mask, map_features, map_mask, agent_mask, temporal_done=index == 0)
         raw = self.output(x).permute(0, 2, 1, 3, 4)  # [B, K, N, T, 5]
         loc = raw[..., 0:2] * self.position_scale  # [B, K, N, T, 2], metres
         scale = F.softplus(raw[..., 2:4]) * self.position_scale + self.min_scale  # [B, K, N, T, 2], metres
@@ -304,6 +322,7 @@ class AutoBot(nn.Module):
         size_scale: float = 5.0,
         min_scale: float = 0.01,
         max_correlation: float = 0.95,
+        map_in_every_block: bool = False,
     ):
         super().__init__()
         self.joint = joint
@@ -315,7 +334,7 @@ class AutoBot(nn.Module):
         self.map_encoder = MapEncoder(hidden_dim, feedforward_dim, dropout, num_polyline_types, position_scale)
         self.decoder = AutoBotDecoder(
             hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
-            max_steps, joint, position_scale, min_scale, max_correlation,
+            max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block,
         )  # fmt: skip
 
     def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -22,15 +22,14 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from omegaconf import OmegaConf
 
 from rmp.data.loader import ScenarioDataModule, ScenarioDataset, make_loader
-from rmp.metrics import build_metrics
 from rmp.scenario import Visibility, to_source_frame
 from rmp.training.checkpoints import freeze, load_module, transfer_pretrained
 from rmp.training.config import load_config, to_dict
-from rmp.training.modules import STAGES
+from rmp.training.modules import STAGES, build_metrics
 
 log = logging.getLogger(__name__)
 
-MONITOR = {"pretrain": ("val/hidden_min_ade", "min"), "finetune": ("val/minFDE", "min"), "scratch": ("val/minFDE", "min")}
+MONITOR = {"pretrain": ("val/hidden_min_ade", "min"), "finetune": ("val/min_fde", "min"), "scratch": ("val/min_fde", "min")}
 
 
 def datamodule(config: dict[str, Any]) -> ScenarioDataModule:
@@ -104,7 +103,7 @@ def fit(config_node, resume: bool = False) -> dict[str, Any]:
 # --------------------------------------------------------------------------- evaluation
 
 
-def collect_predictions(module, dataset: ScenarioDataset, batch_size: int, workers: int = 0, precision: str = "bf16-mixed"):
+def collect_predictions(module, dataset: ScenarioDataset, batch_size: int, workers: int = 0, precision: str = "32-true"):
     """Run the module over a dataset; returns concatenated tensors of its predict_step."""
     trainer = L.Trainer(accelerator="cpu", devices=1, precision=precision, logger=False, enable_checkpointing=False,
                         enable_progress_bar=True, enable_model_summary=False)

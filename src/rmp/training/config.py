@@ -30,11 +30,11 @@ DEFAULTS: dict[str, Any] = {
     },
     "model": {
         "name": "autobot_joint",
-        "d_model": 128,
+        "hidden_dim": 128,
         "num_heads": 16,
-        "encoder_layers": 2,
-        "decoder_layers": 2,
-        "feedforward": 384,
+        "num_encoder_blocks": 2,
+        "num_decoder_blocks": 2,
+        "feedforward_dim": 384,
         "dropout": 0.1,
         "num_modes": 6,
     },
@@ -59,7 +59,7 @@ DEFAULTS: dict[str, Any] = {
     "trainer": {
         "max_epochs": 20,
         "max_time": None,  # "DD:HH:MM:SS" wall-clock budget
-        "precision": "bf16-mixed",
+        "precision": "32-true",  # bf16-mixed is slower on CPU for these shapes (benchmarks/autobot_speed.py)
         "accelerator": "cpu",
         "devices": 1,
         "num_nodes": 1,

@@ -23,14 +23,14 @@ log = logging.getLogger(__name__)
 
 # A model size and schedule that learn something within the demo's minutes on 2 cores.
 DEMO_MODEL = [
-    "model.d_model=64", "model.num_heads=4", "model.feedforward=192", "model.encoder_layers=2", "model.decoder_layers=2",
+    "model.hidden_dim=64", "model.num_heads=4", "model.feedforward_dim=192", "model.num_encoder_blocks=2", "model.num_decoder_blocks=2",
     "data.max_agents=8", "data.max_polylines=64", "data.batch_size=32", "data.eval_batch_size=64",
     "optim.lr=1e-3", "optim.milestones=[]", "trainer.max_epochs=1000", "trainer.log_every_n_steps=10",
 ]
 PRESETS = {
-    # name: (train, val, test windows, pretrain minutes, fine-tune minutes)
-    "default": (6000, 600, 1000, 3.0, 2.0),
-    "tiny": (120, 40, 40, 0.15, 0.1),
+    # name: (train, val, test windows, pretrain minutes, fine-tune minutes, SUMO networks)
+    "default": (6000, 600, 1000, 3.0, 2.0, None),  # None: every network of rmp.data.sumo.NETWORKS
+    "tiny": (60, 20, 20, 0.1, 0.1, ("grid",)),
 }
 
 
@@ -50,9 +50,10 @@ def run_demo(
     finetune_minutes: float | None = None,
     extra_overrides: list[str] | None = None,
 ) -> dict[str, Any]:
-    from rmp.data.sumo import generate_benchmark
+    from rmp.data.sumo import NETWORKS, generate_benchmark
 
-    train_n, val_n, test_n, pre_min, fine_min = PRESETS[preset]
+    train_n, val_n, test_n, pre_min, fine_min, names = PRESETS[preset]
+    networks = [spec for spec in NETWORKS if names is None or spec.name in names]
     train_n = train_windows or train_n
     pre_min = pretrain_minutes if pretrain_minutes is not None else pre_min
     fine_min = finetune_minutes if finetune_minutes is not None else fine_min
@@ -61,12 +62,13 @@ def run_demo(
 
     start = time.perf_counter()
     if not (data / "test" / "manifest.json").exists():
-        generate_benchmark(data, train_windows=train_n, val_windows=val_n, test_windows=test_n, seed=seed, workers=workers)
+        generate_benchmark(data, train_windows=train_n, val_windows=val_n, test_windows=test_n, seed=seed, workers=workers,
+                           networks=networks, progress=preset != "tiny")
     timings["simulate_s"] = time.perf_counter() - start
 
     common = DEMO_MODEL + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
     if preset == "tiny":
-        common += ["trainer.enable_progress_bar=false", "data.workers=0", "trainer.precision=32-true"]
+        common += ["trainer.enable_progress_bar=false", "data.workers=0"]
     base = "sumo/autobot_joint"
     pre = fit(load_config([f"{base}/pretrain.yaml"], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
     timings["pretrain_s"] = pre["train_seconds"]
@@ -81,7 +83,7 @@ def run_demo(
     for name, run in (("finetuned (RMP)", tuned), ("scratch", scratch)):
         results[name] = evaluate_checkpoint(run["best"], data, "test")
     table_rows = {name: {**r["metrics"]} for name, r in results.items()}
-    keys = ["minADE", "minFDE", "MR", "brier_minFDE", "scene_minADE", "scene_minFDE", "num_agents"]
+    keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents"]
     keys = [k for k in keys if any(k in row for row in table_rows.values())]
     table = format_table(table_rows, keys)
     report = {
@@ -112,7 +114,7 @@ def _figures(out: Path, data: Path, tuned: str, scratch: str, pretrained: str) -
     for index in (0, 1, 2):
         plot_predictions(Path(tuned), data, "test", index, figures / f"predictions_finetuned_{index}.png")
         plot_predictions(Path(scratch), data, "test", index, figures / f"predictions_scratch_{index}.png")
-    plot_curves({"finetuned (RMP)": out / "finetune", "scratch": out / "scratch"}, "val/minFDE", figures / "val_minFDE.png")
+    plot_curves({"finetuned (RMP)": out / "finetune", "scratch": out / "scratch"}, "val/min_fde", figures / "val_min_fde.png")
     plot_curves({"pretrain": out / "pretrain"}, "val/hidden_min_ade", figures / "pretrain_hidden_minADE.png")
 
 

@@ -14,11 +14,18 @@ import lightning as L
 import torch
 from torch import nn
 
-from rmp.losses import autobot_loss
+from torchmetrics import MetricCollection
+
+from rmp.losses import AutoBotLoss
 from rmp.masking import MaskConfig, Masker
-from rmp.metrics import build_metrics
+from rmp.metrics import motion_metrics
 from rmp.models.registry import create_model
 from rmp.scenario import Visibility
+
+
+def build_metrics(k: int, convention: str, joint: bool, miss_threshold: float, prefix: str = "") -> MetricCollection:
+    """minADE / minFDE / MR / brier-minFDE (+ scene-level for joint models) as one collection."""
+    return MetricCollection(motion_metrics(k, convention, joint, miss_threshold), prefix=prefix)
 
 
 def _mask_config(cfg: dict[str, Any], time_step: float) -> MaskConfig:
@@ -42,11 +49,27 @@ class _Stage(L.LightningModule):
         self.network: nn.Module = create_model(name, **model_cfg)
         self.is_joint = name.endswith("joint")
         self.masker = Masker(_mask_config(config["mask"], time_step), seed=int(config["seed"]), time_step=time_step)
-        self.loss_cfg = dict(config["loss"])
+        self.criterion = AutoBotLoss(**config["loss"])
 
     # ------------------------------------------------------------------ steps
+    def decode_steps(self) -> torch.Tensor | None:
+        """Steps the decoder produces: all of them for pretraining (and the 'all' target policy),
+        only the future for a task scored on hidden cells (the task decoder)."""
+        if self.config["stage"] == "pretrain" or self.config["mask"]["target_policy"] != "hidden":
+            return None
+        return torch.arange(self.history_steps, self.history_steps + self.future_steps, device=self.device)
+
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return self.network(batch)
+        steps = self.decode_steps()
+        if steps is None:
+            return self.network(batch)
+        return self.network(batch, steps=steps)
+
+    @staticmethod
+    def _at_steps(values: torch.Tensor, output: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Cut a [B, N, T, ...] tensor to the steps the decoder produced."""
+        steps = output.get("steps")
+        return values if steps is None else values[:, :, steps]
 
     def _masked(self, batch: dict[str, torch.Tensor], train: bool) -> dict[str, torch.Tensor]:
         # evaluation masks are fixed (epoch 0) so every validation pass sees the same input
@@ -56,16 +79,9 @@ class _Stage(L.LightningModule):
         return slice(None) if self.is_joint else slice(0, 1)
 
     def _loss(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        rows = self._predicted_rows(batch)
-        return autobot_loss(
-            output,
-            batch["agent_states"][:, rows, :, :2],
-            batch["target_mask"][:, rows],
-            joint=self.is_joint,
-            kl_weight=self.loss_cfg["kl_weight"],
-            entropy_weight=self.loss_cfg["entropy_weight"],
-            ade_fde_weight=self.loss_cfg["ade_fde_weight"],
-        )
+        losses = self.criterion(output, self._at_steps(batch["agent_states"][..., :2], output), self._at_steps(batch["target_mask"], output))
+        losses.pop("posterior")
+        return losses
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         batch = self._masked(batch, train=True)
@@ -73,8 +89,8 @@ class _Stage(L.LightningModule):
         losses = self._loss(batch, output)
         size = batch["agent_states"].shape[0]
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=size, prog_bar=False)
-        self.log("train/loss_total", losses["loss"].detach(), batch_size=size, prog_bar=True)
-        return losses["loss"]
+        self.log("train_loss", losses["total"].detach(), batch_size=size, prog_bar=True, logger=False)
+        return losses["total"]
 
     # ------------------------------------------------------------------ optimiser
     def configure_optimizers(self):
@@ -106,7 +122,7 @@ class PretrainModule(_Stage):
         error = (output["loc"] - batch["agent_states"][:, None, rows, :, :2]).norm(dim=-1)  # [B, K, N, T]
         per_mode = (error * hidden[:, None]).sum(dim=(2, 3)) / hidden.sum(dim=(1, 2)).clamp(min=1)[:, None]
         size = batch["agent_states"].shape[0]
-        self.log("val/loss", losses["loss"], batch_size=size, prog_bar=True, sync_dist=True)
+        self.log("val/loss", losses["total"], batch_size=size, prog_bar=True, sync_dist=True)
         self.log("val/hidden_min_ade", per_mode.min(dim=1).values.mean(), batch_size=size, prog_bar=True, sync_dist=True)
 
 
@@ -145,7 +161,14 @@ class TaskModule(_Stage):
     def future_outputs(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]):
         rows = self._predicted_rows(batch)
         h = self.history_steps
-        prediction = output["loc"][:, :, :, h:].float()  # [B, K, N', Tf, 2]
+        steps = output.get("steps")
+        if steps is None:
+            prediction = output["loc"][:, :, :, h:]
+        else:
+            if not torch.equal(steps[steps >= h], torch.arange(h, h + self.future_steps, device=steps.device)):
+                raise ValueError("the decoder did not produce every future step")
+            prediction = output["loc"][:, :, :, steps >= h]
+        prediction = prediction.float()  # [B, K, N', Tf, 2]
         truth = batch["agent_states"][:, rows, h:, :2]
         valid = batch["agent_valid"][:, rows, h:]
         probabilities = output["mode_logits"].float().softmax(dim=-1)  # [B, K]
@@ -159,7 +182,7 @@ class TaskModule(_Stage):
         agents = self.evaluation_agents(batch)
         metrics.update(prediction, probabilities, truth, valid, agents)
         size = batch["agent_states"].shape[0]
-        self.log(f"{stage}/loss", losses["loss"], batch_size=size, sync_dist=True)
+        self.log(f"{stage}/loss", losses["total"], batch_size=size, sync_dist=True)
         self.log_dict(metrics, batch_size=size, prog_bar=stage == "val")
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:

@@ -114,7 +114,7 @@ class CrossAttention(nn.Module):
         batch = x.shape[0]
         key_value = self.key_value(memory)  # [B, S, 2D]
         if self.null is not None:
-            null = self.key_value(self.null).expand(batch, 1, -1)  # [B, 1, 2D]
+            null = F.linear(self.null, self.key_value.weight, self.key_value.bias).expand(batch, 1, -1)  # [B, 1, 2D]
             key_value = torch.cat([null, key_value], dim=1)  # [B, 1 + S, 2D]
             if memory_mask is not None:
                 memory_mask = F.pad(memory_mask, (1, 0), value=True)  # [B, 1 + S]

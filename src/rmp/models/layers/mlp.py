@@ -36,7 +36,11 @@ class MLP(nn.Sequential):
 
 
 class FeedForward(nn.Module):
-    """The transformer's position-wise feed-forward net: ``Linear(D, F) -> ReLU -> Dropout -> Linear(F, D)``."""
+    """The transformer's position-wise feed-forward net: ``Linear(D, F) -> ReLU -> [Dropout] -> Linear(F, D)``.
+
+    The inner dropout is off by default: on the F-wide activations it is the costliest dropout of a
+    block on CPU, and the blocks already drop the residual branch.
+    """
 
     def __init__(self, dim: int, hidden_dim: int, dropout: float = 0.0):
         super().__init__()

@@ -45,7 +45,7 @@ class FeedForwardLayer(nn.Module):
 
     def __init__(self, dim: int, hidden_dim: int, dropout: float = 0.0):
         super().__init__()
-        self.feed_forward = FeedForward(dim, hidden_dim, dropout)
+        self.feed_forward = FeedForward(dim, hidden_dim)
         self.norm = nn.LayerNorm(dim)
         self.dropout = nn.Dropout(dropout)
 
