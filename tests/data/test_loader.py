@@ -25,9 +25,8 @@ def test_nearest_first_cut(synthetic_root):
     valid = a["agent_valid"][2:, last]
     dist = a["agent_states"][2:, last, :2].norm(dim=-1)[valid]
     assert torch.all(dist[1:] >= dist[:-1] - 1e-4)
-    # the kept polylines are the nearest ones
-    d = torch.where(a["map_valid"], a["map_points"].norm(dim=-1), torch.inf).amin(dim=1)
-    assert d[:5].max() <= d[5:].min() + 1e-4
+    # the kept polylines are the cache's first ones, which come nearest to the agents first
+    torch.testing.assert_close(b["map_points"], a["map_points"][:5])
 
 
 def test_batched_read_matches_single_reads(synthetic_root):

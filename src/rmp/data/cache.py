@@ -76,7 +76,7 @@ class CacheConfig:
     max_agents: int = 64
     max_polylines: int = 256
     points_per_polyline: int = 10
-    polyline_spacing: float | None = 1.0  # metres between map points; None keeps the source's points
+    polyline_spacing: float | None = 2.0  # metres between map points (pieces of 18 m); None keeps the source's points
     anchor: str = "focal"  # whose last observed state defines the scene frame
     id_length: int = 64  # characters kept of track and scenario ids
 
@@ -143,8 +143,16 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
     kinds = [kind for kind, ok in zip(scene.map_type, scene.map_valid) if ok.any()]
     points, point_valid, types = pack_polylines(lines, kinds, config.points_per_polyline, config.polyline_spacing)
     if len(points):
-        dist = np.where(point_valid, np.linalg.norm(points, axis=-1), np.inf).min(axis=1)
-        keep = np.argsort(dist, kind="stable")[: config.max_polylines]
+        # nearest to any kept agent with a history (the anchor at the origin first of all), so
+        # the map covers every agent a joint model predicts, not only the neighbourhood of the anchor
+        hist = last_observed(valid[:k], scene.history_steps)
+        anchors = states[:k][np.flatnonzero(hist >= 0), hist[hist >= 0]][:, [X, Y]]
+        anchors = np.concatenate([np.zeros((1, 2), np.float32), anchors])
+        gap = np.full(len(points), np.inf)
+        for chunk in range(0, len(anchors), 8):  # bounded memory: [S, P, 8] distances at a time
+            d = np.linalg.norm(points[:, :, None] - anchors[None, None, chunk : chunk + 8], axis=-1).min(axis=2)
+            gap = np.minimum(gap, np.where(point_valid, d, np.inf).min(axis=1))
+        keep = np.argsort(gap, kind="stable")[: config.max_polylines]
     else:
         keep = np.zeros(0, dtype=int)
     m, p = config.max_polylines, config.points_per_polyline

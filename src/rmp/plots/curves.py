@@ -11,15 +11,15 @@ import rmp.plots.common  # noqa: F401  (selects the Agg backend)
 
 
 def read_metric(run_dir: Path, metric: str) -> pd.DataFrame:
-    """Rows of ``metric`` from ``run_dir/logs/metrics.csv`` (columns step, epoch, value)."""
-    path = Path(run_dir) / "logs" / "metrics.csv"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no CSV log in this run folder")
-    frame = pd.read_csv(path)
-    if metric not in frame:
+    """Rows of ``metric`` from the CSV logs of a run, every (re)start in order (columns step, epoch, value)."""
+    paths = sorted((Path(run_dir) / "logs" / "csv").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+    if not paths:
+        raise FileNotFoundError(f"{run_dir}: no CSV logs (logs/csv/version_*/metrics.csv) in this run folder")
+    frames = [pd.read_csv(path) for path in paths]
+    rows = [f[["step", "epoch", metric]].dropna(subset=[metric]) for f in frames if metric in f]
+    if not rows:
         return pd.DataFrame(columns=["step", "epoch", "value"])
-    rows = frame[["step", "epoch", metric]].dropna(subset=[metric])
-    return rows.rename(columns={metric: "value"})
+    return pd.concat(rows).rename(columns={metric: "value"})
 
 
 def plot_curves(runs: dict[str, Path], metric: str, out: Path) -> Path:

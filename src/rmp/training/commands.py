@@ -62,7 +62,8 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     checkpoints = ModelCheckpoint(
         dirpath=run_dir / "checkpoints", filename="best", monitor=monitor, mode=mode, save_last=True, save_top_k=1,
     )
-    loggers = [TensorBoardLogger(run_dir, name="logs", version=""), CSVLogger(run_dir, name="logs", version="")]
+    # a new version folder per (re)start, so resuming never overwrites the earlier logs
+    loggers = [TensorBoardLogger(run_dir / "logs", name="tensorboard"), CSVLogger(run_dir / "logs", name="csv")]
     return L.Trainer(
         default_root_dir=run_dir,
         max_epochs=tcfg.pop("max_epochs"),

@@ -120,7 +120,7 @@ def _check(config: DictConfig) -> None:
     if unknown:
         raise ValueError(f"unknown config keys {sorted(unknown)}; known: {sorted(DEFAULTS)}")
     for group, values in DEFAULTS.items():
-        if isinstance(values, dict) and group != "model":
+        if isinstance(values, dict) and group not in ("model", "trainer"):  # these two pass through to their constructors
             extra = set(config[group].keys()) - set(values)
             if extra:
                 raise ValueError(f"unknown keys in '{group}': {sorted(extra)}; known: {sorted(values)}")

@@ -1,0 +1,165 @@
+"""Training stages on a tiny synthetic benchmark: transfer, freezing, resume, evaluate, predict."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from rmp.cli import main
+from rmp.data.loader import ScenarioDataset
+from rmp.scenario import to_source_frame
+from rmp.training.checkpoints import CheckpointError, freeze, load_module, read_checkpoint
+from rmp.training.commands import build_module, datamodule, fit
+from rmp.training.config import load_config, to_dict
+
+TINY = [
+    "model.hidden_dim=32", "model.num_heads=4", "model.feedforward_dim=64", "model.dropout=0.0",
+    "data.max_agents=6", "data.max_polylines=16", "data.batch_size=16", "data.eval_batch_size=32", "data.workers=0",
+    "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false", "trainer.log_every_n_steps=1",
+    "optim.milestones=[1]",
+]
+
+
+def tiny(root, run_dir, *extra):
+    return TINY + [f"data.root={root}", f"run_dir={run_dir}"] + list(extra)
+
+
+@pytest.fixture(scope="module")
+def pretrained(synthetic_root, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "pretrain"
+    config = load_config(["sumo/autobot_joint/pretrain.yaml"], tiny(synthetic_root, run, "trainer.max_epochs=1"))
+    return fit(config)
+
+
+def test_config_overrides_and_bad_keys():
+    config = load_config(["sumo/autobot_joint/pretrain.yaml"], ["mask.ratio=0.5", "trainer.max_epochs=3"])
+    assert config.mask.ratio == 0.5 and config.trainer.max_epochs == 3 and config.model.name == "autobot_joint"
+    with pytest.raises(ValueError, match="unknown keys in 'mask'"):
+        load_config([], ["mask.rato=0.5"])
+    with pytest.raises(ValueError, match="task mask"):
+        load_config([], ["stage=scratch", "mask.task=pretrain"])
+
+
+def test_pretrain_run_writes_checkpoints_and_logs(pretrained):
+    payload = read_checkpoint(pretrained["last"])  # loads with weights_only=True
+    assert payload["hyper_parameters"]["config"]["stage"] == "pretrain"
+    run_dir = pretrained["run_dir"]
+    from pathlib import Path
+
+    assert (Path(run_dir) / "logs" / "csv" / "version_0" / "metrics.csv").exists() and (Path(run_dir) / "config.yaml").exists()
+    assert list((Path(run_dir) / "logs" / "tensorboard").glob("version_0/events.out.tfevents*"))
+
+
+def test_transfer_copies_encoder_and_frozen_encoder_gets_no_gradient(pretrained, synthetic_root, tmp_path):
+    config = to_dict(load_config(["sumo/autobot_joint/finetune.yaml"], tiny(
+        synthetic_root, tmp_path / "ft", f"finetune.pretrained={pretrained['best']}", "finetune.freeze_encoder=true")))
+    data = datamodule(config)
+    module = build_module(config, data)
+    source = {k[len("network."):]: v for k, v in read_checkpoint(pretrained["best"])["state_dict"].items()}
+    state = module.network.state_dict()
+    encoder = [k for k in state if k.startswith(module.network.encoder_prefixes)]
+    decoder = [k for k in state if k.startswith("decoder.")]
+    assert encoder and decoder
+    for name in encoder:
+        assert torch.equal(state[name], source[name]), name
+    # the task decoder is fresh (paper's wording): some decoder tensor differs from the pretrained one
+    assert any(not torch.equal(state[n], source[n]) for n in decoder if state[n].numel() > 1)
+    batch = next(iter(data.train_dataloader()))
+    module.training_step(batch, 0).backward()
+    params = dict(module.network.named_parameters())
+    assert all(params[n].grad is None for n in encoder if n in params)
+    assert any(params[n].grad is not None and params[n].grad.abs().sum() > 0 for n in decoder if n in params)
+
+
+def test_init_decoder_copies_everything(pretrained, synthetic_root, tmp_path):
+    config = to_dict(load_config(["sumo/autobot_joint/finetune.yaml"], tiny(
+        synthetic_root, tmp_path / "ft", f"finetune.pretrained={pretrained['best']}", "finetune.init_decoder=true")))
+    module = build_module(config, datamodule(config))
+    source = read_checkpoint(pretrained["best"])["state_dict"]
+    for name, value in module.network.state_dict().items():
+        assert torch.equal(value, source["network." + name]), name
+
+
+def test_resume_continues_the_same_run(synthetic_root, tmp_path):
+    straight = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "a", "trainer.max_epochs=2")))
+    fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=1")))
+    with pytest.raises(FileExistsError, match="--resume"):
+        fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=2")))
+    resumed = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=2")), resume=True)
+    assert resumed["steps"] == straight["steps"] and resumed["epochs"] == 2
+    a = read_checkpoint(straight["last"])["state_dict"]
+    b = read_checkpoint(resumed["last"])["state_dict"]
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_evaluate_and_predict_commands(synthetic_root, tmp_path, capsys):
+    run = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "s", "trainer.max_epochs=1")))
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", run["best"], "--data", str(synthetic_root), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "min_fde" in printed and "num_agents" in printed
+    results = json.loads(out.read_text())
+    metrics = results["metrics"]
+    assert metrics["num_agents"] > 0 and 0 < metrics["min_ade"] < 100 and 0 <= metrics["mr"] <= 1
+    assert metrics["min_fde"] <= metrics["brier_min_fde"]
+    npz = tmp_path / "pred.npz"
+    assert main(["predict", run["best"], "--data", str(synthetic_root), "--out", str(npz)]) == 0
+    saved = np.load(npz)
+    assert saved["prediction"].shape[:2] == (32, 6) and saved["prediction"].shape[3:] == (30, 2)
+    # predictions are in the source frame: undoing the cache's frame gives the scene-frame output
+    module = load_module(run["best"]).eval()
+    dataset = ScenarioDataset(synthetic_root / "test", 6, 16)
+    batch = module._masked(dataset.__getitems__([3]), train=False)
+    with torch.no_grad():
+        scene, *_ = module.future_outputs(batch, module(batch))
+    expected = to_source_frame(scene[0].numpy(), batch["frame"][0].numpy())
+    np.testing.assert_allclose(saved["prediction"][3], expected, atol=1e-2)
+    np.testing.assert_allclose(saved["probabilities"].sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a loadable rmp checkpoint"):
+        load_module(bad)
+
+
+@pytest.mark.slow
+def test_two_process_ddp_on_cpu(synthetic_root, tmp_path):
+    """Lightning's DDP with the gloo backend on CPU, launched by the rmp command itself."""
+    command = [sys.executable, "-m", "rmp.cli", "train"] + tiny(synthetic_root, tmp_path / "ddp", "trainer.max_epochs=1",
+                                                              "trainer.devices=2", "trainer.strategy=ddp")
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads(result.stdout[result.stdout.index("{"):])
+    # 96 training scenarios, batch 16, 2 processes: 3 steps each
+    assert summary["steps"] == 3
+
+
+def test_evaluate_occlusion_task_reports_occluded_agents(synthetic_root, tmp_path, capsys):
+    import shutil
+
+    from rmp.occlusion import label_cache
+
+    root = tmp_path / "data"
+    for split in ("train", "val", "test"):
+        shutil.copytree(synthetic_root / split, root / split)
+    label_cache(root / "test", seed=0)
+    run = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(root, tmp_path / "s", "trainer.max_epochs=1")))
+    out = tmp_path / "occ.json"
+    assert main(["evaluate", run["best"], "--data", str(root), "--task", "occlusion", "--agents", "all", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())
+    assert results["task"] == "occlusion"
+    occluded, everyone = results["metrics_occluded_agents"], results["metrics_all_agents"]
+    assert 0 < occluded["num_agents"] < everyone["num_agents"]
+    assert occluded["num_scenarios"] <= everyone["num_scenarios"]
+    assert "occluded agents" in capsys.readouterr().out
+    # without labels the occlusion task is refused with the command that makes them
+    with pytest.raises(ValueError, match="label-occlusion"):
+        from rmp.training.commands import evaluate_checkpoint
+
+        evaluate_checkpoint(run["best"], synthetic_root, "test", task="occlusion")
