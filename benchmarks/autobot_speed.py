@@ -1,13 +1,19 @@
 """AutoBot-Joint speed on the 2-core CPU: training scenes/s, one-scene latency, FLOP/s, peak memory.
 
 Reference shapes: batch 16, 20 + 30 steps, 8 agents, 100 polylines x 10 points, d=128, 2 + 2
-blocks, 16 heads, K=6. Targets: training >= 4.5 scenes/s (forward + loss + backward + Adam step) and
-one-scene inference <= 25 ms, in fp32. Each configuration runs in a fresh process so its peak
-resident memory (``ru_maxrss``) is its own.
+blocks, 16 heads, K=6. Targets, in fp32: one-scene motion-prediction inference <= 25 ms (the
+official AutoBots code takes about 75 ms) and training >= 4.5 scenes/s (forward + loss + backward +
+Adam step). Each configuration runs in a fresh process so its peak resident memory (``ru_maxrss``)
+is its own. The inputs (``--inputs``):
+
+* ``motion``   every future cell hidden (``rmp.masking.motion_mask``), the 30 future steps decoded:
+               the fine-tuned model at inference (the headline latency) and fine-tuning training.
+* ``pretrain`` half of the valid cells hidden at random, all 50 steps decoded: pretraining.
 
     python benchmarks/autobot_speed.py                      # fp32 and bf16, joint
     python benchmarks/autobot_speed.py --model autobot_ego --dtypes fp32 --repeats 10
     python benchmarks/autobot_speed.py --num-heads 4          # same parameters, head dim 32
+    python benchmarks/autobot_speed.py --tuned-malloc        # glibc keeps freed memory (fewer page faults)
 
 FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, plus a formula for the
 CPU flash-attention kernel, which the counter does not know); they are the FLOPs *executed*, so the
@@ -19,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import resource
 import statistics
 import time
@@ -31,10 +38,17 @@ from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdp
 
 from rmp.data.synthetic import random_scenario
 from rmp.losses import AutoBotLoss
+from rmp.masking import apply_mask, loss_target, motion_mask
 from rmp.models import create_model
 from rmp.scenario import normalize
 
 THREADS = 2
+TARGET_LATENCY_MS = 25.0
+OFFICIAL_LATENCY_MS = 75.0  # the official AutoBots implementation on this machine, for comparison
+TARGET_SCENES_PER_S = 4.5
+# glibc's default gives freed memory back to the kernel as soon as the top of the heap is free, so
+# every forward pass page-faults its activations in again; these keep it (``--tuned-malloc``)
+TUNED_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(2**32), "MALLOC_TRIM_THRESHOLD_": str(2**32)}
 
 
 def _register_cpu_attention_flops() -> None:
@@ -50,12 +64,19 @@ def _register_cpu_attention_flops() -> None:
         pass
 
 
-def make_batch(batch_size: int, agents: int, history: int, future: int, polylines: int, points: int, seed: int = 0) -> dict[str, torch.Tensor]:
-    """Synthetic scenes in the loader's format, half of the valid cells shown."""
+def make_batch(
+    batch_size: int, agents: int, history: int, future: int, polylines: int, points: int, seed: int = 0, inputs: str = "pretrain"
+) -> dict[str, torch.Tensor]:
+    """Synthetic scenes in the loader's format: ``inputs="pretrain"`` shows half of the valid cells at
+    random, ``"motion"`` the valid history cells (every future cell hidden)."""
     scenes = [normalize(random_scenario(seed + i, agents, history, future, num_polylines=polylines, points=points)) for i in range(batch_size)]
     states = torch.from_numpy(np.stack([s.states for s in scenes]))
     valid = torch.from_numpy(np.stack([s.valid for s in scenes]))
-    shown = valid & (torch.rand(valid.shape, generator=torch.Generator().manual_seed(seed)) < 0.5)
+    if inputs == "motion":
+        mask = motion_mask(torch.full((batch_size,), history), agents, history + future)
+    else:
+        mask = torch.rand(valid.shape, generator=torch.Generator().manual_seed(seed)) < 0.5
+    shown, input_states = apply_mask(states, valid, mask)
     return {
         "agent_states": states,
         "agent_valid": valid,
@@ -65,9 +86,14 @@ def make_batch(batch_size: int, agents: int, history: int, future: int, polyline
         "map_valid": torch.from_numpy(np.stack([s.map_valid for s in scenes])),
         "map_type": torch.from_numpy(np.stack([s.map_type for s in scenes])).long(),
         "shown": shown,
-        "input_states": states * shown[..., None],
-        "target_mask": valid & ~shown,
+        "input_states": input_states,
+        "target_mask": loss_target(valid, shown, "hidden"),
     }
+
+
+def decoded_steps(inputs: str, history: int, future: int) -> torch.Tensor | None:
+    """The steps the model decodes for an input kind: the future for ``motion``, all for ``pretrain``."""
+    return torch.arange(history, history + future) if inputs == "motion" else None
 
 
 def _timed(step: Callable[[], Any], warmup: int, repeats: int) -> list[float]:
@@ -92,38 +118,42 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
     _register_cpu_attention_flops()
     model = create_model(config["model"], **config["model_config"])
     loss_fn = AutoBotLoss()
-    dtype, mode = config["dtype"], config["mode"]
+    dtype, mode, inputs = config["dtype"], config["mode"], config["inputs"]
     shapes = config["shapes"]
+    steps = decoded_steps(inputs, shapes["history"], shapes["future"])
     if mode == "train":
-        batch = make_batch(shapes["batch"], shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"])
+        batch = make_batch(shapes["batch"], shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"], inputs=inputs)
+        columns = slice(None) if steps is None else steps
+        target = batch["agent_states"][:, :, columns, :2]  # [B, N, T', 2], the decoded steps
+        target_mask = batch["target_mask"][:, :, columns]  # [B, N, T']
         optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
         model.train()
 
         def step() -> None:
             with _autocast(dtype):
-                output = model(batch)
-            terms = loss_fn(output, batch["agent_states"][..., :2], batch["target_mask"])
+                output = model(batch, steps=steps)
+            terms = loss_fn(output, target, target_mask)
             optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
             optimizer.step()
 
         def counted() -> None:
             with _autocast(dtype):
-                output = model(batch)
-            loss_fn(output, batch["agent_states"][..., :2], batch["target_mask"])["total"].backward()
+                output = model(batch, steps=steps)
+            loss_fn(output, target, target_mask)["total"].backward()
 
         scenes = shapes["batch"]
     else:
-        batch = make_batch(1, shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"])
+        batch = make_batch(1, shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"], inputs=inputs)
         model.eval()
 
         def step() -> None:
             with torch.inference_mode(), _autocast(dtype):
-                model(batch)
+                model(batch, steps=steps)
 
         def counted() -> None:  # grad mode on: the counter's module hooks fail without autograd
             with _autocast(dtype):
-                model(batch)
+                model(batch, steps=steps)
 
         scenes = 1
     times = _timed(step, config["warmup"], config["repeats"])
@@ -134,6 +164,7 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
     return {
         "model": config["model"],
         "mode": mode,
+        "inputs": inputs,
         "dtype": dtype,
         "best_s": best,
         "median_s": statistics.median(times),
@@ -168,16 +199,25 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--num-heads", type=int, default=16, help="16 is the paper's; head dim 8 is slow in the CPU kernel")
+    parser.add_argument("--inputs", nargs="+", default=["motion", "pretrain"], choices=["motion", "pretrain"])
+    parser.add_argument("--modes", nargs="+", default=["infer", "train"], choices=["infer", "train"])
+    parser.add_argument("--tuned-malloc", action="store_true", help="run the measurements with " + " ".join(f"{k}={v}" for k, v in TUNED_MALLOC.items()))
     parser.add_argument("--json", help="also write the results here")
     args = parser.parse_args()
+    if args.tuned_malloc:  # read by glibc when each spawned child starts
+        os.environ.update(TUNED_MALLOC)
     shapes = dict(batch=args.batch, agents=8, history=20, future=30, polylines=100, points=10)
     model_config = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=args.num_heads, feedforward_dim=384, dropout=0.1, num_modes=6)
     context = mp.get_context("spawn")
     results: list[dict[str, Any]] = []
+    print(f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())} ({os.cpu_count()} CPUs, {THREADS} threads); best of {args.repeats}", flush=True)
     for dtype in args.dtypes:
         peak = matmul_peak(dtype)
-        for mode in ("train", "infer"):
-            config = dict(model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, warmup=args.warmup, repeats=args.repeats)
+        for mode, inputs in [(mode, inputs) for mode in args.modes for inputs in args.inputs]:
+            config = dict(
+                model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, inputs=inputs,
+                warmup=args.warmup, repeats=args.repeats,
+            )  # fmt: skip
             queue = context.Queue()
             process = context.Process(target=_child, args=(config, queue))
             process.start()
@@ -189,13 +229,18 @@ def main() -> None:
             results.append(result)
             if mode == "train":
                 line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"
+                verdict = f"target >= {TARGET_SCENES_PER_S} scenes/s"
             else:
-                line = f"infer {result['best_s'] * 1e3:6.1f} ms / scene (best; median {result['median_s'] * 1e3:.1f} ms)      "
+                line = f"infer {result['best_s'] * 1e3:6.1f} ms / scene (best; median {result['median_s'] * 1e3:6.1f} ms)      "
+                verdict = f"target <= {TARGET_LATENCY_MS:.0f} ms" + (f", official {OFFICIAL_LATENCY_MS:.0f} ms" if inputs == "motion" else "")
+            decoded = "future steps" if inputs == "motion" else "all steps"
             print(
-                f"{args.model} h{args.num_heads} {dtype}  {line}  {result['flops'] / 1e9:6.1f} GFLOP  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s"
-                f" = {100 * result['flops_per_s'] / peak:4.1f}% of mm peak {peak / 1e9:.0f}  peak RSS {result['peak_rss_mib']:.0f} MiB",
+                f"{args.model} h{args.num_heads} {dtype} {inputs:8s} ({decoded:12s})  {line}  {result['flops'] / 1e9:6.1f} GFLOP"
+                f"  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s = {100 * result['flops_per_s'] / peak:4.1f}% of mm peak {peak / 1e9:.0f}"
+                f"  peak RSS {result['peak_rss_mib']:.0f} MiB  [{verdict}]",
                 flush=True,
             )
+    print(f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())}", flush=True)
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(results, handle, indent=2)

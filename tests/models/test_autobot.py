@@ -1,4 +1,5 @@
-"""AutoBot-Joint / AutoBot-Ego: output contract, masking safety, parameter layout, a tiny overfit."""
+"""AutoBot-Joint / AutoBot-Ego: output contract, masking safety, dropped hidden steps, decoded steps,
+parameter layout, a tiny overfit."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import torch
 
 from rmp.data.synthetic import random_scenario
 from rmp.losses import AutoBotLoss
+from rmp.masking import apply_mask, motion_mask
 from rmp.models import AutoBot, create_model, list_models
 from rmp.models.layers import SelfAttention
 from rmp.scenario import normalize
@@ -174,3 +176,98 @@ def test_tiny_batch_overfits() -> None:
     ade = (distance * target_mask[:, None]).sum((2, 3)) / target_mask[:, None].sum((2, 3))  # [B, K]
     assert losses[-1] < losses[0] - 0.5 * abs(losses[0])
     assert ade.amin(dim=1).max() < 0.35, ade  # metres; the tracks span tens of metres
+
+
+def _motion_batch(batch_size: int = 2, num_agents: int = 4, history_steps: int = 5, future_steps: int = 6, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A motion-prediction input: the valid history shown, every future cell hidden (``motion_mask``)."""
+    batch = make_batch(batch_size, num_agents, history_steps, future_steps, seed=seed)
+    mask = motion_mask(torch.full((batch_size,), history_steps), num_agents, history_steps + future_steps)
+    batch["shown"], batch["input_states"] = apply_mask(batch["agent_states"], batch["agent_valid"], mask)
+    return batch
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+@pytest.mark.parametrize("kind", ["motion", "motion+dropout", "time_gaps", "nothing_shown"])
+def test_dropping_hidden_steps_is_exact(name: str, kind: str) -> None:
+    torch.manual_seed(0)
+    model = create_model(name, num_modes=3, **TINY).eval()
+    assert model.drop_hidden_steps
+    batch = _motion_batch(2, 4, 5, 6)
+    if kind == "motion+dropout":  # history cells hidden too; step 1 hidden everywhere
+        batch["shown"] = batch["shown"] & (torch.rand(batch["shown"].shape, generator=torch.Generator().manual_seed(1)) < 0.7)
+        batch["shown"][:, :, 1] = False
+    elif kind == "time_gaps":  # a pretraining input whose steps 0, 4 and 7 are hidden for all agents
+        batch = make_batch(2, 4, 5, 6)
+        batch["shown"][:, :, [0, 4, 7]] = False
+    elif kind == "nothing_shown":
+        batch["shown"] = torch.zeros_like(batch["shown"])
+    batch["input_states"] = batch["agent_states"] * batch["shown"][..., None]
+    shown = batch["shown"] & batch["agent_mask"][:, :, None]
+    encoded = model.encoded_steps(shown)
+    expected = shown.flatten(0, 1).any(0).nonzero().squeeze(1)
+    torch.testing.assert_close(encoded, expected if expected.numel() else torch.zeros(1, dtype=torch.long))
+    for steps in (None, torch.arange(5, 11)):
+        dropped = model(batch, steps=steps)
+        model.drop_hidden_steps = False
+        reference = model(batch, steps=steps)
+        model.drop_hidden_steps = True
+        assert dropped.keys() == reference.keys()
+        for key in reference:
+            torch.testing.assert_close(dropped[key], reference[key], rtol=1e-5, atol=1e-5)
+
+
+def test_no_hidden_step_keeps_every_step() -> None:
+    model = create_model("autobot_joint", **TINY)
+    shown = torch.ones(2, 3, 7, dtype=torch.bool)
+    shown[0, :, 2] = False  # hidden in one sample only: still encoded
+    assert model.encoded_steps(shown) is None
+    model.drop_hidden_steps = False
+    assert model.encoded_steps(torch.zeros(2, 3, 7, dtype=torch.bool)) is None
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+def test_decoding_chosen_steps(name: str) -> None:
+    torch.manual_seed(0)
+    model = create_model(name, num_modes=2, **TINY).eval()
+    batch = _motion_batch(2, 3, 4, 5)
+    decoded = 3 if name == "autobot_joint" else 1
+    every = model(batch)
+    torch.testing.assert_close(every["steps"], torch.arange(9))
+    _assert_contract(every, 2, 2, decoded, 9)
+    explicit = model(batch, steps=torch.arange(9))
+    for key in every:
+        torch.testing.assert_close(explicit[key], every[key])
+
+    future = torch.arange(4, 9)
+    output = model(batch, steps=future)
+    _assert_contract(output, 2, 2, decoded, 5)
+    torch.testing.assert_close(output["steps"], future)
+    torch.testing.assert_close(output["mode_logits"], every["mode_logits"])  # the scene encoding is shared
+    # the decoder attends over the decoded steps only: a different computation from slicing, but
+    # one that depends on the set of steps, not their order, and on the real step indices
+    order = torch.tensor([3, 0, 4, 2, 1])
+    shuffled = model(batch, steps=future[order])
+    for key in ("loc", "scale", "rho"):
+        torch.testing.assert_close(shuffled[key], output[key][..., order, :] if key != "rho" else output[key][..., order], rtol=1e-5, atol=1e-5)
+    shifted = model(batch, steps=future - 1)
+    assert not torch.allclose(shifted["loc"], output["loc"])
+
+
+def test_decoding_steps_trains() -> None:
+    torch.manual_seed(0)
+    model = create_model("autobot_joint", num_modes=2, **TINY)
+    batch = _motion_batch(2, 3, 4, 5)
+    future = torch.arange(4, 9)
+    output = model(batch, steps=future)
+    target_mask = (batch["agent_valid"] & ~batch["shown"])[:, :, future]
+    loss = AutoBotLoss()(output, batch["agent_states"][:, :, future, :2], target_mask)["total"]
+    loss.backward()
+    grads = [parameter.grad for parameter in model.parameters() if parameter.grad is not None]
+    assert grads and all(torch.isfinite(grad).all() for grad in grads)
+
+
+@pytest.mark.parametrize("steps", [torch.tensor([0, 9]), torch.tensor([-1, 2]), torch.tensor([0.5]), torch.zeros(0, dtype=torch.long), torch.zeros(2, 2, dtype=torch.long)])
+def test_bad_steps_raise(steps: torch.Tensor) -> None:
+    model = create_model("autobot_joint", **TINY)
+    with pytest.raises(ValueError, match="steps"):
+        model(make_batch(1, 2, 4, 5), steps=steps)

@@ -2,15 +2,17 @@
 
 Written from the paper for random-mask pretraining: the input grid covers history *and* future
 (T = history_steps + future_steps) with hidden cells zeroed, and the decoder reconstructs all T
-steps of every agent; pretraining scores the masked cells, fine-tuning the future cells (the loss
-target mask decides, the model does not know the task).
+steps of every agent, or the steps asked for (``model(batch, steps=...)``, e.g. the future only);
+pretraining scores the masked cells, fine-tuning the future cells (the loss target mask decides,
+the model does not know the task). Steps hidden in the whole batch are not encoded (they carry
+nothing), so a motion-prediction input encodes its history only.
 
 Layout of the parameters (a fine-tuning model takes the first two by prefix):
 
 * ``encoder.``      agents: embedding, then axial blocks of temporal attention (along each track)
                     and social attention (across agents at each step).
 * ``map_encoder.``  polylines: per-point MLP, max-pool per polyline, once per scene.
-* ``decoder.``      K learned mode seeds decoded for all T steps, with temporal attention, cross-
+* ``decoder.``      K learned mode seeds decoded for the chosen steps, with temporal attention, cross-
                     attention to the agent's encoded track, social attention across agents (joint)
                     and, in the last block (every block with ``map_in_every_block``), cross-attention
                     to the map; bivariate Gaussian per step; mode probabilities from K learned
@@ -52,9 +54,13 @@ def _type_index(types: torch.Tensor, num_types: int) -> torch.Tensor:
 class AgentEncoder(nn.Module):
     """Embeds every shown cell and runs axial (temporal, then social) attention blocks.
 
-    ``forward(input_states [B, N, T, F], shown [B, N, T], agent_type [B, N], agent_mask [B, N])``
-    returns the encoded cells [B, N, T, D]. Keys are restricted to shown cells of real agents; a
-    query always sees itself, so agents with no shown cell stay finite.
+    ``forward(input_states [B, N, T, F], shown [B, N, T], agent_type [B, N], agent_mask [B, N],
+    steps [T] | None)`` returns the encoded cells [B, N, T, D]; ``steps`` are the step indices of the
+    T columns for the time encoding (None: 0 .. T - 1), so a caller may pass a subset of the steps.
+    Keys are restricted to shown cells of real agents and a query always sees itself, so a hidden
+    cell is a key for itself only: the encoding of every shown cell is independent of the hidden
+    ones (which lets ``AutoBot`` drop steps hidden everywhere), and agents with no shown cell stay
+    finite.
     """
 
     def __init__(
@@ -106,21 +112,26 @@ class AgentEncoder(nn.Module):
         return features * flag[..., None]
 
     def forward(
-        self, input_states: torch.Tensor, shown: torch.Tensor, agent_type: torch.Tensor, agent_mask: torch.Tensor
+        self,
+        input_states: torch.Tensor,
+        shown: torch.Tensor,
+        agent_type: torch.Tensor,
+        agent_mask: torch.Tensor,
+        steps: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        batch, agents, steps, _ = input_states.shape
+        batch, agents, num_steps, _ = input_states.shape
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
         x = self.input_projection(self.features(input_states, shown))  # [B, N, T, D]
         x = x + self.type_embedding(_type_index(agent_type, self.num_agent_types))[:, :, None]
-        x = x + self.time_encoding(steps)  # [B, N, T, D]
+        x = x + self.time_encoding(num_steps if steps is None else steps)  # [B, N, T, D]
         dim = x.shape[-1]
-        temporal_keys = shown.reshape(batch * agents, steps)  # [B * N, T]
-        social_keys = shown.transpose(1, 2).reshape(batch * steps, agents)  # [B * T, N]
+        temporal_keys = shown.reshape(batch * agents, num_steps)  # [B * N, T]
+        social_keys = shown.transpose(1, 2).reshape(batch * num_steps, agents)  # [B * T, N]
         for temporal, social in zip(self.temporal_blocks, self.social_blocks):
-            x = temporal(x.reshape(batch * agents, steps, dim), temporal_keys)  # [B * N, T, D]
-            x = x.view(batch, agents, steps, dim).transpose(1, 2).reshape(batch * steps, agents, dim)  # [B * T, N, D]
+            x = temporal(x.reshape(batch * agents, num_steps, dim), temporal_keys)  # [B * N, T, D]
+            x = x.view(batch, agents, num_steps, dim).transpose(1, 2).reshape(batch * num_steps, agents, dim)  # [B * T, N, D]
             x = social(x, social_keys)  # [B * T, N, D]
-            x = x.view(batch, steps, agents, dim).transpose(1, 2)  # [B, N, T, D]
+            x = x.view(batch, num_steps, agents, dim).transpose(1, 2)  # [B, N, T, D]
         return x.contiguous()  # [B, N, T, D]
 
 
@@ -207,10 +218,14 @@ class DecoderBlock(nn.Module):
 class AutoBotDecoder(nn.Module):
     """K mode seeds -> per-step bivariate Gaussians for every decoded agent, and K mode logits.
 
-    ``forward`` takes the encoded tracks of the decoded agents ``context`` [B, N', T, D] with their
-    ``context_mask`` (shown cells) [B, N', T], ``agent_type`` / ``agent_mask`` [B, N'], the map
-    (``map_features`` [B, S, D], ``map_mask`` [B, S]) and the memory the mode queries attend to
-    (``scene`` [B, M, D], ``scene_mask`` [B, M]).
+    ``forward`` takes the encoded tracks of the decoded agents ``context`` [B, N', T_c, D] with their
+    ``context_mask`` (shown cells) [B, N', T_c], ``agent_type`` / ``agent_mask`` [B, N'], the map
+    (``map_features`` [B, S, D], ``map_mask`` [B, S]), the memory the mode queries attend to
+    (``scene`` [B, M, D], ``scene_mask`` [B, M]) and the indices of the steps to decode ``steps``
+    [T'] (int64; their time encodings are those of the real steps). The context steps need not be
+    the decoded ones. Temporal self-attention runs over the decoded steps only, so decoding a
+    subset (e.g. the future, as the official AutoBots does) is its own computation, not a slice
+    of decoding every step.
     """
 
     def __init__(
@@ -260,27 +275,31 @@ class AutoBotDecoder(nn.Module):
         map_mask: torch.Tensor,
         scene: torch.Tensor,
         scene_mask: torch.Tensor,
+        steps: torch.Tensor,
     ) -> dict[str, torch.Tensor]:
-        batch, agents, steps, dim = context.shape
+        batch, agents, context_steps, dim = context.shape
         modes = self.mode_seeds.shape[0]
+        time = self.time_encoding(steps)  # [T', D]
+        steps = time.shape[0]
         # The decoder input depends only on (agent type, mode, step), so the first block's temporal
-        # self-attention is computed once per (type, mode) and gathered: the same numbers for
-        # (types + 1) * K sequences instead of B * N * K.
+        # self-attention is computed once per (type present, mode) and gathered: the same numbers
+        # for at most (types + 1) * K sequences instead of B * N * K.
+        present, row = torch.unique(_type_index(agent_type, self.num_agent_types), return_inverse=True)  # [U], [B, N]
         seeds = (
-            self.type_embedding.weight[:, None, None]
+            self.type_embedding(present)[:, None, None]
             + self.mode_seeds[None, :, None]
-            + self.time_encoding(steps)[None, None]
-        )  # [A + 1, K, T, D]
-        first = self.blocks[0].temporal(seeds.view(-1, steps, dim)).view_as(seeds)  # [A + 1, K, T, D]
-        x = first[_type_index(agent_type, self.num_agent_types)]  # [B, N, K, T, D]
-        context = context.reshape(batch * agents, steps, dim)  # [B * N, T, D]
-        context_mask = context_mask.reshape(batch * agents, steps)  # [B * N, T]
+            + time[None, None]
+        )  # [U, K, T', D]
+        first = self.blocks[0].temporal(seeds.view(-1, steps, dim)).view_as(seeds)  # [U, K, T', D]
+        x = first[row]  # [B, N, K, T', D]
+        context = context.reshape(batch * agents, context_steps, dim)  # [B * N, T_c, D]
+        context_mask = context_mask.reshape(batch * agents, context_steps)  # [B * N, T_c]
         for index, block in enumerate(self.blocks):
             x = block(x, context, context_mask, map_features, map_mask, agent_mask, temporal_done=index == 0)
-        raw = self.output(x).permute(0, 2, 1, 3, 4)  # [B, K, N, T, 5]
-        loc = raw[..., 0:2] * self.position_scale  # [B, K, N, T, 2], metres
-        scale = F.softplus(raw[..., 2:4]) * self.position_scale + self.min_scale  # [B, K, N, T, 2], metres
-        rho = torch.tanh(raw[..., 4]) * self.max_correlation  # [B, K, N, T]
+        raw = self.output(x).permute(0, 2, 1, 3, 4)  # [B, K, N, T', 5]
+        loc = raw[..., 0:2] * self.position_scale  # [B, K, N, T', 2], metres
+        scale = F.softplus(raw[..., 2:4]) * self.position_scale + self.min_scale  # [B, K, N, T', 2], metres
+        rho = torch.tanh(raw[..., 4]) * self.max_correlation  # [B, K, N, T']
 
         queries = self.probability_seeds.expand(batch, modes, dim)  # [B, K, D]
         queries = self.probability_attention(queries, scene, scene_mask)  # [B, K, D]
@@ -294,12 +313,22 @@ class AutoBot(nn.Module):
     ``forward(batch)`` reads ``input_states`` [B, N, T, F] (FEATURES order, zero where hidden),
     ``shown`` [B, N, T] bool, ``agent_mask`` [B, N], ``agent_type`` [B, N] (-1 padding),
     ``map_points`` [B, S, P, 2], ``map_valid`` [B, S, P], ``map_type`` [B, S] and returns, for
-    N' = N (joint) or 1 (ego) decoded agents and all T steps, in scene-frame metres:
+    N' = N (joint) or 1 (ego) decoded agents and the T' decoded steps, in scene-frame metres:
 
-    * ``loc``   [B, K, N', T, 2]  Gaussian means
-    * ``scale`` [B, K, N', T, 2]  standard deviations (> 0)
-    * ``rho``   [B, K, N', T]     correlations in (-max_correlation, max_correlation)
-    * ``mode_logits`` [B, K]      unnormalised mode log-probabilities (scene-level for joint)
+    * ``loc``   [B, K, N', T', 2]  Gaussian means
+    * ``scale`` [B, K, N', T', 2]  standard deviations (> 0)
+    * ``rho``   [B, K, N', T']     correlations in (-max_correlation, max_correlation)
+    * ``mode_logits`` [B, K]       unnormalised mode log-probabilities (scene-level for joint)
+    * ``steps`` [T'] int64         the decoded step indices
+
+    ``forward(batch, steps)``: ``steps`` [T'] are the step indices to decode (e.g. the future steps
+    for motion prediction); None decodes all T. The decoder's temporal self-attention runs over the
+    decoded steps only (see ``AutoBotDecoder``).
+
+    With ``drop_hidden_steps`` (the default) the steps hidden in every cell of the batch are
+    removed before the encoder: no attention ever uses a hidden cell as a key (except for itself),
+    so they carry nothing, and the outputs are those of encoding every step, to float rounding.
+    For motion prediction this encodes the history only, like the official AutoBots.
     """
 
     encoder_prefixes: tuple[str, ...] = ("encoder.", "map_encoder.")
@@ -323,9 +352,11 @@ class AutoBot(nn.Module):
         min_scale: float = 0.01,
         max_correlation: float = 0.95,
         map_in_every_block: bool = False,
+        drop_hidden_steps: bool = True,
     ):
         super().__init__()
         self.joint = joint
+        self.drop_hidden_steps = drop_hidden_steps
         self.num_modes = num_modes
         self.encoder = AgentEncoder(
             hidden_dim, num_encoder_blocks, num_heads, feedforward_dim, dropout, num_agent_types, max_steps,
@@ -337,22 +368,44 @@ class AutoBot(nn.Module):
             max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block,
         )  # fmt: skip
 
-    def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(self, batch: Mapping[str, torch.Tensor], steps: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         input_states, shown, agent_mask, agent_type = _check_inputs(batch)
-        context = self.encoder(input_states, shown, agent_type, agent_mask)  # [B, N, T, D]
-        map_features, map_mask = self.map_encoder(batch["map_points"], batch["map_valid"], batch["map_type"])
+        num_steps = input_states.shape[2]
+        steps = _check_steps(steps, num_steps, input_states.device)  # [T']
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
+        encoded = self.encoded_steps(shown)  # [T_c] or None (all)
+        if encoded is not None:
+            input_states, shown = input_states[:, :, encoded], shown[:, :, encoded]  # [B, N, T_c, ...]
+        context = self.encoder(input_states, shown, agent_type, agent_mask, encoded)  # [B, N, T_c, D]
+        map_features, map_mask = self.map_encoder(batch["map_points"], batch["map_valid"], batch["map_type"])
         batch_size, _, _, dim = context.shape
         if self.joint:
             decoded = slice(None)
             scene, scene_mask = context.reshape(batch_size, -1, dim), shown.reshape(batch_size, -1)  # [B, N * T, D]
         else:  # the focal agent is row 0 (see rmp.data.loader)
             decoded = slice(0, 1)
-            scene, scene_mask = context[:, 0], shown[:, 0]  # [B, T, D]
-        return self.decoder(
+            scene, scene_mask = context[:, 0], shown[:, 0]  # [B, T_c, D]
+        output = self.decoder(
             context[:, decoded], shown[:, decoded], agent_type[:, decoded], agent_mask[:, decoded],
-            map_features, map_mask, scene, scene_mask,
+            map_features, map_mask, scene, scene_mask, steps,
         )  # fmt: skip
+        output["steps"] = steps
+        return output
+
+    def encoded_steps(self, shown: torch.Tensor) -> torch.Tensor | None:
+        """The steps the encoder runs on, [T_c] int64, given ``shown`` [B, N, T] (already ``& agent_mask``).
+
+        None (every step) unless ``drop_hidden_steps``; else the steps with a shown cell somewhere in
+        the batch, or step 0 alone when nothing is shown (the encoder needs one column; it is hidden,
+        so only the null keys answer, as before).
+        """
+        if not self.drop_hidden_steps:
+            return None
+        any_shown = shown.flatten(0, 1).any(dim=0)  # [T]
+        if bool(any_shown.all()):
+            return None
+        encoded = any_shown.nonzero().squeeze(1)  # [T_c]
+        return encoded if encoded.numel() else encoded.new_zeros(1)
 
 
 class AutoBotJoint(AutoBot):
@@ -367,6 +420,18 @@ class AutoBotEgo(AutoBot):
 
     def __init__(self, **config):
         super().__init__(joint=False, **config)
+
+
+def _check_steps(steps: torch.Tensor | None, num_steps: int, device: torch.device) -> torch.Tensor:
+    """The step indices to decode as int64 [T'] on ``device``; None gives 0 .. T - 1."""
+    if steps is None:
+        return torch.arange(num_steps, device=device)
+    steps = torch.as_tensor(steps, device=device)
+    if steps.ndim != 1 or steps.numel() == 0 or steps.is_floating_point() or steps.dtype == torch.bool:
+        raise ValueError(f"steps must be a non-empty 1-D integer tensor of step indices, got {steps.dtype} {tuple(steps.shape)}")
+    if int(steps.min()) < 0 or int(steps.max()) >= num_steps:
+        raise ValueError(f"steps must lie in [0, {num_steps}), got {steps.min().item()}..{steps.max().item()}")
+    return steps.long()
 
 
 def _check_inputs(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -7,6 +7,12 @@ adds a learned *null* key/value that every query may attend to ("nothing relevan
 
 Dropout is applied by the blocks to the attention *output*, not to the attention weights: the CPU
 flash kernel has no dropout and falling back to the math kernel costs about 4x.
+
+Without autograd and with few keys (inference), ``attend`` computes the softmax with two batched
+matmuls instead: the CPU flash kernel has a large cost per (sequence, head) that dominates problems
+of 8-dimensional heads over tens of keys (the decoder's temporal and context attention, up to 2x
+faster this way), while with autograd its backward is the faster one. Both are the same function
+to float rounding.
 """
 
 from __future__ import annotations
@@ -29,8 +35,40 @@ def attend(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, num_head
     v = value.view(batch, value.shape[1], num_heads, head_dim).transpose(1, 2)  # [B, H, S, Dh]
     if mask is not None:
         mask = mask.unsqueeze(1)  # [B, 1, L|1, S], broadcast over heads
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [B, H, L, Dh]
+    if _use_matmul(query, key, value, mask):
+        out = _matmul_attention(q, k, v, mask)  # [B, H, L, Dh]
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [B, H, L, Dh]
     return out.transpose(1, 2).reshape(batch, length, dim)  # [B, L, D]
+
+
+# ``attend`` uses ``_matmul_attention`` without autograd for up to this many keys, when the mask is
+# None or the same for every query (key padding); per-query masks (packed social attention) and
+# longer memories (the map) are faster in the flash kernel
+MATMUL_MAX_KEYS = 64
+MATMUL_QUERY_MASKS = False
+
+
+def _use_matmul(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, mask: torch.Tensor | None) -> bool:
+    if key.shape[1] > MATMUL_MAX_KEYS or (mask is not None and mask.shape[-2] != 1 and not MATMUL_QUERY_MASKS):
+        return False
+    return not (torch.is_grad_enabled() and (query.requires_grad or key.requires_grad or value.requires_grad))
+
+
+def _matmul_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(Dh)) v for [B, H, L|S, Dh] inputs, ``mask`` [B, 1, L|1, S] bool; every row has a key."""
+    scale = q.shape[-1] ** -0.5
+    if q.shape[2] > 2 * k.shape[2]:
+        # many queries, few keys: the softmax over short rows is slow on CPU, so lay the scores out
+        # [B, H, S, L] and normalise along S with the queries as the contiguous (vectorised) axis
+        scores = torch.matmul(k, q.transpose(-1, -2)).mul_(scale)  # [B, H, S, L]
+        if mask is not None:
+            scores.masked_fill_(~mask.transpose(-1, -2), float("-inf"))
+        return torch.matmul(torch.softmax(scores, dim=-2).transpose(-1, -2), v)  # [B, H, L, Dh]
+    scores = torch.matmul(q, k.transpose(-1, -2)).mul_(scale)  # [B, H, L, S]
+    if mask is not None:
+        scores.masked_fill_(~mask, float("-inf"))
+    return torch.matmul(torch.softmax(scores, dim=-1), v)  # [B, H, L, Dh]
 
 
 def self_attention_mask(key_mask: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,10 @@ from torch import nn
 class SinusoidalEncoding(nn.Module):
     """The fixed encoding of Vaswani et al. (2017) for integer positions ``0 .. max_length - 1``.
 
-    ``forward(length)`` returns ``[length, dim]``; it has no parameters (a buffer, not saved).
+    ``forward(length)`` returns the rows of positions ``0 .. length - 1``, ``[length, dim]``;
+    ``forward(positions)`` with an integer tensor ``[L]`` returns the rows of those positions,
+    ``[L, dim]`` (e.g. the real step indices of a subset of time steps). No parameters (a buffer,
+    not saved).
     """
 
     def __init__(self, dim: int, max_length: int = 256):
@@ -26,7 +29,11 @@ class SinusoidalEncoding(nn.Module):
         self.register_buffer("table", table, persistent=False)  # [L, D]
         self.max_length = max_length
 
-    def forward(self, length: int) -> torch.Tensor:
-        if length > self.max_length:
-            raise ValueError(f"sequence of {length} steps is longer than max_length={self.max_length}")
-        return self.table[:length]  # [length, D]
+    def forward(self, positions: int | torch.Tensor) -> torch.Tensor:
+        if isinstance(positions, int):
+            if positions > self.max_length:
+                raise ValueError(f"sequence of {positions} steps is longer than max_length={self.max_length}")
+            return self.table[:positions]  # [length, D]
+        if positions.numel() and (int(positions.min()) < 0 or int(positions.max()) >= self.max_length):
+            raise ValueError(f"positions must lie in [0, {self.max_length}), got {positions.min()}..{positions.max()}")
+        return self.table[positions]  # [L, D]

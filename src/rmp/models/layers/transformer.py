@@ -3,6 +3,7 @@
 ``MAB(X, Y) = LayerNorm(H + FFN(H))`` with ``H = LayerNorm(X + Attention(X, Y))``, the form the
 AutoBots paper uses. Each sub-layer here is one residual step ``x = LayerNorm(x + Dropout(f(x)))``
 so a block can chain several attentions (self, context, map) before its feed-forward step.
+(Adding the residual in place was tried: no faster at inference, 10-15% slower in training.)
 """
 
 from __future__ import annotations
