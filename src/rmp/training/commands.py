@@ -59,9 +59,12 @@ def build_module(config: dict[str, Any], data: ScenarioDataModule):
 def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list | None = None) -> L.Trainer:
     tcfg = dict(config["trainer"])
     monitor, mode = MONITOR[config["stage"]]
-    checkpoints = ModelCheckpoint(
-        dirpath=run_dir / "checkpoints", filename="best", monitor=monitor, mode=mode, save_last=True, save_top_k=1,
-    )
+    folder = run_dir / "checkpoints"
+    best = ModelCheckpoint(dirpath=folder, filename="best", monitor=monitor, mode=mode, save_top_k=1,
+                           save_on_train_epoch_end=False, enable_version_counter=False)
+    # the latest state after every validation, whether or not it is the best (for --resume)
+    last = ModelCheckpoint(dirpath=folder, filename="last", monitor=None, save_top_k=1,
+                           save_on_train_epoch_end=False, enable_version_counter=False)
     # a new version folder per (re)start, so resuming never overwrites the earlier logs
     loggers = [TensorBoardLogger(run_dir / "logs", name="tensorboard"), CSVLogger(run_dir / "logs", name="csv")]
     return L.Trainer(
@@ -69,7 +72,7 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
         max_epochs=tcfg.pop("max_epochs"),
         max_time=tcfg.pop("max_time"),
         gradient_clip_val=config["optim"]["grad_clip"],
-        callbacks=[checkpoints, LearningRateMonitor(logging_interval="epoch")] + (extra_callbacks or []),
+        callbacks=[best, last, LearningRateMonitor(logging_interval="epoch")] + (extra_callbacks or []),
         logger=loggers,
         deterministic=False,
         num_sanity_val_steps=0,
@@ -95,6 +98,8 @@ def fit(config_node, resume: bool = False) -> dict[str, Any]:
     trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume and last.exists() else None)
     seconds = time.perf_counter() - start
     best = trainer.checkpoint_callback.best_model_path or str(last)
+    if not Path(best).exists():
+        raise RuntimeError(f"{run_dir}: training ended before the first validation; no checkpoint was written")
     summary = {"run_dir": str(run_dir), "best": best, "last": str(last), "train_seconds": seconds, "epochs": trainer.current_epoch,
                "steps": trainer.global_step}
     (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))

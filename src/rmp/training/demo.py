@@ -1,7 +1,8 @@
 """``rmp demo``: the whole study on a machine with no dataset, in about 10 minutes on 2 CPU cores.
 
 1. simulate a small SUMO benchmark (train / val / test from different simulation runs);
-2. pretrain AutoBot-Joint with 75 % pointwise random masks over history and future;
+2. pretrain AutoBot-Ego (or ``--model autobot_joint``) with 75 % pointwise random masks over history
+   and future;
 3. fine-tune the pretrained encoder for motion prediction;
 4. train the same model on the same task from scratch, for the same time as the fine-tuning;
 5. evaluate both on the test split, print the comparison and write a report folder.
@@ -21,15 +22,21 @@ from rmp.training.config import load_config
 
 log = logging.getLogger(__name__)
 
-# A model size and schedule that learn something within the demo's minutes on 2 cores.
-DEMO_MODEL = [
-    "model.hidden_dim=64", "model.num_heads=4", "model.feedforward_dim=192", "model.num_encoder_blocks=2", "model.num_decoder_blocks=2",
+# Model sizes and schedules that learn something within the demo's minutes on 2 cores. AutoBot-Ego
+# (the focal agent, as the RMP paper runs it on Argoverse and nuScenes) is paper size; AutoBot-Joint,
+# which decodes every agent, is made smaller.
+DEMO_COMMON = [
     "data.max_agents=8", "data.max_polylines=64", "data.batch_size=32", "data.eval_batch_size=64",
     "optim.lr=1e-3", "optim.milestones=[]", "trainer.max_epochs=1000", "trainer.log_every_n_steps=10",
+    "trainer.val_check_interval=100", "trainer.check_val_every_n_epoch=null", "trainer.limit_val_batches=5",
 ]
+DEMO_MODEL = {
+    "autobot_ego": [],
+    "autobot_joint": ["model.hidden_dim=64", "model.num_heads=4", "model.feedforward_dim=192"],
+}
 PRESETS = {
     # name: (train, val, test windows, pretrain minutes, fine-tune minutes, SUMO networks)
-    "default": (6000, 600, 1000, 3.0, 2.0, None),  # None: every network of rmp.data.sumo.NETWORKS
+    "default": (6000, 600, 1000, 3.5, 2.25, None),  # None: every network of rmp.data.sumo.NETWORKS
     "tiny": (60, 20, 20, 0.1, 0.1, ("grid",)),
 }
 
@@ -49,6 +56,7 @@ def run_demo(
     pretrain_minutes: float | None = None,
     finetune_minutes: float | None = None,
     extra_overrides: list[str] | None = None,
+    model: str = "autobot_ego",
 ) -> dict[str, Any]:
     from rmp.data.sumo import NETWORKS, generate_benchmark
 
@@ -66,14 +74,19 @@ def run_demo(
                            networks=networks, progress=preset != "tiny")
     timings["simulate_s"] = time.perf_counter() - start
 
-    common = DEMO_MODEL + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
+    if model not in DEMO_MODEL:
+        raise ValueError(f"--model must be one of {sorted(DEMO_MODEL)}, got {model!r}")
+    common = DEMO_COMMON + DEMO_MODEL[model] + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
     if preset == "tiny":
-        common += ["trainer.enable_progress_bar=false", "data.workers=0"]
-    base = "sumo/autobot_joint"
+        common += ["trainer.enable_progress_bar=false", "data.workers=0", "trainer.val_check_interval=null",
+                   "trainer.check_val_every_n_epoch=1"]
+    base = f"sumo/{model}"
     pre = fit(load_config([f"{base}/pretrain.yaml"], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
     timings["pretrain_s"] = pre["train_seconds"]
     tuned = fit(load_config([f"{base}/finetune.yaml"], common + [
         f"run_dir={out}/finetune", f"trainer.max_time={_minutes(fine_min)}", f"finetune.pretrained={pre['best']}",
+        # a short budget: start from the whole pretrained model, as the authors' code does
+        "finetune.init_decoder=true",
     ]))
     timings["finetune_s"] = tuned["train_seconds"]
     scratch = fit(load_config([f"{base}/scratch.yaml"], common + [f"run_dir={out}/scratch", f"trainer.max_time={_minutes(fine_min)}"]))
@@ -83,6 +96,7 @@ def run_demo(
     for name, run in (("finetuned (RMP)", tuned), ("scratch", scratch)):
         results[name] = evaluate_checkpoint(run["best"], data, "test")
     table_rows = {name: {**r["metrics"]} for name, r in results.items()}
+    table_rows["constant velocity (K=1)"] = _constant_velocity_row(tuned["best"], data)
     keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents"]
     keys = [k for k in keys if any(k in row for row in table_rows.values())]
     table = format_table(table_rows, keys)
@@ -100,6 +114,19 @@ def run_demo(
     print(f"\ntimes: " + ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()))
     print(f"report: {out}")
     return report
+
+
+def _constant_velocity_row(checkpoint: str, data: Path) -> dict[str, float]:
+    from rmp.baselines import evaluate_constant_velocity
+    from rmp.data.loader import ScenarioDataset
+    from rmp.training.checkpoints import load_module
+    from rmp.training.modules import build_metrics
+
+    config = load_module(checkpoint).config
+    dataset = ScenarioDataset(data / "test", config["data"]["max_agents"], config["data"]["max_polylines"])
+    metrics = build_metrics(1, config["eval"]["convention"], False, float(config["eval"]["miss_threshold"]))
+    agents = "focal" if config["model"]["name"] == "autobot_ego" else config["eval"]["agents"]
+    return evaluate_constant_velocity(dataset, metrics, agents)
 
 
 def _figures(out: Path, data: Path, tuned: str, scratch: str, pretrained: str) -> None:
@@ -127,10 +154,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-windows", type=int, default=None)
     parser.add_argument("--pretrain-minutes", type=float, default=None)
     parser.add_argument("--finetune-minutes", type=float, default=None, help="also the scratch baseline's budget")
+    parser.add_argument("--model", choices=sorted(DEMO_MODEL), default="autobot_ego",
+                        help="AutoBot-Ego (focal agent, paper size) or AutoBot-Joint (every agent, smaller)")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides for all three runs")
 
 
 def run(args: argparse.Namespace) -> int:
     run_demo(args.out, args.data, args.preset, args.seed, args.workers, args.train_windows, args.pretrain_minutes,
-             args.finetune_minutes, list(args.overrides))
+             args.finetune_minutes, list(args.overrides), args.model)
     return 0
