@@ -135,7 +135,8 @@ def test_two_process_ddp_on_cpu(synthetic_root, tmp_path):
                                                               "trainer.devices=2", "trainer.strategy=ddp")
     result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
-    summary = json.loads(result.stdout[result.stdout.index("{"):])
+    summary, _ = json.JSONDecoder().raw_decode(result.stdout[result.stdout.index("{"):])
+    assert result.stdout.count('"run_dir"') == 1  # only rank 0 reports
     # 96 training scenarios, batch 16, 2 processes: 3 steps each
     assert summary["steps"] == 3
 

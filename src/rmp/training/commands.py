@@ -102,7 +102,9 @@ def fit(config_node, resume: bool = False) -> dict[str, Any]:
         raise RuntimeError(f"{run_dir}: training ended before the first validation; no checkpoint was written")
     summary = {"run_dir": str(run_dir), "best": best, "last": str(last), "train_seconds": seconds, "epochs": trainer.current_epoch,
                "steps": trainer.global_step}
-    (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    summary["global_rank"] = trainer.global_rank
+    if trainer.is_global_zero:
+        (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
@@ -198,7 +200,8 @@ def _run_training(args: argparse.Namespace, stage: str, extra: list[str]) -> int
     files = args.config or [args._default_config]
     config = load_config(files, list(args.overrides) + extra)
     summary = fit(config, resume=args.resume)
-    print(json.dumps(summary, indent=2))
+    if summary["global_rank"] == 0:
+        print(json.dumps(summary, indent=2))
     return 0
 
 
