@@ -1,0 +1,5 @@
+base: [../../sumo/autobot_ego/model.yaml, ../data.yaml]
+model:
+  num_modes: 10
+eval:
+  agents: focal
