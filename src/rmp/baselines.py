@@ -27,6 +27,7 @@ def constant_velocity(batch: dict[str, torch.Tensor], future_steps: int, time_st
 def evaluate_constant_velocity(dataset: ScenarioDataset, metrics, agents: str = "scored", batch_size: int = 128) -> dict[str, float]:
     """Score constant velocity with ``metrics`` (a MetricCollection built for K = 1)."""
     h, f = dataset.history_steps, dataset.future_steps
+    count = 0
     for batch in make_loader(dataset, batch_size, shuffle=False):
         prediction = constant_velocity(batch, f, dataset.time_step)
         truth, valid = batch["agent_states"][:, :, h:, :2], batch["agent_valid"][:, :, h:]
@@ -39,5 +40,7 @@ def evaluate_constant_velocity(dataset: ScenarioDataset, metrics, agents: str = 
         else:
             selection = has_future.clone()
         metrics.update(prediction, None, truth, valid, selection & has_future)
-    values = {name: float(value) for name, value in metrics.compute().items()}
+        count += int((selection & has_future).sum())
+    values: dict[str, float] = {name: float(value) for name, value in metrics.compute().items()}
+    values["num_agents"] = count
     return values
