@@ -242,3 +242,19 @@ def test_generate_benchmark_end_to_end(tmp_path: Path):
         networks=(grid, SMALL_RILSA), windows_per_run=20,
     )  # fmt: skip
     assert all(summary.resumed_shards == summary.shards for summary in again.values())
+
+
+def test_rmp_data_sumo_command_end_to_end(tmp_path, capsys):
+    from rmp.cli import main
+    from rmp.data.cache import ScenarioCache
+
+    out = tmp_path / "sumo"
+    argv = ["data", "sumo", str(out), "--train-windows", "30", "--val-windows", "10", "--test-windows", "10",
+            "--workers", "1", "--networks", "grid", "--max-agents", "12", "--no-progress"]
+    assert main(argv) == 0
+    for split, count in (("train", 30), ("val", 10), ("test", 10)):
+        cache = ScenarioCache(out / split)
+        assert len(cache) == count and cache.config.max_agents == 12
+        assert cache.manifest["extra"]["networks"] == ["grid"]
+    assert main(["data", "sumo", str(tmp_path / "x"), "--networks", "nowhere"]) == 1
+    assert "unknown SUMO networks" in capsys.readouterr().err

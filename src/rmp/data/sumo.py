@@ -884,12 +884,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="simulations run in parallel")
     parser.add_argument("--max-agents", type=int, default=DEFAULT_MAX_AGENTS, help="agents stored per window, nearest first")
     parser.add_argument("--max-polylines", type=int, default=DEFAULT_MAX_POLYLINES, help="map polylines stored per window, nearest first")
+    parser.add_argument("--networks", default=None,
+                        help="comma-separated subset of the networks (default: all of " + ", ".join(spec.name for spec in NETWORKS) + ")")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry of ``rmp data sumo``: generate the benchmark and print a summary; 0 on success."""
     began = time.perf_counter()
+    networks = NETWORKS
+    if getattr(args, "networks", None):
+        names = [name.strip() for name in args.networks.split(",") if name.strip()]
+        unknown = sorted(set(names) - {spec.name for spec in NETWORKS})
+        if unknown:
+            raise ValueError(f"unknown SUMO networks {unknown}; choose from {[spec.name for spec in NETWORKS]}")
+        networks = tuple(spec for spec in NETWORKS if spec.name in names)
     summaries = generate_benchmark(
         args.out,
         train_windows=args.train_windows,
@@ -899,6 +908,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not getattr(args, "no_progress", False),
         config=CacheConfig(max_agents=args.max_agents, max_polylines=args.max_polylines),
+        networks=networks,
     )
     elapsed = time.perf_counter() - began
     total = sum(summary.count for summary in summaries.values())
