@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from rmp.data.loader import ScenarioDataset, make_loader
+from rmp.metrics import agent_set
 from rmp.scenario import VX, VY, X, Y
 
 
@@ -32,15 +33,9 @@ def evaluate_constant_velocity(dataset: ScenarioDataset, metrics, agents: str = 
         prediction = constant_velocity(batch, f, dataset.time_step)
         truth, valid = batch["agent_states"][:, :, h:, :2], batch["agent_valid"][:, :, h:]
         has_future = valid.any(dim=-1) & batch["agent_valid"][:, :, :h].any(dim=-1)
-        if agents == "focal":
-            selection = torch.zeros_like(has_future)
-            selection[:, 0] = True
-        elif agents == "scored":
-            selection = batch["scored"].clone()
-        else:
-            selection = has_future.clone()
-        metrics.update(prediction, None, truth, valid, selection & has_future)
-        count += int((selection & has_future).sum())
+        selection = agent_set(agents, batch["scored"], has_future)
+        metrics.update(prediction, None, truth, valid, selection)
+        count += int(selection.sum())
     values: dict[str, float] = {name: float(value) for name, value in metrics.compute().items()}
     values["num_agents"] = count
     return values

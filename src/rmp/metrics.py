@@ -85,6 +85,20 @@ def selected_agents(has_valid: torch.Tensor, agent_mask: torch.Tensor | None) ->
     return has_valid if agent_mask is None else has_valid & agent_mask.bool()
 
 
+def agent_set(which: str, scored: torch.Tensor, has_future: torch.Tensor) -> torch.Tensor:
+    """[B, N] the agents a benchmark scores: ``focal`` (row 0), ``scored`` or ``all``, each with a future."""
+    if which == "focal":
+        agents = torch.zeros_like(has_future)
+        agents[:, 0] = True
+    elif which == "scored":
+        agents = scored.bool()
+    elif which == "all":
+        agents = has_future
+    else:
+        raise ValueError(f"eval.agents must be focal, scored or all, got {which!r}")
+    return agents & has_future
+
+
 def _match_agents(
     prediction: torch.Tensor,
     probability: torch.Tensor | None,

@@ -271,8 +271,13 @@ def predict_run(args: argparse.Namespace) -> int:
     frames = out["frame"].numpy()
     scene = out["prediction"].numpy()  # [B, K, N, Tf, 2] in each scene's frame
     source = np.stack([to_source_frame(scene[i], frames[i]) for i in range(len(scene))]).astype(np.float32)
-    ids = [str(dataset.cache[int(i)]["scenario_id"]) for i in out["index"]]
-    tracks = np.stack([np.asarray(dataset.cache[int(i)]["track_ids"][: scene.shape[2]]) for i in out["index"]])
+    ids, tracks = [], []
+    for index in out["index"].tolist():
+        shard, row = dataset.cache.locate(index)
+        arrays = dataset.cache._shard(shard)
+        ids.append(str(arrays["scenario_id"][row]))
+        tracks.append(np.asarray(arrays["track_ids"][row, : scene.shape[2]]))
+    tracks = np.stack(tracks)
     tmp = args.out.with_name(args.out.name + ".tmp.npz")
     np.savez(tmp, prediction=source, probabilities=out["probabilities"].numpy(), agents=out["agents"].numpy(),
              scenario_id=np.array(ids), track_ids=tracks)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from rmp.training.commands import evaluate_checkpoint, fit, format_table
-from rmp.training.config import load_config
+from rmp.training.config import load_config, to_dict
 
 log = logging.getLogger(__name__)
 
@@ -83,11 +83,12 @@ def run_demo(
     base = f"sumo/{model}"
     pre = fit(load_config([f"{base}/pretrain.yaml"], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
     timings["pretrain_s"] = pre["train_seconds"]
-    tuned = fit(load_config([f"{base}/finetune.yaml"], common + [
+    tuned_config = load_config([f"{base}/finetune.yaml"], common + [
         f"run_dir={out}/finetune", f"trainer.max_time={_minutes(fine_min)}", f"finetune.pretrained={pre['best']}",
         # a short budget: start from the whole pretrained model, as the authors' code does
         "finetune.init_decoder=true",
-    ]))
+    ])
+    tuned = fit(tuned_config)
     timings["finetune_s"] = tuned["train_seconds"]
     scratch = fit(load_config([f"{base}/scratch.yaml"], common + [f"run_dir={out}/scratch", f"trainer.max_time={_minutes(fine_min)}"]))
     timings["scratch_s"] = scratch["train_seconds"]
@@ -96,7 +97,7 @@ def run_demo(
     for name, run in (("finetuned (RMP)", tuned), ("scratch", scratch)):
         results[name] = evaluate_checkpoint(run["best"], data, "test")
     table_rows = {name: {**r["metrics"]} for name, r in results.items()}
-    table_rows["constant velocity (K=1)"] = _constant_velocity_row(tuned["best"], data)
+    table_rows["constant velocity (K=1)"] = _constant_velocity_row(to_dict(tuned_config), data)
     keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents"]
     keys = [k for k in keys if any(k in row for row in table_rows.values())]
     table = format_table(table_rows, keys)
@@ -107,7 +108,7 @@ def run_demo(
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "comparison.txt").write_text(table + "\n")
-    _figures(out, data, tuned["best"], scratch["best"], pre["best"])
+    _figures(out, data, tuned["best"], scratch["best"])
     print(f"\nTest split of {data} ({results['scratch']['scenarios']} scenarios), "
           f"{results['scratch']['convention']} convention, K={results['scratch'].get('k', 6)}:")
     print(table)
@@ -116,20 +117,18 @@ def run_demo(
     return report
 
 
-def _constant_velocity_row(checkpoint: str, data: Path) -> dict[str, float]:
+def _constant_velocity_row(config: dict[str, Any], data: Path) -> dict[str, float]:
     from rmp.baselines import evaluate_constant_velocity
     from rmp.data.loader import ScenarioDataset
-    from rmp.training.checkpoints import load_module
     from rmp.training.modules import build_metrics
 
-    config = load_module(checkpoint).config
     dataset = ScenarioDataset(data / "test", config["data"]["max_agents"], config["data"]["max_polylines"])
     metrics = build_metrics(1, config["eval"]["convention"], False, float(config["eval"]["miss_threshold"]))
     agents = "focal" if config["model"]["name"] == "autobot_ego" else config["eval"]["agents"]
     return evaluate_constant_velocity(dataset, metrics, agents)
 
 
-def _figures(out: Path, data: Path, tuned: str, scratch: str, pretrained: str) -> None:
+def _figures(out: Path, data: Path, tuned: str, scratch: str) -> None:
     from rmp.plots.curves import plot_curves
     from rmp.plots.masks import plot_masks
     from rmp.plots.predictions import plot_predictions

@@ -18,7 +18,7 @@ from torchmetrics import MetricCollection
 
 from rmp.losses import AutoBotLoss
 from rmp.masking import MaskConfig, Masker
-from rmp.metrics import motion_metrics
+from rmp.metrics import agent_set, motion_metrics
 from rmp.models.registry import create_model
 from rmp.scenario import Visibility
 
@@ -28,7 +28,7 @@ def build_metrics(k: int, convention: str, joint: bool, miss_threshold: float, p
     return MetricCollection(motion_metrics(k, convention, joint, miss_threshold), prefix=prefix)
 
 
-def _mask_config(cfg: dict[str, Any], time_step: float) -> MaskConfig:
+def _mask_config(cfg: dict[str, Any]) -> MaskConfig:
     values = dict(cfg)
     values["patch_seconds"] = tuple(values.get("patch_seconds", (0.5, 1.0)))
     return MaskConfig(**values)
@@ -48,7 +48,7 @@ class _Stage(L.LightningModule):
         name = model_cfg.pop("name")
         self.network: nn.Module = create_model(name, **model_cfg)
         self.is_joint = name.endswith("joint")
-        self.masker = Masker(_mask_config(config["mask"], time_step), seed=int(config["seed"]), time_step=time_step)
+        self.masker = Masker(_mask_config(config["mask"]), seed=int(config["seed"]), time_step=time_step)
         self.criterion = AutoBotLoss(**config["loss"])
 
     # ------------------------------------------------------------------ steps
@@ -143,20 +143,12 @@ class TaskModule(_Stage):
         rows = self._predicted_rows(batch)
         future_valid = batch["agent_valid"][:, rows, self.history_steps :]
         has_future = future_valid.any(dim=-1)
-        which = self.config["eval"]["agents"]
-        if which == "focal" or not self.is_joint:
-            agents = torch.zeros_like(has_future)
-            agents[:, 0] = True
-        elif which == "scored":
-            agents = batch["scored"][:, rows].clone()
-        elif which == "all":
-            agents = has_future.clone()
-        else:
-            raise ValueError(f"eval.agents must be focal, scored or all, got {which!r}")
+        which = "focal" if not self.is_joint else self.config["eval"]["agents"]
+        agents = agent_set(which, batch["scored"][:, rows], has_future)
         if self.config["mask"]["task"] == "conditional" and self.is_joint:
             ego = batch["ego_index"]
             agents[torch.arange(len(ego)), ego] = False  # the ego's future is given, not predicted
-        return agents & has_future
+        return agents
 
     def future_outputs(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]):
         rows = self._predicted_rows(batch)
