@@ -80,7 +80,7 @@ def test_heading_from_positions_carries_last_reliable_value():
     xy = np.array([[[0, 0], [1, 1], [2, 2], [2, 2], [2, 2]]], dtype=float)
     valid = np.ones((1, 5), bool)
     heading = heading_from_positions(xy, valid)
-    np.testing.assert_allclose(heading[0], np.pi / 4)
+    np.testing.assert_allclose(heading[0], [0.0] + [np.pi / 4] * 4)  # cell 0 has no past: unknown (0)
 
 
 def test_scene_frame_compose_matches_sequential_transforms():

@@ -248,39 +248,64 @@ def to_source_frame(points: np.ndarray, frame: SceneFrame | np.ndarray) -> np.nd
     return transform_points(points, frame, inverse=True)
 
 
-def heading_from_positions(xy: np.ndarray, valid: np.ndarray, min_distance: float = 0.2) -> np.ndarray:
-    """Heading per cell from consecutive displacements, for sources without one.
+def heading_from_positions(
+    xy: np.ndarray, valid: np.ndarray, min_distance: float = 0.2, unknown: float = 0.0
+) -> np.ndarray:
+    """Heading per cell from past positions only, for sources without one.
 
-    ``xy``: [N, T, 2], ``valid``: [N, T]. Where an agent barely moves, the last reliable heading
-    is carried forward (and the first reliable one backwards). Returns [N, T] radians.
+    ``xy``: [N, T, 2] metres, ``valid``: [N, T]. The heading of cell t is the direction from the
+    agent's latest earlier valid cell that lies at least ``min_distance`` metres away, to cell t
+    (a backward difference over as many steps as the agent needs to move that far, so slow agents
+    get a heading too). Where no earlier cell is that far, the last such heading is carried
+    *forward*; before an agent's first one the heading is unknown and set to ``unknown`` (0 rad:
+    nothing from the past tells more, and nothing from the future may be used). Returns [N, T] radians.
     """
+    xy = np.asarray(xy, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
     n, t = valid.shape
-    heading = np.zeros((n, t), dtype=np.float64)
-    delta = np.zeros_like(xy, dtype=np.float64)
-    delta[:, 1:] = xy[:, 1:] - xy[:, :-1]
-    pair_valid = np.zeros_like(valid)
-    pair_valid[:, 1:] = valid[:, 1:] & valid[:, :-1]
-    reliable = pair_valid & (np.linalg.norm(delta, axis=-1) >= min_distance)
-    raw = np.arctan2(delta[..., 1], delta[..., 0])
-    for agent in range(n):  # carry the last reliable value; N is small and this runs once per reader
-        idx = np.flatnonzero(reliable[agent])
-        if idx.size == 0:
-            continue
-        pos = np.searchsorted(idx, np.arange(t), side="right") - 1
-        pos = np.clip(pos, 0, None)
-        heading[agent] = raw[agent, idx[pos]]
-    return heading
+    heading = np.full((n, t), float(unknown))
+    if n == 0 or t == 0:
+        return heading
+    steps = np.arange(t)
+    earlier = steps[None, :] < steps[:, None]  # [T (cell), T (earlier cell)]
+    # [N, T, T]: displacement from every earlier cell s to cell t
+    delta = xy[:, :, None, :] - xy[:, None, :, :]
+    far = np.einsum("ntsd,ntsd->nts", delta, delta) >= min_distance * min_distance
+    ok = far & earlier[None] & valid[:, :, None] & valid[:, None, :]
+    latest = np.where(ok, steps[None, None, :], -1).max(axis=2)  # [N, T], -1 where none
+    reliable = latest >= 0
+    source = np.maximum(latest, 0)
+    picked = np.take_along_axis(delta, source[:, :, None, None], axis=2)[:, :, 0]  # [N, T, 2]
+    raw = np.arctan2(picked[..., 1], picked[..., 0])
+    # carry the last reliable heading forward, never backward
+    last = np.maximum.accumulate(np.where(reliable, steps[None], -1), axis=1)
+    carried = np.take_along_axis(raw, np.maximum(last, 0), axis=1)
+    return np.where(last >= 0, carried, heading)
 
 
-def velocity_from_positions(xy: np.ndarray, valid: np.ndarray, time_step: float) -> np.ndarray:
-    """Finite-difference velocity [N, T, 2] (backward where possible, else forward)."""
-    vel = np.zeros_like(xy, dtype=np.float64)
-    backward = valid[:, 1:] & valid[:, :-1]
-    diff = (xy[:, 1:] - xy[:, :-1]) / time_step
-    vel[:, 1:][backward] = diff[backward]
-    first = valid[:, :-1] & ~np.concatenate([np.zeros((valid.shape[0], 1), bool), backward[:, :-1]], axis=1)
-    first &= backward  # cells whose next step exists but previous does not
-    vel[:, :-1][first] = diff[first]
+def velocity_from_positions(
+    xy: np.ndarray, valid: np.ndarray, time_step: float, max_gap: int = 1
+) -> np.ndarray:
+    """Velocity [N, T, 2] (m/s) by *backward* differences of positions only.
+
+    ``xy``: [N, T, 2] metres, ``valid``: [N, T], ``time_step`` seconds. Cell t takes
+    ``(xy_t - xy_s) / ((t - s) * time_step)`` with s its agent's previous valid cell, if at most
+    ``max_gap`` steps back. A track's first cell (or a cell after a longer gap) has no past to
+    difference against: its velocity is unknown and set to 0, never a forward difference (that
+    would put the next, possibly future, position into the cell).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    vel = np.zeros(xy.shape[:2] + (2,), dtype=np.float64)
+    done = ~valid.copy()
+    for gap in range(1, max(int(max_gap), 1) + 1):
+        if gap >= valid.shape[1]:
+            break
+        # cells whose previous valid cell is exactly ``gap`` steps back (nearer ones are done already)
+        hit = ~done[:, gap:] & valid[:, :-gap]
+        diff = (xy[:, gap:, :2] - xy[:, :-gap, :2]) / (gap * time_step)
+        vel[:, gap:][hit] = diff[hit]
+        done[:, gap:] |= hit
     return vel
 
 

@@ -48,8 +48,9 @@ def test_agents_and_polylines_nearest_first(tmp_path):
     dist = np.linalg.norm(row["states"][2:, last, :2], axis=-1)
     has = row["valid"][2:, last]
     assert np.all(np.diff(dist[has]) >= -1e-4)
-    # polylines come nearest to any kept agent first (the anchor at the origin included)
-    agents = np.concatenate([np.zeros((1, 2)), row["states"][:, last, :2][row["valid"][:, last]]])
+    # polylines come nearest first to the predicted agents: the anchor (origin), the scored ones, the ego
+    chosen = row["valid"][:, last] & (row["scored"] | (np.arange(len(row["scored"])) == row["ego_index"]))
+    agents = np.concatenate([np.zeros((1, 2)), row["states"][:, last, :2][chosen]])
     d = np.linalg.norm(row["map_points"][:, :, None] - agents[None, None], axis=-1).min(axis=2)
     gap = np.where(row["map_valid"], d, np.inf).min(axis=1)
     assert np.all(np.diff(gap[row["map_type"] >= 0]) >= -1e-4)

@@ -43,7 +43,7 @@ def round_trip(
     assert summary.count == len(items) and not summary.skipped, summary.skipped
     cache = ScenarioCache(tmp)
     back = denormalize(cache.scenario(0))
-    assert back.scenario_id == str(scenario.scenario_id)[:64]
+    assert back.scenario_id == str(scenario.scenario_id)  # ids are stored whole
     index = {str(t): k for k, t in enumerate(scenario.track_ids)}
     for k, track_id in enumerate(back.track_ids):
         original = index[str(track_id)]

@@ -530,3 +530,124 @@ def write_scenarionet(root: Path, count: int = 2, subfolder: str = "part_0") -> 
     with open(root / "dataset_mapping.pkl", "wb") as handle:
         pickle.dump(mapping, handle)
     return names
+
+
+# ScenarioNet's nuScenes conversion, as real files have it: keyframes at 2 Hz interpolated to 10 Hz,
+# the past cut at the start of a scene (81, 76, 71 or 66 steps) while the future is always 6 s, no
+# current_time_index, no tracks_to_predict, velocity = forward difference (p[t+1] - p[t]) / 0.1 s,
+# the ego's size swapped (1.73 m long, 4.08 m wide), drivable-area outlines stored as road lines named
+# boundary_N, walkways as polygon-only ROAD_EDGE_SIDEWALK features, lanes with a polygon beside the
+# centreline, and ids of 76 characters.
+NUSC_SNET_ID = "scene-0103_" + "ca9a282c9e77460f8360f564131a8af5" + "_" + "0" * 32  # 76 characters
+
+
+def _interpolated(keyframes: np.ndarray, key_valid: np.ndarray, per_key: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe values [K, D] -> 10 Hz values [(K - 1) * 5 + 1, D] linearly between valid keyframe pairs."""
+    count = (len(keyframes) - 1) * per_key + 1
+    values = np.zeros((count, keyframes.shape[1]))
+    valid = np.zeros(count, dtype=bool)
+    for k in range(len(keyframes)):
+        if not key_valid[k]:
+            continue
+        valid[k * per_key] = True
+        values[k * per_key] = keyframes[k]
+        if k + 1 < len(keyframes) and key_valid[k + 1]:
+            for j in range(1, per_key):
+                values[k * per_key + j] = keyframes[k] + (keyframes[k + 1] - keyframes[k]) * j / per_key
+                valid[k * per_key + j] = True
+    return values, valid
+
+
+def scenarionet_nuscenes_scenario(past_keyframes: int = 4, agents: int = 6, lanes: int = 8, seed: int = 0,
+                                  scenario_id: str = NUSC_SNET_ID) -> dict[str, Any]:
+    """A ScenarioNet nuScenes prediction scenario with ``past_keyframes`` (1..4) before the current one.
+
+    Agents: the ego (accelerating, always valid), an accelerating car, a pedestrian that turns, a car
+    that appears at the current keyframe, then ``agents - 4`` more cars; keyframe positions follow
+    known curves, so forward and backward differences differ.
+    """
+    rng = np.random.default_rng(seed)
+    keys = past_keyframes + 1 + 12
+    current_key = past_keyframes
+    times = (np.arange(keys) - current_key) * 0.5  # s, 0 at the current keyframe
+    def accelerating(start, direction, speed, accel):
+        d = np.asarray(direction, float) / np.linalg.norm(direction)
+        s = speed * (times + 2.0) + 0.5 * accel * (times + 2.0) ** 2
+        return np.asarray(start, float)[None] + s[:, None] * d[None]
+    specs = [
+        ("ego", "VEHICLE", accelerating((0.0, 0.0), (1.0, 0.0), 4.0, 1.0), np.ones(keys, bool), (1.73, 4.08)),
+        ("a1b2", "VEHICLE", accelerating((10.0, 3.5), (1.0, 0.1), 6.0, 0.8), np.ones(keys, bool), (4.6, 1.9)),
+        ("c3d4", "PEDESTRIAN", np.stack([5.0 + 1.2 * np.cos(times * 0.3) * times, -6.0 + 1.2 * np.sin(times * 0.3 + 1.0) * times], 1),
+         np.ones(keys, bool), (0.7, 0.7)),
+        ("e5f6", "VEHICLE", accelerating((30.0, -3.5), (-1.0, 0.0), 5.0, -0.5), np.arange(keys) >= current_key, (4.4, 1.8)),
+    ]
+    for k in range(max(agents - 4, 0)):
+        start = (float(rng.uniform(-40, 60)), float(rng.uniform(-30, 30)))
+        angle = float(rng.uniform(-np.pi, np.pi))
+        specs.append((f"{k:04x}" * 8, "VEHICLE", accelerating(start, (np.cos(angle), np.sin(angle)), float(rng.uniform(0, 10)),
+                                                             float(rng.uniform(-1, 1))), np.ones(keys, bool), (4.5, 1.9)))
+    tracks = {}
+    for track_id, kind, key_xy, key_valid, (length, width) in specs:
+        key_heading = np.arctan2(np.gradient(key_xy[:, 1]), np.gradient(key_xy[:, 0]))
+        key_block = np.concatenate([key_xy, np.zeros((keys, 1)), np.unwrap(key_heading)[:, None]], axis=1)
+        block, valid = _interpolated(key_block, key_valid)
+        position = block[:, :3]
+        velocity = np.zeros((len(block), 2))
+        velocity[:-1] = (position[1:, :2] - position[:-1, :2]) / 0.1  # the converter's forward difference
+        for t in range(1, len(valid)):
+            if not valid[t]:
+                velocity[t] = velocity[t - 1] = 0.0
+        velocity[-1] = 0.0
+        steps = len(block)
+        tracks[track_id] = {"type": kind, "state": {
+            "position": np.where(valid[:, None], position, 0.0), "heading": np.where(valid, block[:, 3], 0.0),
+            "velocity": np.where(valid[:, None], velocity, 0.0), "valid": valid.astype(np.float64),
+            "length": np.where(valid, length, 0.0)[:, None], "width": np.where(valid, width, 0.0)[:, None],
+            "height": np.where(valid, 1.6, 0.0)[:, None]},
+            "metadata": {"track_length": steps, "type": kind, "object_id": track_id, "original_id": track_id}}
+    steps = (keys - 1) * 5 + 1
+    map_features: dict[str, Any] = {}
+    for k in range(lanes):
+        y = -10.5 + 3.5 * (k % 7)
+        xs = np.arange(-60.0 + 200 * (k // 7), 80.0 + 200 * (k // 7), 1.0)
+        center = np.stack([xs, np.full(len(xs), y), np.zeros(len(xs))], axis=1)
+        polygon = np.array([[xs[0], y - 1.75], [xs[-1], y - 1.75], [xs[-1], y + 1.75], [xs[0], y + 1.75], [xs[0], y - 1.75]])
+        map_features[f"lane-{k:04d}-" + "f" * 28] = {
+            "type": "LANE_SURFACE_STREET", "polyline": center, "polygon": polygon, "entry_lanes": [], "exit_lanes": [],
+            "left_neighbor": [], "right_neighbor": []}
+        map_features[f"divider-{k:04d}"] = {"type": "ROAD_LINE_BROKEN_SINGLE_WHITE",
+                                             "polyline": np.stack([xs, np.full(len(xs), y + 1.75)], axis=1)}
+    map_features["boundary_0"] = {"type": "ROAD_LINE_SOLID_SINGLE_WHITE", "polyline": np.array(
+        [[-60.0, -12.25], [80.0, -12.25], [80.0, 12.25], [-60.0, 12.25], [-60.0, -12.25]])}
+    map_features["walkway-0001"] = {"type": "ROAD_EDGE_SIDEWALK", "polygon": np.array(
+        [[-60.0, 12.5], [80.0, 12.5], [80.0, 16.0], [-60.0, 16.0]])}
+    map_features["crossing-0001"] = {"type": "CROSSWALK", "polygon": np.array([[40.0, -12.0], [44.0, -12.0], [44.0, 12.0], [40.0, 12.0]])}
+    map_features["connector-0001"] = {"type": "LANE_SURFACE_UNSTRUCTURE", "polyline": np.stack(
+        [np.linspace(80.0, 100.0, 21), np.linspace(0.0, 20.0, 21), np.zeros(21)], axis=1), "entry_lanes": [], "exit_lanes": []}
+    metadata = {"dataset": "nuscenes", "map": "singapore-onenorth", "date": "2018-08-01", "coordinate": "right-handed",
+                "id": scenario_id.split("_")[0], "scenario_id": scenario_id.split("_")[0], "sample_rate": 0.1,
+                "ts": np.arange(0.0, (keys - 1) * 0.5 + 0.1, 0.1)[:steps], "sdc_id": "ego", "metadrive_processed": False,
+                "number_summary": {}, "object_summary": {}}
+    return {"id": scenario_id, "version": "nuscenesv1.0-trainval", "length": steps, "metadata": metadata,
+            "tracks": tracks, "dynamic_map_states": {}, "map_features": map_features}
+
+
+def write_scenarionet_nuscenes(root: Path, pasts: tuple[int, ...] = (4, 3, 2, 1), subfolder: str = "nuscenes_0",
+                               **options: Any) -> list[str]:
+    """A ScenarioNet folder of nuScenes scenarios with the given past keyframes (81, 76, 71, 66 steps)."""
+    (root / subfolder).mkdir(parents=True, exist_ok=True)
+    summary, mapping, names = {}, {}, []
+    for k, past in enumerate(pasts):
+        scenario_id = NUSC_SNET_ID[:-3] + f"{k:03d}"
+        scenario = scenarionet_nuscenes_scenario(past, seed=k, scenario_id=scenario_id, **options)
+        name = f"sd_nuscenes_v1.0-trainval_{scenario_id}.pkl"
+        with open(root / subfolder / name, "wb") as handle:
+            pickle.dump(scenario, handle)
+        summary[name] = scenario["metadata"]
+        mapping[name] = subfolder
+        names.append(name)
+    with open(root / "dataset_summary.pkl", "wb") as handle:
+        pickle.dump(summary, handle)
+    with open(root / "dataset_mapping.pkl", "wb") as handle:
+        pickle.dump(mapping, handle)
+    return names

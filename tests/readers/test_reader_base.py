@@ -23,9 +23,11 @@ def test_polyline_index_cuts_long_lines_and_queries():
     assert types.tolist() == [2] and valid.sum() == 2
 
 
-def test_carry_forward():
+def test_carry_forward_never_backward():
     raw = np.array([[1.0, 2.0, 3.0, 4.0]])
-    np.testing.assert_array_equal(carry_forward(raw, np.array([[False, True, False, True]])), [[2.0, 2.0, 2.0, 4.0]])
+    # the first cell comes before any reliable value: unknown (0), not the later value 2
+    np.testing.assert_array_equal(carry_forward(raw, np.array([[False, True, False, True]])), [[0.0, 2.0, 2.0, 4.0]])
+    np.testing.assert_array_equal(carry_forward(raw, np.zeros((1, 4), bool), unknown=-1.0), [[-1.0] * 4])
 
 
 def test_registry():

@@ -42,6 +42,7 @@ from rmp.scenario import (
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+MAX_NOTES = 100  # notes kept per shard and in the manifest (all are counted)
 PLAN = "plan.json"
 
 # name -> (dtype, shape after the scenario axis, in terms of the cache config)
@@ -78,7 +79,7 @@ class CacheConfig:
     points_per_polyline: int = 10
     polyline_spacing: float | None = 2.0  # metres between map points (pieces of 18 m); None keeps the source's points
     anchor: str = "focal"  # whose last observed state defines the scene frame
-    id_length: int = 64  # characters kept of track and scenario ids
+    id_length: int | None = None  # characters kept of track and scenario ids (None: whole ids, as the source wrote them)
 
 
 @dataclasses.dataclass
@@ -107,6 +108,39 @@ def _nearest_agents(scenario: Scenario, anchor: int, cap: int) -> np.ndarray:
     return order[:cap]
 
 
+def rank_polylines(
+    points: np.ndarray,
+    point_valid: np.ndarray,
+    states: np.ndarray,
+    valid: np.ndarray,
+    scored: np.ndarray,
+    history_steps: int,
+    ego_index: int,
+) -> np.ndarray:
+    """Polyline order, nearest first to the agents that are predicted.
+
+    ``points`` [S, P, 2], ``point_valid`` [S, P] in the scene frame (the anchor at the origin);
+    ``states`` [K, T, F], ``valid`` [K, T], ``scored`` [K] of the kept agents. A polyline's key is
+    its distance to the nearest of: the anchor (focal), the scored agents and the ego, each at its
+    last observed history position. Other agents do not pull map pieces in: with many of them the
+    map would be spread over the whole scene and thin out where predictions are made.
+    """
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    last = last_observed(valid, history_steps)
+    chosen = np.asarray(scored, dtype=bool).copy()
+    if 0 <= int(ego_index) < len(chosen):
+        chosen[int(ego_index)] = True
+    chosen &= last >= 0
+    anchors = states[np.flatnonzero(chosen), last[chosen]][:, [X, Y]].astype(np.float64)
+    anchors = np.concatenate([np.zeros((1, 2)), anchors])  # [Q, 2], the focal anchor first
+    gap = np.full(len(points), np.inf)
+    for chunk in range(0, len(anchors), 8):  # bounded memory: [S, P, 8] distances at a time
+        d = np.linalg.norm(points[:, :, None] - anchors[None, None, chunk : chunk + 8], axis=-1).min(axis=2)
+        gap = np.minimum(gap, np.where(point_valid, d, np.inf).min(axis=1))
+    return np.argsort(gap, kind="stable")
+
+
 def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str, np.ndarray]:
     """One scenario -> the fixed-shape arrays of one cache row, in the scene frame."""
     scenario.validate()
@@ -126,8 +160,9 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
     row["states"], row["valid"] = states, valid
     row["agent_type"] = np.full(a, -1, np.int8)
     row["agent_type"][:k] = scene.agent_type[order]
-    row["track_ids"] = np.full(a, "", dtype=f"<U{config.id_length}")
-    row["track_ids"][:k] = [str(tid)[: config.id_length] for tid in scene.track_ids[order]]
+    track_ids = [str(tid)[: config.id_length] for tid in scene.track_ids[order]]
+    row["track_ids"] = np.full(a, "", dtype=f"<U{max([1] + [len(t) for t in track_ids])}")
+    row["track_ids"][:k] = track_ids
     row["scored"] = np.zeros(a, bool)
     row["scored"][:k] = scene.scored[order]
     position = {int(old): new for new, old in enumerate(order)}
@@ -142,19 +177,8 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
     lines = [pts[ok] for pts, ok in zip(scene.map_points, scene.map_valid) if ok.any()]
     kinds = [kind for kind, ok in zip(scene.map_type, scene.map_valid) if ok.any()]
     points, point_valid, types = pack_polylines(lines, kinds, config.points_per_polyline, config.polyline_spacing)
-    if len(points):
-        # nearest to any kept agent with a history (the anchor at the origin first of all), so
-        # the map covers every agent a joint model predicts, not only the neighbourhood of the anchor
-        hist = last_observed(valid[:k], scene.history_steps)
-        anchors = states[:k][np.flatnonzero(hist >= 0), hist[hist >= 0]][:, [X, Y]]
-        anchors = np.concatenate([np.zeros((1, 2), np.float32), anchors])
-        gap = np.full(len(points), np.inf)
-        for chunk in range(0, len(anchors), 8):  # bounded memory: [S, P, 8] distances at a time
-            d = np.linalg.norm(points[:, :, None] - anchors[None, None, chunk : chunk + 8], axis=-1).min(axis=2)
-            gap = np.minimum(gap, np.where(point_valid, d, np.inf).min(axis=1))
-        keep = np.argsort(gap, kind="stable")[: config.max_polylines]
-    else:
-        keep = np.zeros(0, dtype=int)
+    keep = rank_polylines(points, point_valid, states[:k], valid[:k], row["scored"][:k], scene.history_steps,
+                          row["ego_index"])[: config.max_polylines]
     m, p = config.max_polylines, config.points_per_polyline
     row["map_points"] = np.zeros((m, p, 2), np.float32)
     row["map_valid"] = np.zeros((m, p), bool)
@@ -163,7 +187,7 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
     row["map_valid"][: len(keep)] = point_valid[keep]
     row["map_type"][: len(keep)] = types[keep]
     row["frame"] = scene.frame.as_array()
-    row["scenario_id"] = np.array(str(scene.scenario_id)[: config.id_length], dtype=f"<U{config.id_length}")
+    row["scenario_id"] = np.array(str(scene.scenario_id)[: config.id_length])
     return row
 
 
@@ -191,7 +215,9 @@ def shard_name(index: int) -> str:
     return f"shard_{index:05d}"
 
 
-def write_shard(folder: Path, index: int, rows: list[dict[str, np.ndarray]], skipped: list[Skip]) -> int:
+def write_shard(
+    folder: Path, index: int, rows: list[dict[str, np.ndarray]], skipped: list[Skip], notes: Sequence[str] = ()
+) -> int:
     """Write one shard atomically: a temporary folder, fsynced, then renamed into place."""
     final = folder / shard_name(index)
     tmp = folder / f".{shard_name(index)}.tmp-{os.getpid()}"
@@ -208,7 +234,8 @@ def write_shard(folder: Path, index: int, rows: list[dict[str, np.ndarray]], ski
             np.save(handle, array, allow_pickle=False)
             handle.flush()
             os.fsync(handle.fileno())
-    meta = {"count": len(rows), "skipped": [dataclasses.asdict(s) for s in skipped], "arrays": names}
+    meta = {"count": len(rows), "skipped": [dataclasses.asdict(s) for s in skipped], "arrays": names,
+            "num_notes": len(notes), "notes": list(notes[:MAX_NOTES])}
     _write_json_atomic(tmp / "meta.json", meta)
     _fsync_dir(tmp)
     os.rename(tmp, final)
@@ -228,6 +255,7 @@ def _run_shard(
 ) -> tuple[int, int, list[dict[str, str]]]:
     rows: list[dict[str, np.ndarray]] = []
     skipped: list[Skip] = []
+    notes: list[str] = []
     for item in items:
         try:
             for result in convert(item):
@@ -236,6 +264,7 @@ def _run_shard(
                     continue
                 try:
                     rows.append(encode(result, config, num_steps))
+                    notes += [f"{result.scenario_id}: {note}" for note in result.metadata.get("notes", ())]
                 except (ScenarioError, ValueError) as error:
                     skipped.append(Skip(f"{_describe(item)}#{result.scenario_id}", str(error)))
         except Exception as error:  # one bad item never stops the batch; it is listed instead
@@ -243,17 +272,24 @@ def _run_shard(
             if not isinstance(error, (ValueError, OSError, KeyError, ScenarioError)):
                 reason += "\n" + traceback.format_exc(limit=3)
             skipped.append(Skip(_describe(item), reason))
-    count = write_shard(Path(folder), index, rows, skipped)
+    count = write_shard(Path(folder), index, rows, skipped, notes)
     return index, count, [dataclasses.asdict(s) for s in skipped]
 
 
 @dataclasses.dataclass
 class CacheSummary:
+    """What a conversion made. ``notes``: the first corrections readers reported (swapped sizes,
+    replaced velocities...), ``num_notes`` all of them; ``horizons``: how the grid was chosen."""
+
     path: Path
     count: int
     skipped: list[dict[str, str]]
     shards: int
     resumed_shards: int
+    retried_shards: int = 0
+    notes: list[str] = dataclasses.field(default_factory=list)
+    num_notes: int = 0
+    horizons: str = ""
 
 
 def write_cache(
@@ -272,11 +308,14 @@ def write_cache(
     extra: dict[str, Any] | None = None,
     progress: bool = True,
     strict: bool = False,
+    retry_skipped: bool = False,
 ) -> CacheSummary:
     """Convert ``items`` with ``convert`` (a picklable function: item -> scenarios / skips) into a cache.
 
     Resumes a folder made by an earlier, interrupted call with the same plan; refuses a folder
     made with a different one. ``strict`` raises after the run if anything was skipped.
+    ``retry_skipped`` converts again every finished shard that skipped items (e.g. after the
+    broken input files were fixed); other finished shards are kept.
     """
     config = config or CacheConfig()
     out = Path(folder)
@@ -309,6 +348,13 @@ def write_cache(
         _write_json_atomic(plan_path, plan)
     for stale in out.glob(".shard_*.tmp-*"):  # left by a killed writer
         shutil.rmtree(stale, ignore_errors=True)
+    retried = 0
+    if retry_skipped:
+        for i in range(len(groups)):
+            meta_path = out / shard_name(i) / "meta.json"
+            if meta_path.exists() and json.loads(meta_path.read_text()).get("skipped"):
+                shutil.rmtree(out / shard_name(i))
+                retried += 1
     todo = [i for i in range(len(groups)) if not (out / shard_name(i) / "meta.json").exists()]
     resumed = len(groups) - len(todo)
     num_steps = history_steps + future_steps
@@ -329,13 +375,13 @@ def write_cache(
     summary = finalize(out)
     if strict and summary.skipped:
         raise CacheError(f"{out}: {len(summary.skipped)} items skipped (strict): first: {summary.skipped[0]}")
-    return dataclasses.replace(summary, resumed_shards=resumed)
+    return dataclasses.replace(summary, resumed_shards=resumed, retried_shards=retried)
 
 
 def finalize(folder: Path) -> CacheSummary:
     """Write the manifest from the plan and the completed shards."""
     plan = json.loads((folder / PLAN).read_text())
-    shards, skipped, count = [], [], 0
+    shards, skipped, notes, count, num_notes = [], [], [], 0, 0
     arrays: set[str] | None = None
     for i in range(plan["num_shards"]):
         meta_path = folder / shard_name(i) / "meta.json"
@@ -344,6 +390,8 @@ def finalize(folder: Path) -> CacheSummary:
         meta = json.loads(meta_path.read_text())
         shards.append({"name": shard_name(i), "count": meta["count"]})
         skipped.extend(meta["skipped"])
+        notes.extend(meta.get("notes", [])[: max(MAX_NOTES - len(notes), 0)])
+        num_notes += int(meta.get("num_notes", 0))
         count += meta["count"]
         if meta["count"]:
             names = set(meta["arrays"])
@@ -358,10 +406,18 @@ def finalize(folder: Path) -> CacheSummary:
         shards=shards,
         num_skipped=len(skipped),
         skipped=skipped,
+        num_notes=num_notes,
+        notes=notes,
         arrays=sorted(arrays or set(ARRAYS)),
     )
     _write_json_atomic(folder / MANIFEST, manifest)
-    return CacheSummary(folder, count, skipped, len(shards), 0)
+    extra = plan.get("extra", {})
+    horizons = f"{plan['history_steps']} history + {plan['future_steps']} future steps at {plan['time_step']} s"
+    if extra.get("horizon_rules"):
+        horizons += (f"; 'now' by {extra['horizon_rules']}; scenario lengths {extra.get('scenario_lengths')}: "
+                     f"{extra.get('shorter_history', 0)} with a shorter history and {extra.get('shorter_future', 0)} "
+                     f"with a shorter future (padded as invalid), {extra.get('cut_history', 0) + extra.get('cut_future', 0)} cut")
+    return CacheSummary(folder, count, skipped, len(shards), 0, notes=notes, num_notes=num_notes, horizons=horizons)
 
 
 def _digest(names: list[str]) -> str:

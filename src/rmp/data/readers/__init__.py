@@ -94,13 +94,15 @@ def convert_dataset(
     *,
     config: Any = None,
     progress: bool = True,
+    retry_skipped: bool = False,
     **options: Any,
 ):
     """Convert one split of ``source`` from ``in_dir`` into a scenario cache at ``out_dir``.
 
     ``options`` go to the reader (e.g. ``map_dir`` for Argoverse 1, ``sample_rate_hz=5`` for
     INTERACTION). Returns ``rmp.data.cache.CacheSummary`` (count, skipped items with reasons).
-    ``strict`` makes ``write_cache`` raise ``CacheError`` when anything was skipped.
+    ``strict`` makes ``write_cache`` raise ``CacheError`` when anything was skipped;
+    ``retry_skipped`` converts again the shards of an earlier run that skipped items.
     """
     from rmp.data.cache import write_cache
 
@@ -121,6 +123,7 @@ def convert_dataset(
         extra=extra,
         progress=progress,
         strict=strict,
+        retry_skipped=retry_skipped,
     )
 
 
@@ -140,6 +143,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample-rate", type=float, default=None, help="INTERACTION: 10 (default) or 5 Hz")
     parser.add_argument("--version", default=None, help="nuScenes: table folder (default: the one in IN, e.g. v1.0-trainval)")
     parser.add_argument("--map-radius", type=float, default=None, help="metres kept around the focal agent (per source default)")
+    parser.add_argument("--retry-skipped", action="store_true",
+                        help="re-run the shards of an earlier run that skipped items (after fixing the input files)")
+    group = parser.add_argument_group("ScenarioNet horizons (default: metadata current_time_index, else the source's rule)")
+    where = group.add_mutually_exclusive_group()
+    where.add_argument("--current-index", type=int, default=None, help="'now' is step I of every scenario, counted from its start")
+    where.add_argument("--future-seconds", type=float, default=None,
+                       help="'now' is S seconds before each scenario's last step (scenarios of different lengths)")
+    group.add_argument("--history-steps", type=int, default=None, help="cap the grid's history (default: the longest)")
+    group.add_argument("--future-steps", type=int, default=None, help="cap the grid's future (default: the longest)")
+    group.add_argument("--velocity", choices=["auto", "source", "positions"], default=None,
+                       help="auto (default): replace stored velocities that are forward differences")
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
@@ -152,6 +166,11 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
         options["version"] = args.version
     if getattr(args, "map_radius", None) is not None:
         options["map_radius"] = args.map_radius
+    scenarionet = ("current_index", "future_seconds", "history_steps", "future_steps", "velocity")
+    given = [name for name in scenarionet if getattr(args, name, None) is not None]
+    if given and args.source != "scenarionet":
+        raise ValueError(f"--{given[0].replace('_', '-')} applies to scenarionet only")
+    options.update({name: getattr(args, name) for name in given})
     return options
 
 
@@ -161,24 +180,35 @@ def run(args: argparse.Namespace) -> int:
     0: done (skips allowed unless ``--strict``); 1: items skipped under ``--strict``; 2: the input
     could not be planned (missing folder, unknown split...).
     """
+    import sys
+
     from rmp.data.cache import CacheError
 
     try:
         summary = convert_dataset(
             args.source, args.in_dir, args.out_dir, args.split, workers=args.workers, strict=False,
-            limit=args.limit, **_options(args),
+            limit=args.limit, retry_skipped=getattr(args, "retry_skipped", False), **_options(args),
         )
     except (ReaderError, ValueError, CacheError, OSError) as error:
-        print(f"rmp data convert: {error}")
+        print(f"rmp data convert: {error}", file=sys.stderr)
         return 2
+    retried = f", {summary.retried_shards} retried" if summary.retried_shards else ""
     print(f"{args.source}/{args.split}: {summary.count} scenarios in {summary.shards} shards at {summary.path}"
-          f" ({summary.resumed_shards} shards resumed), {len(summary.skipped)} items skipped")
+          f" ({summary.resumed_shards} shards resumed{retried}), {len(summary.skipped)} items skipped")
+    if summary.horizons:
+        print(f"  horizons: {summary.horizons}")
+    if summary.notes:
+        print(f"  {summary.num_notes} notes (corrections made while reading), e.g.:")
+        for note in summary.notes[:5]:
+            print(f"    {note}")
     for skip in summary.skipped[:50]:
         print(f"  skipped {skip['item']}: {skip['reason'].splitlines()[0] if skip['reason'] else ''}")
     if len(summary.skipped) > 50:
         print(f"  ... and {len(summary.skipped) - 50} more (see {Path(args.out_dir) / 'manifest.json'})")
+    if summary.skipped and summary.resumed_shards and not getattr(args, "retry_skipped", False):
+        print("  (skips of resumed shards are kept; add --retry-skipped to convert those items again)")
     if args.strict and summary.skipped:
-        print(f"strict: {len(summary.skipped)} items skipped")
+        print(f"strict: {len(summary.skipped)} items skipped", file=sys.stderr)
         return 1
     return 0
 

@@ -5,8 +5,10 @@ steps only, so their future cells are invalid. Step index = rank of the row's TI
 file's sorted unique timestamps.
 
 Agents: every TRACK_ID. AV1 gives no class, so all agents are ``VEHICLE`` with the default vehicle
-size; heading and velocity are derived from the positions (``heading_from_positions``,
-``velocity_from_positions``). Ego: the ``AV`` track; focal: the one ``AGENT`` track (the only
+size. Measured: x, y only. Derived from past positions only: velocity by backward differences
+(``velocity_from_positions``: 0 at a track's first cell) and heading (``heading_from_positions``:
+direction from the latest earlier cell at least 0.2 m away, carried forward, 0 before the agent has
+moved that far). Ego: the ``AV`` track; focal: the one ``AGENT`` track (the only
 scored agent, as in the benchmark).
 
 Map: lane centrelines (the ordered ``nd`` nodes of each ``way``) of

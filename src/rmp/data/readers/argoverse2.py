@@ -3,8 +3,9 @@
 Grid: 110 steps at 10 Hz (0.1 s), 50 history + 60 future (``timestep`` is the step index); test
 parquets hold the 50 observed steps only, so their future cells are invalid.
 
-Agents: every ``track_id`` with the file's position, heading and velocity; AV2 gives no size, so
-``DEFAULT_SIZE`` of the agent type is used. Types: vehicle, bus -> VEHICLE; pedestrian ->
+Agents: every ``track_id`` with the file's position, heading and velocity (all measured: AV2 ships
+them per timestep, so nothing is derived); AV2 gives no size, so ``DEFAULT_SIZE`` of the agent type
+is used. Types: vehicle, bus -> VEHICLE; pedestrian ->
 PEDESTRIAN; cyclist, motorcyclist, riderless_bicycle -> CYCLIST; static, background,
 construction, unknown -> OTHER. Ego: track "AV"; focal: ``focal_track_id``; scored:
 ``object_category`` 2 (scored) or 3 (focal).
@@ -177,7 +178,8 @@ def read_scenario(
         raise ReaderError(f"{path}: unknown object_type {unknown[0]!r}; expected one of {sorted(AGENT_TYPES)}")
     per_row = np.array([int(AGENT_TYPES[name]) for name in names], dtype=np.int8)[kinds.indices.to_numpy(zero_copy_only=False)]
     agent_type = np.full(n, int(AgentType.OTHER), dtype=np.int8)
-    agent_type[codes] = per_row  # one type per track; the last row wins
+    latest_first = np.argsort(step, kind="stable")[::-1]
+    agent_type[codes[latest_first]] = per_row[latest_first]  # one type per track: its earliest row's, never a future row's
     category = np.zeros(n, dtype=np.int64)
     np.maximum.at(category, codes, col["object_category"].to_numpy().astype(np.int64))
     sizes = np.array([DEFAULT_SIZE[AgentType(t)] for t in range(len(AgentType))])

@@ -9,7 +9,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from rmp.data.readers import ReaderError
-from rmp.scenario import NUM_FEATURES, PolylineType
+from rmp.scenario import DEFAULT_SIZE, LENGTH, NUM_FEATURES, WIDTH, AgentType, PolylineType
 
 # Polylines longer than this are cut into pieces sharing their end points, so one long road edge
 # does not pad every polyline of the map (the cache resamples and cuts them again anyway).
@@ -52,25 +52,62 @@ def scatter_grid(
     return states, valid
 
 
-def carry_forward(raw: np.ndarray, reliable: np.ndarray) -> np.ndarray:
-    """Per agent, each cell takes ``raw`` [N, T] at the last ``reliable`` [N, T] cell up to it
-    (before the first reliable cell: the first one's value; agents with none: 0)."""
+def carry_forward(raw: np.ndarray, reliable: np.ndarray, unknown: float = 0.0) -> np.ndarray:
+    """Per agent, each cell takes ``raw`` [N, T] at the last ``reliable`` [N, T] cell up to it.
+
+    Values are carried *forward* only: cells before an agent's first reliable cell (and agents
+    with none) get ``unknown``, never a value from a later cell.
+    """
     n, t = reliable.shape
     steps = np.where(reliable, np.arange(t), -1)
     last = np.maximum.accumulate(steps, axis=1)
-    first = np.argmax(reliable, axis=1)
-    last = np.where(last < 0, first[:, None], last)
-    out = np.take_along_axis(raw, last, axis=1)
-    out[~reliable.any(axis=1)] = 0.0
-    return out
+    out = np.take_along_axis(raw, np.maximum(last, 0), axis=1)
+    return np.where(last >= 0, out, unknown)
 
 
 def heading_from_velocity(velocity: np.ndarray, valid: np.ndarray, min_speed: float = 0.2) -> np.ndarray:
     """Heading [N, T] (rad) = direction of ``velocity`` [N, T, 2] (m/s) where the speed is at least
-    ``min_speed``, carried over slower cells (pedestrians standing still keep their last heading)."""
+    ``min_speed``, carried forward over slower cells (pedestrians standing still keep their last
+    heading); 0 (unknown) before an agent's first such cell."""
     raw = np.arctan2(velocity[..., 1], velocity[..., 0])
     reliable = valid & (np.hypot(velocity[..., 0], velocity[..., 1]) >= min_speed)
     return carry_forward(raw, reliable)
+
+
+# Agent types whose boxes are longer than wide: a width above the length is taken for swapped fields
+ELONGATED_TYPES = (int(AgentType.VEHICLE), int(AgentType.CYCLIST))
+
+
+def check_sizes(states: np.ndarray, valid: np.ndarray, agent_type: np.ndarray, track_ids: Sequence[Any]) -> list[str]:
+    """Sanity-check box sizes in place; return one note per agent that was corrected.
+
+    ``states`` [N, T, F] (LENGTH, WIDTH in metres), ``valid`` [N, T], ``agent_type`` [N]. Rules:
+    a vehicle or cyclist whose width exceeds its length in a valid cell has the two swapped there
+    (a source that wrote the fields the other way round, e.g. ScenarioNet's nuScenes ego of
+    1.73 m x 4.08 m); a length or width that is not a positive number becomes the type's
+    ``DEFAULT_SIZE``. Pedestrians and others are left as they are otherwise (no long axis).
+    """
+    notes: list[str] = []
+    length, width = states[..., LENGTH], states[..., WIDTH]
+    bad = valid & ~((length > 0) & (width > 0))
+    if bad.any():
+        defaults = np.array([DEFAULT_SIZE[AgentType(t)] for t in range(len(AgentType))])
+        kinds = np.clip(np.asarray(agent_type, dtype=np.int64), 0, len(AgentType) - 1)
+        for agent in np.flatnonzero(bad.any(axis=1)):
+            cells = bad[agent]
+            states[agent, cells, LENGTH], states[agent, cells, WIDTH] = defaults[kinds[agent]]
+            notes.append(f"track {track_ids[agent]}: {int(cells.sum())} cells without a positive size; "
+                         f"{AgentType(kinds[agent]).name.lower()} default used")
+    elongated = np.isin(np.asarray(agent_type), ELONGATED_TYPES)[:, None]
+    swap = valid & elongated & (states[..., WIDTH] > states[..., LENGTH])
+    if swap.any():
+        for agent in np.flatnonzero(swap.any(axis=1)):
+            cells = swap[agent]
+            before = (float(states[agent, cells, LENGTH][0]), float(states[agent, cells, WIDTH][0]))
+            states[agent, cells, LENGTH], states[agent, cells, WIDTH] = states[agent, cells, WIDTH], states[agent, cells, LENGTH]
+            notes.append(f"track {track_ids[agent]}: length {before[0]:.2f} m < width {before[1]:.2f} m in "
+                         f"{int(cells.sum())} cells; swapped")
+    return notes
 
 
 def resample_count(points: np.ndarray, count: int) -> np.ndarray:

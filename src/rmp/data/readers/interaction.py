@@ -5,10 +5,12 @@ Grid: each ``case_id`` is one scenario of 40 frames at 10 Hz (0.1 s): 10 history
 ``sample_rate_hz=5`` the even frames are kept (5 history ending at frame 10, 15 future, 0.2 s).
 
 Agents: ``car`` -> VEHICLE with the file's ``psi_rad``, ``length``, ``width``;
-``pedestrian/bicycle`` (no heading or size in the files) -> CYCLIST when its mean speed is above
-3 m/s, else PEDESTRIAN, with ``DEFAULT_SIZE`` and the heading of its velocity (kept while it
-moves slower than 0.2 m/s).
-Velocities are the files' ``vx``, ``vy``. The data come from drones, so there is no ego vehicle:
+``pedestrian/bicycle`` (no heading or size in the files) -> CYCLIST when its mean speed over its
+*history* cells is above 3 m/s, else PEDESTRIAN (also for a track with no history cell: the future
+never decides a type), with ``DEFAULT_SIZE`` and the heading of its velocity, carried forward while
+it moves slower than 0.2 m/s and 0 (unknown) before it first moves that fast.
+Measured channels: x, y, vx, vy (the dataset's own tracker estimates, kept as shipped), and for
+cars psi_rad, length, width; derived: the heading of pedestrians / bicycles. The data come from drones, so there is no ego vehicle:
 the focal agent is used as ego (documented choice). Scored: test -> ``track_to_predict == 1``;
 train / val -> cars valid at the current step (frame 10) and at the last step. Focal: the first
 scored agent (lowest track id), else the first agent valid at the current step.
@@ -364,9 +366,11 @@ def build_case(
     valid[agent, step] = True
     is_car = np.zeros(n, dtype=bool)
     is_car[agent] = kind == 0
+    # pedestrian vs cyclist from the history cells only: the future must not decide an input
+    past = step < history
     speed = np.zeros(n)
-    np.add.at(speed, agent, np.hypot(values[:, 2], values[:, 3]))
-    speed /= np.maximum(valid.sum(axis=1), 1)
+    np.add.at(speed, agent[past], np.hypot(values[past, 2], values[past, 3]))
+    speed /= np.maximum(valid[:, :history].sum(axis=1), 1)
     agent_type = np.where(is_car, int(AgentType.VEHICLE),
                           np.where(speed > CYCLIST_SPEED, int(AgentType.CYCLIST), int(AgentType.PEDESTRIAN))).astype(np.int8)
     states[..., HEADING] = heading_from_velocity(states[..., [VX, VY]], valid)

@@ -15,8 +15,11 @@ Agents: every instance annotated in any of those samples (partial tracks include
 category name: ``vehicle.bicycle`` / ``vehicle.motorcycle`` -> CYCLIST, other ``vehicle.*`` -> VEHICLE,
 ``human.pedestrian.*`` -> PEDESTRIAN, ``animal`` -> OTHER; ``movable_object.*`` and
 ``static_object.*`` are dropped unless ``include_static=True`` (OTHER). State: ``translation`` x, y;
-heading = yaw of the ``rotation`` quaternion [w, x, y, z]; length, width = ``size`` [1], [0];
-velocity by finite differences over 0.5 s (as the devkit's helper does). Focal = the pair's
+heading = yaw of the ``rotation`` quaternion [w, x, y, z]; length, width = ``size`` [1], [0]
+(measured: annotated boxes); velocity derived by *backward* differences of positions over 0.5 s,
+or across up to 1.5 s where keyframes are missing (as the devkit's ``get_velocity_for_agent``,
+which differences with the previous annotation and gives up beyond 1.5 s); a track's first cell in
+the grid has no earlier annotation to difference with: velocity 0 (unknown). Focal = the pair's
 instance, the only scored agent. nuScenes tables hold no ego track per sample (the ego poses hang
 off ``sample_data``, a table of millions of rows), so the focal agent is used as ego.
 
@@ -56,6 +59,7 @@ PAST_STEPS = 4
 HISTORY_STEPS = PAST_STEPS + 1  # the current step included
 FUTURE_STEPS = 12
 TIME_TOLERANCE = 0.25  # s
+MAX_VELOCITY_GAP = 3  # steps (1.5 s): the devkit's max_time_diff for velocities
 DEFAULT_MAP_RADIUS = 80.0
 NUM_IN_TRAIN_VAL = 200
 ARC_SPACING = 1.0  # m between sampled centreline points
@@ -320,7 +324,7 @@ def build_scenario(
     states[rows_a, cols_a, LENGTH] = tables.size[anns_a, 1]
     states[rows_a, cols_a, WIDTH] = tables.size[anns_a, 0]
     valid[rows_a, cols_a] = True
-    states[..., [VX, VY]] = velocity_from_positions(states[..., [X, Y]], valid, TIME_STEP)
+    states[..., [VX, VY]] = velocity_from_positions(states[..., [X, Y]], valid, TIME_STEP, max_gap=MAX_VELOCITY_GAP)
     states[~valid] = 0.0
     focal = ids[instance]
     scored = np.zeros(n, dtype=bool)

@@ -4,27 +4,51 @@ Security: ScenarioNet stores Python pickles, and unpickling runs code. This read
 files inside the folder the user names as their own data (``IN``): the summary, the mapping and
 the scenario files the mapping points to, each checked to lie inside that folder (no ``..`` or
 absolute paths from the mapping, no symlinks out). Never point it at pickles you did not make or
-download from a source you trust.
+download from a source you trust. A folder with scenario pickles but no summary is read by
+listing its ``sd_*.pkl`` files (sorted by path).
 
-Grid: ``metadata.sample_rate`` seconds per step; the current step is ``metadata.current_time_index``
-(Waymo: 10 -> 11 history steps incl. the current, 80 future at 0.1 s). The horizons of a cache
-come from the first scenario of the split; a scenario with another ``current_time_index`` or
-``length`` is aligned on its current step and cut or padded with invalid cells. Where the
-metadata has no ``current_time_index``, pass ``current_time_index=`` (an error otherwise).
+Grid: ``metadata.sample_rate`` seconds per step. The *current* step ("now", the last history
+step) is found per scenario, by the first rule that applies:
+
+1. ``current_index=I`` (CLI ``--current-index``): step I of every scenario, counted from its start;
+2. ``future_seconds=S`` (``--future-seconds``): S seconds before each scenario's last step;
+3. the scenario's ``metadata.current_time_index`` (Waymo: 10, Argoverse 2: 49 ...);
+4. the source's own rule (``DATASET_FUTURE_SECONDS``): ScenarioNet's nuScenes conversions carry no
+   current index and cut the *past* at the start of a scene, so their lengths differ (81, 76, 71,
+   66 steps) while the future is always the challenge's 6 s: now = 60 steps before the end;
+5. else the scenario is refused with a message naming the options.
+
+The cache's horizons are the largest history and the largest future over the split (capped by
+``history_steps`` / ``future_steps`` when given); each scenario is aligned on its own current step
+and padded with invalid cells where it is shorter. The plan records the rule used and the
+distribution of lengths (manifest ``extra``), so nothing is shifted silently.
 
 Agents: every track (``state.valid`` marks its cells); types VEHICLE, PEDESTRIAN, CYCLIST, others
-(TRAFFIC_CONE, ...) -> OTHER. State: ``position`` x, y, ``heading``, ``velocity``, ``length``,
-``width``. Ego: ``metadata.sdc_id``; scored: ``tracks_to_predict`` (else the ego); focal: the first
-of ``tracks_to_predict`` (else the ego).
+(TRAFFIC_CONE, ...) -> OTHER. Ego: ``metadata.sdc_id``; scored: ``tracks_to_predict`` (else the
+ego); focal: the first of ``tracks_to_predict`` (else the ego).
 
-Map: ``map_features`` LANE_* -> LANE_CENTERLINE (``polyline``), ROAD_LINE_* -> LANE_BOUNDARY,
-ROAD_EDGE_* and BOUNDARY_* -> ROAD_EDGE, CROSSWALK -> CROSSWALK (closed ``polygon``); stop signs,
-speed bumps and driveways are dropped. A scenario keeps the polylines within ``map_radius``
-(default 150 m) of the focal agent's current position.
+Channels: ``position`` x, y, ``heading``, ``length``, ``width`` as stored (sizes sanity-checked by
+``check_sizes``: a vehicle wider than long is swapped, e.g. the nuScenes conversions' ego of
+1.73 x 4.08 m). ``velocity`` is kept where the source measured it (Waymo's tracker, Argoverse 2)
+and replaced by backward differences of positions (``velocity_from_positions``) where the stored
+one is a *forward* difference (ScenarioNet's nuScenes conversion stores ``(p[t+1] - p[t]) / dt``
+over interpolated keyframes, which puts the next, possibly future, position into every cell). The
+replacement applies to the datasets in ``FORWARD_VELOCITY_DATASETS`` and to any scenario whose
+stored velocity the test ``forward_velocity`` finds to be a forward difference of its positions;
+``velocity="source"`` / ``"positions"`` force either choice.
+
+Map: ``map_features`` LANE_* -> LANE_CENTERLINE (``polyline``); ROAD_LINE_* -> LANE_BOUNDARY,
+except the features the nuScenes converter names ``boundary_N`` (the drivable area's outline, which
+it stores as a solid white road line) -> ROAD_EDGE; ROAD_EDGE_* (incl. the polygon-only
+ROAD_EDGE_SIDEWALK walkways), BOUNDARY_* and GUARDRAIL -> ROAD_EDGE; CROSSWALK -> CROSSWALK.
+Features with only a ``polygon`` are kept as closed polylines. Stop signs, speed bumps, driveways
+and traffic lights are dropped. A scenario keeps the polylines within ``map_radius`` (default
+150 m) of the focal agent's current position.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 import pickle
@@ -34,24 +58,32 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, take_limit
-from rmp.scenario import HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, check_sizes, closed, take_limit
+from rmp.scenario import HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario, velocity_from_positions
 
 SOURCE = "scenarionet"
 SUMMARY = "dataset_summary.pkl"
 MAPPING = "dataset_mapping.pkl"
 DEFAULT_MAP_RADIUS = 150.0
 AGENT_TYPES = {"VEHICLE": AgentType.VEHICLE, "PEDESTRIAN": AgentType.PEDESTRIAN, "CYCLIST": AgentType.CYCLIST}
+# datasets whose conversions have no current_time_index: the future horizon (s) counted from the end
+DATASET_FUTURE_SECONDS = {"nuscenes": 6.0}
+# datasets whose ScenarioNet converter stores forward differences of positions as the velocity
+FORWARD_VELOCITY_DATASETS = {"nuscenes"}
+VELOCITY_CHOICES = ("auto", "source", "positions")
+FOLDER_HINT = (f"expected a ScenarioNet folder: {SUMMARY} + {MAPPING} beside the scenario pickles (sd_*.pkl), "
+               "as written by ScenarioNet's converters")
 
 
-def polyline_type(kind: str) -> int | None:
-    """``PolylineType`` of a MetaDrive map feature type string; None for features that are not polylines we keep."""
+def polyline_type(kind: str, key: str = "") -> int | None:
+    """``PolylineType`` of a MetaDrive map feature (its ``type`` string and feature id); None if not kept."""
     kind = str(kind).upper()
     if kind.startswith("LANE"):
         return LANE
     if kind.startswith("ROAD_LINE"):
-        return BOUNDARY
-    if kind.startswith("ROAD_EDGE") or kind.startswith("BOUNDARY"):
+        # the nuScenes converter stores the drivable area's outline as road lines named boundary_N
+        return EDGE if str(key).startswith("boundary_") else BOUNDARY
+    if kind.startswith("ROAD_EDGE") or kind.startswith("BOUNDARY") or kind == "GUARDRAIL":
         return EDGE
     if kind == "CROSSWALK":
         return CROSSWALK
@@ -68,7 +100,7 @@ def _inside(root: Path, path: Path) -> Path:
     return resolved
 
 
-def load_pickle(root: str | os.PathLike, relative: str | os.PathLike) -> Any:
+def load_pickle(root: str | os.PathLike, relative: str | os.PathLike, what: str = "scenario pickle") -> Any:
     """Unpickle ``root / relative``, only if it resolves inside ``root`` (the user's own data folder)."""
     base = Path(root).resolve()
     relative = Path(relative)
@@ -76,46 +108,145 @@ def load_pickle(root: str | os.PathLike, relative: str | os.PathLike) -> Any:
         raise ReaderError(f"{relative}: not a path inside {base}; refusing to unpickle it")
     path = _inside(base, base / relative)
     if not path.is_file():
-        raise ReaderError(f"{path}: file not found")
+        raise ReaderError(f"{path}: {what} not found")
     try:
         with open(path, "rb") as handle:
             return pickle.load(handle)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as error:
-        raise ReaderError(f"{path}: not a readable scenario pickle: {type(error).__name__}: {error}") from error
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError,
+            MemoryError) as error:
+        raise ReaderError(f"{path}: not a readable {what}: {type(error).__name__}: {error}") from error
+
+
+def scenario_files(root: str | os.PathLike) -> list[str]:
+    """Paths (relative to ``root``) of the ``sd_*.pkl`` scenario pickles under ``root``, sorted."""
+    base = Path(root)
+    return sorted(str(p.relative_to(base)) for p in base.rglob("sd_*.pkl") if p.is_file())
 
 
 def read_index(root: str | os.PathLike) -> tuple[dict[str, Any], dict[str, str]]:
-    """(summary: file name -> metadata, mapping: file name -> sub-folder) of a ScenarioNet folder."""
-    summary = load_pickle(root, SUMMARY)
-    mapping = load_pickle(root, MAPPING)
+    """(summary: file name -> metadata, mapping: file name -> sub-folder) of a ScenarioNet folder.
+
+    Without a summary, the folder's ``sd_*.pkl`` files are listed instead (empty metadata, mapping
+    to their sub-folders); with neither, the error says what a ScenarioNet folder holds.
+    """
+    base = Path(root)
+    if not (base / SUMMARY).is_file():
+        files = scenario_files(base)
+        if not files:
+            raise ReaderError(f"{base}: no {SUMMARY} and no sd_*.pkl scenario files; {FOLDER_HINT}")
+        names = [Path(f).name for f in files]
+        if len(set(names)) != len(names):
+            raise ReaderError(f"{base}: no {SUMMARY}, and scenario file names repeat across sub-folders")
+        return {Path(f).name: {} for f in files}, {Path(f).name: str(Path(f).parent) for f in files}
+    summary = load_pickle(base, SUMMARY, "ScenarioNet summary pickle")
+    if (base / MAPPING).is_file():
+        mapping = load_pickle(base, MAPPING, "ScenarioNet mapping pickle")
+    else:  # the summary's files lie beside it
+        mapping = {name: "" for name in summary} if isinstance(summary, dict) else None
     if not isinstance(summary, dict) or not isinstance(mapping, dict):
-        raise ReaderError(f"{root}: {SUMMARY} and {MAPPING} must hold dicts keyed by scenario file name")
+        raise ReaderError(f"{base}: {SUMMARY} and {MAPPING} must hold dicts keyed by scenario file name")
     return summary, mapping
+
+
+# ----------------------------------------------------------------------------- horizons
+
+
+@dataclasses.dataclass(frozen=True)
+class HorizonRule:
+    """How "now" is found in each scenario (see the module docstring); at most one of the two set."""
+
+    current_index: int | None = None
+    future_seconds: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.current_index is not None and self.future_seconds is not None:
+            raise ReaderError("give current_index or future_seconds, not both")
+        if self.current_index is not None and self.current_index < 0:
+            raise ReaderError(f"current_index must be >= 0, got {self.current_index}")
+        if self.future_seconds is not None and self.future_seconds <= 0:
+            raise ReaderError(f"future_seconds must be > 0, got {self.future_seconds}")
+
+    def current(self, metadata: dict[str, Any], length: int, time_step: float) -> tuple[int, str]:
+        """(current step index, name of the rule that gave it) of one scenario of ``length`` steps."""
+        if self.current_index is not None:
+            index, rule = int(self.current_index), "current_index option"
+        elif self.future_seconds is not None:
+            index, rule = length - 1 - int(round(self.future_seconds / time_step)), "future_seconds option"
+        elif metadata.get("current_time_index") is not None:
+            index, rule = int(metadata["current_time_index"]), "metadata current_time_index"
+        elif str(metadata.get("dataset", "")).lower() in DATASET_FUTURE_SECONDS:
+            seconds = DATASET_FUTURE_SECONDS[str(metadata["dataset"]).lower()]
+            index = length - 1 - int(round(seconds / time_step))
+            rule = f"{metadata['dataset']}: {seconds:g} s future counted from the end"
+        else:
+            raise ReaderError(
+                f"metadata has no current_time_index (dataset {metadata.get('dataset', '?')!r}); say where 'now' is: "
+                "--current-index I (step I of every scenario) or --future-seconds S (S seconds before each "
+                "scenario's end)")
+        if not 0 <= index < length:
+            raise ReaderError(f"current step {index} ({rule}) outside 0..{length - 1} of a {length}-step scenario")
+        return index, rule
+
+
+def time_step_of(metadata: dict[str, Any]) -> float:
+    rate = metadata.get("sample_rate")
+    try:
+        rate = float(rate)
+    except (TypeError, ValueError):
+        rate = -1.0
+    if not rate > 0:
+        raise ReaderError(f"metadata sample_rate {metadata.get('sample_rate')!r} is not a positive number of seconds")
+    return rate
+
+
+def horizons_of(metadata: dict[str, Any], length: int, current_time_index: int | None = None) -> tuple[float, int, int]:
+    """(time_step s, history_steps incl. the current, future_steps) of one scenario's metadata.
+
+    ``current_time_index`` (the old keyword) is the ``current_index`` option of ``HorizonRule``.
+    """
+    rule = HorizonRule(current_index=current_time_index) if current_time_index is not None else HorizonRule()
+    time_step = time_step_of(metadata)
+    current, _ = rule.current(metadata, length, time_step)
+    return time_step, current + 1, length - current - 1
+
+
+def summary_length(entry: dict[str, Any]) -> int | None:
+    """Number of steps of a scenario from its summary entry (None if the entry does not say)."""
+    if entry.get("ts") is not None:
+        return len(np.asarray(entry["ts"]).reshape(-1))
+    for key in ("track_length", "length"):
+        if entry.get(key) is not None:
+            return int(entry[key])
+    return None
 
 
 # ----------------------------------------------------------------------------- scenarios
 
 
-def _array(value: Any, where: str, shape_tail: tuple[int, ...] = ()) -> np.ndarray:
+def _array(value: Any, where: str) -> np.ndarray:
     try:
-        array = np.asarray(value, dtype=np.float64)
+        return np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as error:
         raise ReaderError(f"{where}: not numeric: {error}") from error
-    return array
 
 
-def horizons_of(metadata: dict[str, Any], length: int, current_time_index: int | None = None) -> tuple[float, int, int]:
-    """(time_step s, history_steps incl. the current, future_steps) of one scenario's metadata."""
-    rate = metadata.get("sample_rate")
-    current = metadata.get("current_time_index", current_time_index)
-    if rate is None or float(rate) <= 0:
-        raise ReaderError(f"metadata sample_rate {rate!r} is not a positive number of seconds")
-    if current is None:
-        raise ReaderError("metadata has no current_time_index; pass current_time_index= to the reader")
-    current = int(current)
-    if not 0 <= current < length:
-        raise ReaderError(f"current_time_index {current} outside 0..{length - 1}")
-    return float(rate), current + 1, length - current - 1
+def forward_velocity(position: np.ndarray, velocity: np.ndarray, valid: np.ndarray, time_step: float) -> bool:
+    """True when stored velocities are forward differences of the positions.
+
+    ``position`` [N, T, 2] m, ``velocity`` [N, T, 2] m/s, ``valid`` [N, T] (source grid). Decided on
+    the cells where the forward difference ``(p[t+1] - p[t]) / dt`` and the backward one
+    ``(p[t] - p[t-1]) / dt`` differ by more than 5 cm/s (elsewhere both tell the same): forward when
+    at least 3 such cells exist and 90 % of them are within 1 cm/s (+ 0.1 %) of the forward one.
+    """
+    inner = valid[:, :-2] & valid[:, 1:-1] & valid[:, 2:]  # cell t = 1..T-2 with both neighbours
+    forward = (position[:, 2:] - position[:, 1:-1]) / time_step
+    backward = (position[:, 1:-1] - position[:, :-2]) / time_step
+    check = inner & (np.linalg.norm(forward - backward, axis=-1) > 0.05)
+    if check.sum() < 3:
+        return False
+    error = np.linalg.norm(velocity[:, 1:-1] - forward, axis=-1)
+    speed = np.linalg.norm(forward, axis=-1)
+    return bool((error[check] <= 1e-2 + 1e-3 * speed[check]).mean() >= 0.9)
 
 
 def build_scenario(
@@ -125,65 +256,86 @@ def build_scenario(
     history_steps: int | None = None,
     future_steps: int | None = None,
     current_time_index: int | None = None,
+    rule: HorizonRule | None = None,
     map_radius: float | None = DEFAULT_MAP_RADIUS,
+    velocity: str = "auto",
 ) -> Scenario:
     """One scenario description dict -> ``Scenario`` (``where`` names the file in errors).
 
-    ``history_steps`` / ``future_steps`` fix the grid (default: the scenario's own).
+    ``history_steps`` / ``future_steps`` fix the grid (default: the scenario's own); the scenario is
+    aligned on its current step (``rule``, or the ``current_time_index`` keyword as its
+    ``current_index``). ``velocity``: ``auto``, ``source`` or ``positions`` (module docstring).
     """
     if not isinstance(data, dict):
         raise ReaderError(f"{where}: a scenario must be a dict, got {type(data).__name__}")
+    if velocity not in VELOCITY_CHOICES:
+        raise ReaderError(f"velocity must be one of {VELOCITY_CHOICES}, got {velocity!r}")
     try:
         metadata, tracks, features = data["metadata"], data["tracks"], data.get("map_features", {})
     except KeyError as error:
         raise ReaderError(f"{where}: scenario lacks {error}") from error
     if not tracks:
         raise ReaderError(f"{where}: no tracks")
-    lengths = {len(np.asarray(t["state"]["valid"]).reshape(-1)) for t in tracks.values()}
-    length = int(data.get("length", max(lengths)))
+    if rule is None:
+        rule = HorizonRule(current_index=current_time_index) if current_time_index is not None else HorizonRule()
     try:
-        time_step, own_history, own_future = horizons_of(metadata, length, current_time_index)
+        lengths = {len(np.asarray(t["state"]["valid"]).reshape(-1)) for t in tracks.values()}
+        length = int(data.get("length") or max(lengths))
+        time_step = time_step_of(metadata)
+        current, rule_name = rule.current(metadata, length, time_step)
     except ReaderError as error:
         raise ReaderError(f"{where}: {error}") from None
+    except (KeyError, TypeError) as error:
+        raise ReaderError(f"{where}: a track lacks state.valid ({error!r})") from None
+    own_history, own_future = current + 1, length - current - 1
     history = own_history if history_steps is None else history_steps
     future = own_future if future_steps is None else future_steps
     total = history + future
-    # grid step k <-> source index k + shift (the current steps line up)
-    shift = own_history - history
+    shift = own_history - history  # grid step k <-> source index k + shift (the current steps line up)
 
     ids = list(tracks)
     n = len(ids)
-    states = np.zeros((n, total, 7), dtype=np.float64)
-    valid = np.zeros((n, total), dtype=bool)
+    # the whole source track first (velocity checks and differences need it), then the grid window
+    src_states = np.zeros((n, length, 7), dtype=np.float64)
+    src_valid = np.zeros((n, length), dtype=bool)
     agent_type = np.zeros(n, dtype=np.int8)
     for i, track_id in enumerate(ids):
         track = tracks[track_id]
         at = f"{where}: track {track_id}"
         try:
             state = track["state"]
-            src_valid = np.asarray(state["valid"]).reshape(-1).astype(bool)
-            t = len(src_valid)
+            valid_i = np.asarray(state["valid"]).reshape(-1).astype(bool)
+            t = len(valid_i)
             position = _array(state["position"], at).reshape(t, -1)
-            heading = _array(state["heading"], at).reshape(t)
-            velocity = _array(state["velocity"], at).reshape(t, 2)
-            size_l = _array(state["length"], at).reshape(t)
-            size_w = _array(state["width"], at).reshape(t)
+            block = np.stack([position[:, 0], position[:, 1], _array(state["heading"], at).reshape(t),
+                              *_array(state["velocity"], at).reshape(t, 2).T,
+                              _array(state["length"], at).reshape(t), _array(state["width"], at).reshape(t)], axis=1)
         except (KeyError, ValueError, TypeError) as error:
             raise ReaderError(f"{at}: malformed state ({type(error).__name__}: {error})") from error
         agent_type[i] = int(AGENT_TYPES.get(str(track.get("type", "")).upper(), AgentType.OTHER))
-        source_index = np.arange(total) + shift
-        inside = (source_index >= 0) & (source_index < t)
-        cells = np.flatnonzero(inside)
-        src = source_index[cells]
-        ok = src_valid[src]
-        cells, src = cells[ok], src[ok]
-        block = np.stack([position[src, 0], position[src, 1], heading[src], velocity[src, 0], velocity[src, 1],
-                          size_l[src], size_w[src]], axis=1)
-        if not np.isfinite(block).all():
-            bad = int(src[~np.isfinite(block).all(axis=1)][0])
-            raise ReaderError(f"{at}: NaN state at step {bad}")
-        states[i, cells] = block
-        valid[i, cells] = True
+        t = min(t, length)
+        bad = valid_i[:t] & ~np.isfinite(block[:t]).all(axis=1)
+        if bad.any():
+            raise ReaderError(f"{at}: NaN state at step {int(np.flatnonzero(bad)[0])}")
+        src_states[i, :t] = np.where(valid_i[:t, None], block[:t], 0.0)
+        src_valid[i, :t] = valid_i[:t]
+
+    dataset = str(metadata.get("dataset", "")).lower()
+    replaced = velocity == "positions" or (velocity == "auto" and (
+        dataset in FORWARD_VELOCITY_DATASETS
+        or forward_velocity(src_states[..., [X, Y]], src_states[..., [VX, VY]], src_valid, time_step)))
+    if replaced:
+        src_states[..., [VX, VY]] = velocity_from_positions(src_states[..., [X, Y]], src_valid, time_step)
+
+    source_index = np.arange(total) + shift
+    inside = (source_index >= 0) & (source_index < length)
+    states = np.zeros((n, total, 7), dtype=np.float64)
+    valid = np.zeros((n, total), dtype=bool)
+    states[:, inside] = src_states[:, source_index[inside]]
+    valid[:, inside] = src_valid[:, source_index[inside]]
+    track_ids = np.asarray([str(k) for k in ids])
+    notes = check_sizes(states, valid, agent_type, track_ids)
+
     where_id = {str(k): i for k, i in zip(ids, range(n))}
     sdc = str(metadata.get("sdc_id", ""))
     predict = [str(k) for k in (metadata.get("tracks_to_predict") or {})]
@@ -195,17 +347,21 @@ def build_scenario(
     scored = np.zeros(n, dtype=bool)
     scored[[where_id[k] for k in predict] or [ego]] = True
     if not valid[focal].any():
-        raise ReaderError(f"{where}: the focal agent has no valid state")
+        raise ReaderError(f"{where}: the focal agent has no valid state in the grid")
 
     lines, types = [], []
     for key, feature in (features or {}).items():
-        kind = polyline_type(feature.get("type", "")) if isinstance(feature, dict) else None
+        kind = polyline_type(feature.get("type", ""), key) if isinstance(feature, dict) else None
         if kind is None:
             continue
-        raw = feature.get("polygon") if kind == CROSSWALK else feature.get("polyline")
-        if raw is None:
-            raw = feature.get("polyline") if kind == CROSSWALK else None
-        if raw is None:
+        polyline, polygon = feature.get("polyline"), feature.get("polygon")
+        if kind == CROSSWALK and polygon is not None:
+            raw, is_polygon = polygon, True
+        elif polyline is not None:
+            raw, is_polygon = polyline, False
+        elif polygon is not None:  # polygon-only features (walkways): their outline, closed
+            raw, is_polygon = polygon, True
+        else:
             continue
         points = _array(raw, f"{where}: map feature {key}")
         if points.ndim != 2 or points.shape[1] < 2:
@@ -213,21 +369,23 @@ def build_scenario(
         points = points[:, :2]
         if not np.isfinite(points).all():
             raise ReaderError(f"{where}: map feature {key}: NaN coordinate")
-        lines.append(closed(points) if kind == CROSSWALK else points)
+        lines.append(closed(points) if is_polygon else points)
         types.append(kind)
-    current = history - 1
-    steps = np.flatnonzero(valid[focal, : current + 1])
+    now = history - 1
+    steps = np.flatnonzero(valid[focal, : now + 1])
     step = int(steps[-1]) if len(steps) else int(np.flatnonzero(valid[focal])[0])
     index = PolylineIndex(lines, types)
     map_points, map_valid, map_type = index.query(states[focal, step, X], states[focal, step, Y], map_radius)
     states[~valid] = 0.0
+    if replaced:
+        notes.append("velocity: replaced by backward differences of positions (the stored one is a forward difference)")
     return Scenario(
         scenario_id=str(data.get("id", metadata.get("scenario_id", where))),
         source=SOURCE,
         states=states.astype(np.float32),
         valid=valid,
         agent_type=agent_type,
-        track_ids=np.asarray([str(k) for k in ids]),
+        track_ids=track_ids,
         ego_index=ego,
         focal_index=focal,
         scored=scored,
@@ -237,7 +395,8 @@ def build_scenario(
         map_points=map_points,
         map_valid=map_valid,
         map_type=map_type,
-        metadata={"dataset": str(metadata.get("dataset", "")), "file": where},
+        metadata={"dataset": str(metadata.get("dataset", "")), "file": where, "length": length, "current_index": current,
+                  "horizon_rule": rule_name, "velocity": "positions" if replaced else "source", "notes": notes},
     )
 
 
@@ -263,6 +422,8 @@ class ScenarioItem:
     future_steps: int
     current_time_index: int | None = None
     map_radius: float | None = DEFAULT_MAP_RADIUS
+    future_seconds: float | None = None
+    velocity: str = "auto"
 
     def __str__(self) -> str:
         return str(Path(self.root) / self.relative)
@@ -271,8 +432,9 @@ class ScenarioItem:
 def convert_item(item: ScenarioItem) -> Iterator[Scenario]:
     """``write_cache`` convert function: one pickle -> one scenario."""
     data = load_pickle(item.root, item.relative)
+    rule = HorizonRule(item.current_time_index, item.future_seconds)
     yield build_scenario(data, str(item), history_steps=item.history_steps, future_steps=item.future_steps,
-                         current_time_index=item.current_time_index, map_radius=item.map_radius)
+                         rule=rule, map_radius=item.map_radius, velocity=item.velocity)
 
 
 def plan(
@@ -281,26 +443,70 @@ def plan(
     limit: int | None = None,
     current_time_index: int | None = None,
     map_radius: float | None = DEFAULT_MAP_RADIUS,
+    *,
+    current_index: int | None = None,
+    future_seconds: float | None = None,
+    history_steps: int | None = None,
+    future_steps: int | None = None,
+    velocity: str = "auto",
     **_: Any,
 ) -> DatasetPlan:
-    """Work items: every file of ``dataset_summary.pkl`` (its order). ``split`` is a label only:
-    a ScenarioNet folder is one split (``in_dir/<split>`` is used when that folder exists)."""
-    root = Path(in_dir) / split if (Path(in_dir) / split / SUMMARY).is_file() else Path(in_dir)
+    """Work items: every file of ``dataset_summary.pkl`` (its order), or of the folder's ``sd_*.pkl``.
+
+    ``split`` is a label only: a ScenarioNet folder is one split (``in_dir/<split>`` is used when
+    that folder holds a summary); ``rmp data split`` cuts a converted cache into train / val / test.
+    Horizons: the largest history and future over the listed scenarios under the horizon rule
+    (module docstring), capped by ``history_steps`` / ``future_steps``.
+    """
+    if velocity not in VELOCITY_CHOICES:
+        raise ReaderError(f"velocity must be one of {VELOCITY_CHOICES}, got {velocity!r}")
+    index = current_index if current_index is not None else current_time_index
+    rule = HorizonRule(index, future_seconds)
+    sub = Path(in_dir) / split
+    root = sub if (sub / SUMMARY).is_file() else Path(in_dir)
     summary, mapping = read_index(root)
     names = take_limit(list(summary), limit)
     if not names:
         raise ReaderError(f"{root}: {SUMMARY} lists no scenarios")
-    first = summary[names[0]]
-    if not isinstance(first, dict):
-        raise ReaderError(f"{root / SUMMARY}: entry {names[0]!r} is not a metadata dict")
-    length = first.get("track_length") or (len(first["ts"]) if first.get("ts") is not None else None)
-    if length is None:
-        length = len(np.asarray(load_pickle(root, Path(str(mapping.get(names[0], ""))) / names[0])["metadata"]["ts"]))
-    try:
-        time_step, history, future = horizons_of(first, int(length), current_time_index)
-    except ReaderError as error:
-        raise ReaderError(f"{root / SUMMARY}: {names[0]}: {error}") from None
-    items = [ScenarioItem(str(root), str(Path(str(mapping.get(name, ""))) / name), history, future, current_time_index, map_radius)
-             for name in names]
-    return DatasetPlan(SOURCE, split, items, convert_item, time_step, history, future, items_per_shard=256,
-                       extra={"dataset": str(first.get("dataset", ""))})
+    time_steps, histories, futures, lengths = set(), [], [], collections.Counter()
+    rules, datasets = collections.Counter(), collections.Counter()
+    for name in names:
+        entry = summary[name]
+        relative = Path(str(mapping.get(name, ""))) / name
+        if not isinstance(entry, dict):
+            raise ReaderError(f"{root / SUMMARY}: entry {name!r} is not a metadata dict")
+        length = summary_length(entry)
+        if length is None or entry.get("sample_rate") is None:  # the summary does not say: read the scenario
+            data = load_pickle(root, relative)
+            entry = data.get("metadata", {}) if isinstance(data, dict) else {}
+            length = summary_length(entry) or (int(data.get("length", 0)) if isinstance(data, dict) else 0)
+        try:
+            time_step = time_step_of(entry)
+            current, rule_name = rule.current(entry, int(length), time_step)
+        except ReaderError as error:
+            raise ReaderError(f"{root / relative}: {error}") from None
+        time_steps.add(round(time_step, 6))
+        histories.append(current + 1)
+        futures.append(int(length) - current - 1)
+        lengths[int(length)] += 1
+        rules[rule_name] += 1
+        datasets[str(entry.get("dataset", ""))] += 1
+    if len(time_steps) != 1:
+        raise ReaderError(f"{root}: scenarios have different sample rates {sorted(time_steps)} s; convert them apart")
+    time_step = time_steps.pop()
+    history = max(histories) if history_steps is None else int(history_steps)
+    future = max(futures) if future_steps is None else int(future_steps)
+    if history < 1 or future < 1:
+        raise ReaderError(f"history_steps and future_steps must be >= 1, got {history}, {future}")
+    items = [ScenarioItem(str(root), str(Path(str(mapping.get(name, ""))) / name), history, future, index, map_radius,
+                          future_seconds, velocity) for name in names]
+    extra = {
+        "dataset": ",".join(sorted(d for d in datasets if d)),
+        "horizon_rules": dict(rules),
+        "scenario_lengths": {str(k): v for k, v in sorted(lengths.items())},
+        "shorter_history": sum(h < history for h in histories),
+        "shorter_future": sum(f < future for f in futures),
+        "cut_history": sum(h > history for h in histories),
+        "cut_future": sum(f > future for f in futures),
+    }
+    return DatasetPlan(SOURCE, split, items, convert_item, time_step, history, future, items_per_shard=256, extra=extra)
