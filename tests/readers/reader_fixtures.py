@@ -608,8 +608,8 @@ def scenarionet_nuscenes_scenario(past_keyframes: int = 4, agents: int = 6, lane
     steps = (keys - 1) * 5 + 1
     map_features: dict[str, Any] = {}
     for k in range(lanes):
-        y = -10.5 + 3.5 * (k % 7)
-        xs = np.arange(-60.0 + 200 * (k // 7), 80.0 + 200 * (k // 7), 1.0)
+        y = -10.5 + 3.5 * (k % 6)
+        xs = np.arange(-60.0 + 200 * (k // 6), 80.0 + 200 * (k // 6), 1.0)
         center = np.stack([xs, np.full(len(xs), y), np.zeros(len(xs))], axis=1)
         polygon = np.array([[xs[0], y - 1.75], [xs[-1], y - 1.75], [xs[-1], y + 1.75], [xs[0], y + 1.75], [xs[0], y - 1.75]])
         map_features[f"lane-{k:04d}-" + "f" * 28] = {
@@ -651,3 +651,43 @@ def write_scenarionet_nuscenes(root: Path, pasts: tuple[int, ...] = (4, 3, 2, 1)
     with open(root / "dataset_mapping.pkl", "wb") as handle:
         pickle.dump(mapping, handle)
     return names
+
+
+# Argoverse 2 with a real map's layout: blocks of parallel lanes that share their boundaries (lane k's
+# left boundary is lane k+1's right one, stored in the opposite direction every other lane), chained
+# in 30 m segments; the focal agent near one block and a crowd of unscored agents near another.
+def av2_block_lanes(origin: tuple[float, float], lanes: int = 4, segments: int = 6, width: float = 3.5,
+                    first_id: int = 5000) -> dict[str, Any]:
+    out = {}
+    for k in range(lanes):
+        for j in range(segments):
+            xs = origin[0] + 30.0 * j + np.linspace(0.0, 30.0, 11)
+            right = np.stack([xs, np.full(11, origin[1] + width * k)], axis=1)
+            left = np.stack([xs, np.full(11, origin[1] + width * (k + 1))], axis=1)
+            if k % 2:  # the shared boundary written the other way round by the neighbour
+                right = right[::-1]
+            lane_id = first_id + 100 * k + j
+            out[str(lane_id)] = {
+                "id": lane_id, "is_intersection": False, "lane_type": "VEHICLE",
+                "left_lane_boundary": _xyz(left, 0.5), "right_lane_boundary": _xyz(right, 0.5),
+                "left_lane_mark_type": "DASHED_WHITE", "right_lane_mark_type": "DASHED_WHITE",
+                "left_neighbor_id": lane_id + 100 if k + 1 < lanes else None,
+                "right_neighbor_id": lane_id - 100 if k else None,
+                "predecessors": [lane_id - 1] if j else [], "successors": [lane_id + 1] if j + 1 < segments else []}
+    return out
+
+
+def write_av2_crowded_scenario(folder: Path, scenario_id: str = "crowd", crowd: int = 50) -> Path:
+    """Focal agent and AV at x ~ 0 on their own block of lanes; ``crowd`` unscored agents 150-300 m
+    away on a bigger block. Returns the parquet path."""
+    rng = np.random.default_rng(3)
+    tracks = [(Track("AV", "vehicle", (-5.0, 1.75), (8.0, 0.0)), 1), (Track("1001", "vehicle", (0.0, 5.25), (6.0, 0.0)), 3)]
+    tracks += [(Track(str(3000 + k), "vehicle", (float(rng.uniform(150, 300)), float(rng.uniform(0, 14))),
+                      (float(rng.uniform(-5, 5)), 0.0)), 1) for k in range(crowd)]
+    path = write_av2_scenario(folder, scenario_id, tracks=tracks, with_map=False)
+    lanes = av2_block_lanes((-60.0, 0.0), lanes=4, segments=4, first_id=5000)
+    lanes.update(av2_block_lanes((140.0, 0.0), lanes=4, segments=8, first_id=7000))
+    area = {"9001": {"area_boundary": _xyz(np.array([[-60.0, 0.0], [380.0, 0.0], [380.0, 14.0], [-60.0, 14.0]])), "id": 9001}}
+    (path.parent / f"log_map_archive_{scenario_id}.json").write_text(
+        json.dumps({"lane_segments": lanes, "pedestrian_crossings": {}, "drivable_areas": area}))
+    return path

@@ -127,3 +127,39 @@ def test_bad_maps(root):
         av2.read_scenario(root / "train/s2")
     summary = convert_dataset("argoverse2", root, root / "out", "train", progress=False)
     assert summary.count == 1 and "s2" in summary.skipped[0]["item"]
+
+
+def test_shared_boundaries_kept_once(tmp_path):
+    path = F.write_av2_crowded_scenario(tmp_path / "train")
+    kinds = av2.read_map(path.parent / "log_map_archive_crowd.json")[1]
+    # 4 lanes x (4 + 8) segments; 5 boundary rows per block instead of 8
+    assert kinds.count(PolylineType.LANE_CENTERLINE) == 48 and kinds.count(PolylineType.LANE_BOUNDARY) == 5 * 12
+
+
+def test_lanes_near_the_focal_agent_survive_cache_and_loader(tmp_path):
+    from rmp.data.cache import ScenarioCache, write_cache
+    from rmp.data.loader import ScenarioDataset
+
+    F.write_av2_crowded_scenario(tmp_path / "train", crowd=50)
+    plan = av2.plan(tmp_path, "train")
+    write_cache(tmp_path / "cache", plan.items, plan.convert, source="argoverse2", split="train", time_step=0.1,
+                history_steps=50, future_steps=60, progress=False)
+    cache = ScenarioCache(tmp_path / "cache")
+    batch = ScenarioDataset(cache, max_agents=16, max_polylines=128)[0]
+    lane_rows = (batch["map_type"] == int(PolylineType.LANE_CENTERLINE)).numpy()
+    kept = [p[v] for p, v in zip(batch["map_points"].numpy()[lane_rows], batch["map_valid"].numpy()[lane_rows])]
+    # every centreline point of the source within R = 40 m of the focal agent (scene frame) is covered
+    from rmp.scenario import normalize
+
+    scene = normalize(av2.read_scenario(plan.items[0].path))
+    near = []
+    for points, ok, kind in zip(scene.map_points, scene.map_valid, scene.map_type):
+        if kind == PolylineType.LANE_CENTERLINE:
+            lane = points[ok].astype(np.float64)
+            t = np.linspace(0, len(lane) - 1, 10 * len(lane))
+            near.append(np.stack([np.interp(t, np.arange(len(lane)), lane[:, d]) for d in (0, 1)], axis=1))
+    near = np.concatenate(near)
+    near = near[np.linalg.norm(near, axis=1) <= 40.0]
+    assert len(near) > 100
+    assert segment_distance(near, kept).max() < 0.05
+    assert len(kept) < batch["map_type"].ge(0).sum()  # the budget was binding: boundaries and far lanes compete

@@ -95,3 +95,135 @@ def test_bad_inputs(root):
     path.unlink()
     with pytest.raises(ReaderError, match="not found"):
         snet.read_scenario(root, NAME)
+
+
+# ----------------------------------------------------------------------------- real nuScenes conversions
+
+
+@pytest.fixture()
+def nuscenes_root(tmp_path):
+    F.write_scenarionet_nuscenes(tmp_path / "nusc", pasts=(4, 3, 2, 1))  # 81, 76, 71, 66 steps
+    return tmp_path / "nusc"
+
+
+def test_now_per_scenario_from_the_end(nuscenes_root):
+    plan = snet.plan(nuscenes_root, "train")
+    # no current_time_index: nuScenes conversions keep 6 s of future; the longest past sets the grid
+    assert (plan.history_steps, plan.future_steps, plan.time_step) == (21, 60, 0.1)
+    assert plan.extra["scenario_lengths"] == {"66": 1, "71": 1, "76": 1, "81": 1}
+    assert plan.extra["shorter_history"] == 3 and plan.extra["shorter_future"] == 0
+    for item, past in zip(plan.items, (4, 3, 2, 1)):
+        scenario = next(iter(plan.convert(item))).validate()
+        assert scenario.num_steps == 81 and scenario.metadata["current_index"] == past * 5
+        # the grid's current step is the source's current keyframe, whatever the length
+        data = F.scenarionet_nuscenes_scenario(past)
+        ego = list(scenario.track_ids).index("ego")
+        source_now = data["tracks"]["ego"]["state"]["position"][past * 5, :2]
+        np.testing.assert_allclose(scenario.states[ego, 20, :2], source_now, atol=1e-4)
+        assert scenario.valid[ego, : 20 - past * 5].sum() == 0 and scenario.valid[ego, 20 - past * 5 :].all()
+
+
+def test_horizon_options(nuscenes_root):
+    plan = snet.plan(nuscenes_root, "train", future_seconds=3.0)
+    assert (plan.history_steps, plan.future_steps) == (51, 30)
+    plan = snet.plan(nuscenes_root, "train", current_index=5, history_steps=6, future_steps=40)
+    assert (plan.history_steps, plan.future_steps) == (6, 40) and plan.extra["cut_future"] == 4
+    with pytest.raises(ReaderError, match="outside"):
+        snet.plan(nuscenes_root, "train", current_index=70)
+    data = F.scenarionet_nuscenes_scenario(4)
+    data["metadata"]["dataset"] = "nuplan"  # no rule known: the message names the options
+    with pytest.raises(ReaderError, match="--current-index I .* --future-seconds S"):
+        snet.build_scenario(data, "x.pkl")
+
+
+def test_cli_options_reach_the_reader(nuscenes_root, tmp_path):
+    from rmp.data.readers import add_arguments, run
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["scenarionet", str(nuscenes_root), str(tmp_path / "c"), "--future-seconds", "5",
+                              "--history-steps", "11"])
+    assert run(args) == 0
+    from rmp.data.cache import ScenarioCache
+
+    cache = ScenarioCache(tmp_path / "c")
+    assert (cache.history_steps, cache.future_steps, len(cache)) == (11, 50, 4)
+    assert cache.manifest["extra"]["horizon_rules"] == {"future_seconds option": 4}
+    args = parser.parse_args(["argoverse2", str(nuscenes_root), str(tmp_path / "d"), "--future-seconds", "5"])
+    assert run(args) == 2
+
+
+def test_velocity_replaced_where_stored_forward(nuscenes_root):
+    scenario = snet.read_scenario(nuscenes_root, sorted(snet.read_index(nuscenes_root)[0])[0])
+    assert scenario.metadata["velocity"] == "positions"
+    car = list(scenario.track_ids).index("a1b2")
+    xy, v = scenario.states[car, :, :2].astype(np.float64), scenario.states[car, :, 3:5]
+    np.testing.assert_allclose(v[1:21], (xy[1:21] - xy[:20]) / 0.1, atol=2e-3)  # backward differences
+    assert np.all(v[0] == 0.0)  # its first cell has no past
+    late = list(scenario.track_ids).index("e5f6")  # appears at "now": no velocity yet
+    assert scenario.valid[late, :21].sum() == 1 and np.all(scenario.states[late, 20, 3:5] == 0.0)
+    kept = snet.read_scenario(nuscenes_root, sorted(snet.read_index(nuscenes_root)[0])[0], velocity="source")
+    assert kept.metadata["velocity"] == "source" and kept.states[late, 20, 3] != 0.0  # the forward difference
+    waymo = snet.build_scenario(F.scenarionet_scenario(), "w.pkl")  # measured velocity: kept
+    assert waymo.metadata["velocity"] == "source" and waymo.states[1, 0, VX] == pytest.approx(8.0)
+
+
+def test_map_polygons_and_edges(nuscenes_root):
+    scenario = snet.build_scenario(F.scenarionet_nuscenes_scenario(4), "x.pkl", map_radius=None)
+    kinds = scenario.map_type.tolist()
+    lines = [p[v] for p, v in zip(scenario.map_points, scenario.map_valid)]
+    walkway = [line for line, k in zip(lines, kinds) if k == PolylineType.ROAD_EDGE and np.allclose(line[0], [-60.0, 12.5])]
+    assert walkway and np.allclose(walkway[0][-1], walkway[0][0])  # the polygon-only sidewalk, closed
+    outline = [line for line, k in zip(lines, kinds) if np.allclose(line[0], [-60.0, -12.25])]
+    assert outline and all(k == PolylineType.ROAD_EDGE for line, k in zip(lines, kinds) if np.allclose(line[0], [-60.0, -12.25]))
+    boundaries = [line for line, k in zip(lines, kinds) if k == PolylineType.LANE_BOUNDARY]
+    assert boundaries and all(abs(abs(line[:, 1]).max() - 12.25) > 1.0 for line in boundaries)  # dividers only
+    assert kinds.count(PolylineType.CROSSWALK) == 1 and kinds.count(PolylineType.LANE_CENTERLINE) >= 9
+
+
+def test_swapped_sizes_fixed_and_noted(nuscenes_root, tmp_path):
+    scenario = snet.build_scenario(F.scenarionet_nuscenes_scenario(4), "x.pkl")
+    ego = list(scenario.track_ids).index("ego")
+    ok = scenario.valid[ego]
+    assert np.allclose(scenario.states[ego, ok, LENGTH], 4.08) and np.allclose(scenario.states[ego, ok, 6], 1.73)
+    assert any("ego" in note and "swapped" in note for note in scenario.metadata["notes"])
+    summary = convert_dataset("scenarionet", nuscenes_root, tmp_path / "c", "train", progress=False)
+    assert summary.num_notes >= 4 and any("swapped" in note for note in summary.notes)
+
+
+def test_long_ids_survive_the_cache(nuscenes_root, tmp_path):
+    plan = snet.plan(nuscenes_root, "train")
+    scenario = next(iter(plan.convert(plan.items[0])))
+    assert len(scenario.scenario_id) == 76
+    round_trip(tmp_path / "cache", plan.items[:1], plan.convert, scenario, source="scenarionet")
+
+
+def test_messages_and_fallbacks(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ReaderError, match="expected a ScenarioNet folder"):
+        snet.plan(empty, "train")
+    F.write_scenarionet(tmp_path / "loose", count=2)
+    (tmp_path / "loose" / "dataset_summary.pkl").unlink()
+    (tmp_path / "loose" / "dataset_mapping.pkl").unlink()
+    plan = snet.plan(tmp_path / "loose", "train")  # no summary: the scenario pickles are listed
+    assert len(plan.items) == 2 and plan.items[0].relative == "part_0/sd_waymo_v1.2_scenario_0.pkl"
+    F.write_scenarionet(tmp_path / "broken", count=1)
+    (tmp_path / "broken" / "dataset_summary.pkl").write_bytes(b"\x80\x04garbage")
+    with pytest.raises(ReaderError, match="not a readable ScenarioNet summary pickle"):
+        snet.plan(tmp_path / "broken", "train")
+
+
+def test_retry_skipped(tmp_path):
+    root = tmp_path / "data"
+    names = F.write_scenarionet(root, count=3)
+    good = (root / "part_0" / names[1]).read_bytes()
+    (root / "part_0" / names[1]).write_bytes(b"broken")
+    first = convert_dataset("scenarionet", root, tmp_path / "c", "train", progress=False)
+    assert first.count == 2 and len(first.skipped) == 1
+    (root / "part_0" / names[1]).write_bytes(good)  # the user fixes the file
+    again = convert_dataset("scenarionet", root, tmp_path / "c", "train", progress=False)
+    assert again.resumed_shards == 1 and len(again.skipped) == 1  # a plain rerun keeps the old skip
+    retried = convert_dataset("scenarionet", root, tmp_path / "c", "train", progress=False, retry_skipped=True)
+    assert retried.retried_shards == 1 and retried.count == 3 and not retried.skipped

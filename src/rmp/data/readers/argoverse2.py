@@ -12,7 +12,8 @@ construction, unknown -> OTHER. Ego: track "AV"; focal: ``focal_track_id``; scor
 
 Map (all of the scenario's local map, which AV2 already crops to the scene): lane centrelines as
 the av2 API derives them (both boundaries resampled to 10 points evenly along their 3-D arc length,
-then averaged), both lane boundaries (LANE_BOUNDARY), drivable-area outlines (ROAD_EDGE) and
+then averaged), both lane boundaries (LANE_BOUNDARY; a boundary two neighbouring lanes share is kept once),
+drivable-area outlines (ROAD_EDGE) and
 pedestrian crossings as closed polygons ``edge1 + reversed(edge2)`` (CROSSWALK). A stored
 ``centerline`` is ignored so that every map is derived the same way.
 """
@@ -76,8 +77,46 @@ def centerline(left: np.ndarray, right: np.ndarray, count: int = CENTERLINE_POIN
     return (resample_count(left, count) + resample_count(right, count)) / 2.0
 
 
+def _flat_points(records: list[Any], path: Path, names: list[str]) -> list[np.ndarray]:
+    """Many [{x, y, z}, ...] lists -> [P_i, 3] arrays, converted in one pass (z = 0 where absent)."""
+    try:
+        sizes = [len(r) for r in records]
+        flat = np.array([(p["x"], p["y"], p.get("z", 0.0)) for r in records for p in r], dtype=np.float64).reshape(-1, 3)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return [_points(r, path, name) for r, name in zip(records, names)]  # slow path: names the bad record
+    if min(sizes, default=1) == 0 or not np.isfinite(flat).all():
+        return [_points(r, path, name) for r, name in zip(records, names)]
+    return np.split(flat, np.cumsum(sizes)[:-1]) if records else []
+
+
+def _unique_lines(lines: list[np.ndarray]) -> list[int]:
+    """Indices of ``lines`` ([P_i, D]) keeping the first of each polyline that repeats, whichever way
+    it runs (compared to the centimetre: end points, point count and coordinate sums)."""
+    if not lines:
+        return []
+    sizes = np.array([len(line) for line in lines])
+    flat = np.round(np.concatenate(lines)[:, :2], 2)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    first, last = flat[starts], flat[starts + sizes - 1]
+    swap = (first[:, 0] > last[:, 0]) | ((first[:, 0] == last[:, 0]) & (first[:, 1] > last[:, 1]))
+    low, high = np.where(swap[:, None], last, first), np.where(swap[:, None], first, last)
+    sums = np.round(np.add.reduceat(flat, starts, axis=0), 1)
+    keys = np.concatenate([low, high, sums, sizes[:, None]], axis=1).tolist()
+    seen: set[tuple[float, ...]] = set()
+    keep = []
+    for index, key in enumerate(map(tuple, keys)):
+        if key not in seen:
+            seen.add(key)
+            keep.append(index)
+    return keep
+
+
 def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
-    """Polylines ([P, 2] metres, city frame) and their ``PolylineType`` of one ``log_map_archive_*.json``."""
+    """Polylines ([P, 2] metres, city frame) and their ``PolylineType`` of one ``log_map_archive_*.json``.
+
+    Neighbouring lanes share a boundary (one lane's left is the other's right, often in reverse
+    order): each boundary is kept once.
+    """
     path = Path(path)
     if not path.is_file():
         raise ReaderError(f"{path}: map file not found")
@@ -85,19 +124,22 @@ def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
         payload = json.loads(path.read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ReaderError(f"{path}: not valid map JSON: {error}") from error
-    if not isinstance(payload, dict) or "lane_segments" not in payload:
+    if not isinstance(payload, dict) or not isinstance(payload.get("lane_segments"), dict):
         raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
-    lefts: list[np.ndarray] = []
-    rights: list[np.ndarray] = []
+    records, names = [], []
     for key, lane in payload["lane_segments"].items():
-        where = f"lane_segments[{key}]"
         if not isinstance(lane, dict):
-            raise ReaderError(f"{path}: {where} is not an object")
-        lefts.append(_points(lane.get("left_lane_boundary"), path, f"{where}.left_lane_boundary"))
-        rights.append(_points(lane.get("right_lane_boundary"), path, f"{where}.right_lane_boundary"))
-    centers = (resample_many(lefts, CENTERLINE_POINTS) + resample_many(rights, CENTERLINE_POINTS)) / 2.0
-    lines: list[np.ndarray] = [c[:, :2] for c in centers] + [b[:, :2] for b in lefts] + [b[:, :2] for b in rights]
-    types: list[int] = [LANE] * len(centers) + [BOUNDARY] * (len(lefts) + len(rights))
+            raise ReaderError(f"{path}: lane_segments[{key}] is not an object")
+        for side in ("left_lane_boundary", "right_lane_boundary"):
+            records.append(lane.get(side))
+            names.append(f"lane_segments[{key}].{side}")
+    bounds = _flat_points(records, path, names)
+    resampled = resample_many(bounds, CENTERLINE_POINTS)  # [2L, 10, 3]: left, right, left, right...
+    centers = (resampled[0::2] + resampled[1::2]) / 2.0
+    lines: list[np.ndarray] = [c[:, :2] for c in centers]
+    types: list[int] = [LANE] * len(centers)
+    lines += [bounds[k][:, :2] for k in _unique_lines(bounds)]
+    types += [BOUNDARY] * (len(lines) - len(types))
     for key, area in (payload.get("drivable_areas") or {}).items():
         lines.append(closed(_points(area.get("area_boundary"), path, f"drivable_areas[{key}]")[:, :2]))
         types.append(EDGE)
@@ -118,10 +160,13 @@ def _read_parquet(path: Path):
 
     if not path.is_file():
         raise ReaderError(f"{path}: scenario parquet not found")
-    try:
-        table = pq.read_table(path, columns=list(COLUMNS))
+    try:  # ParquetFile.read on one thread: twice as fast as read_table for these small files
+        table = pq.ParquetFile(path).read(columns=list(COLUMNS), use_threads=False)
     except (pa.ArrowInvalid, OSError, KeyError) as error:
         raise ReaderError(f"{path}: not a readable Argoverse 2 scenario parquet: {str(error).splitlines()[0]}") from error
+    missing = [name for name in COLUMNS if name not in table.column_names]
+    if missing:
+        raise ReaderError(f"{path}: not a readable Argoverse 2 scenario parquet: no column {', '.join(missing)}")
     return table
 
 

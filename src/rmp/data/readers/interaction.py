@@ -44,6 +44,7 @@ from rmp.data.readers.base import (
     EDGE,
     LANE,
     PolylineIndex,
+    check_sizes,
     csv_line,
     heading_from_velocity,
     resample_count,
@@ -381,6 +382,7 @@ def build_case(
     for t in (AgentType.PEDESTRIAN, AgentType.CYCLIST):
         mask = agent_type == int(t)
         states[mask, :, LENGTH], states[mask, :, WIDTH] = DEFAULT_SIZE[t]
+    notes = check_sizes(states, valid, agent_type, ids)
     states[~valid] = 0.0
 
     current = history - 1
@@ -418,7 +420,7 @@ def build_case(
         map_valid=map_valid,
         map_type=map_type,
         metadata={"scenario": scenario, "case_id": case, "test": table.test, "file": str(path),
-                  "first_line": csv_line(int(rows.min()))},
+                  "first_line": csv_line(int(rows.min())), "notes": notes},
     )
 
 

@@ -50,7 +50,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, take_limit
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, check_sizes, closed, take_limit
 from rmp.scenario import HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario, velocity_from_positions
 
 SOURCE = "nuscenes"
@@ -325,6 +325,8 @@ def build_scenario(
     states[rows_a, cols_a, WIDTH] = tables.size[anns_a, 0]
     valid[rows_a, cols_a] = True
     states[..., [VX, VY]] = velocity_from_positions(states[..., [X, Y]], valid, TIME_STEP, max_gap=MAX_VELOCITY_GAP)
+    track_ids = np.asarray(list(ids))
+    notes = check_sizes(states, valid, np.asarray(kinds, dtype=np.int8), track_ids)
     states[~valid] = 0.0
     focal = ids[instance]
     scored = np.zeros(n, dtype=bool)
@@ -343,7 +345,7 @@ def build_scenario(
         states=states.astype(np.float32),
         valid=valid,
         agent_type=np.asarray(kinds, dtype=np.int8),
-        track_ids=np.asarray(list(ids)),
+        track_ids=track_ids,
         ego_index=focal,
         focal_index=focal,
         scored=scored,
@@ -354,7 +356,7 @@ def build_scenario(
         map_valid=map_valid,
         map_type=map_type,
         metadata={"location": location, "instance_token": instance, "sample_token": sample,
-                  "timestamp": tables.sample_time[sample]},
+                  "timestamp": tables.sample_time[sample], "notes": notes},
     )
 
 
