@@ -18,6 +18,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("data", "sumo"), "rmp.data.sumo", "simulate the embedded SUMO benchmark into train/val/test caches"),
     (("data", "convert"), "rmp.data.readers", "convert a real dataset on disk into a cache"),
     (("data", "info"), "rmp.data.info", "counts, horizons and histograms of a cache"),
+    (("data", "split"), "rmp.data.split", "cut one cache into train / val / test caches (by log, seeded)"),
     (("label-occlusion",), "rmp.occlusion", "ray-trace visibility labels into a cache"),
     (("pretrain",), "rmp.training.commands:pretrain", "random-mask pretraining"),
     (("finetune",), "rmp.training.commands:finetune", "fine-tune a pretrained encoder on a task"),
