@@ -1,4 +1,5 @@
-"""Occlusion labels: hand-built geometry, exact traversal, invariance, cache round trip."""
+"""Occlusion labels: hand-built geometry, the grid method's exact traversal, invariance, cache round
+trip. Agreement with exact line of sight is in test_occlusion_geometry.py."""
 
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from rmp.occlusion import (
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, WIDTH, X, Y, AgentType, Scenario
 
 CONFIG = OcclusionConfig()
+GRID = OcclusionConfig(method="grid")
 VEHICLE, PEDESTRIAN = int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN)
 
 
@@ -37,7 +39,8 @@ def boxes_scene(boxes: list[tuple[float, float, float, float, float]], steps: in
     return states, valid, np.full(len(boxes), VEHICLE, np.int8)
 
 
-def test_behind_beside_partly_behind_and_out_of_view() -> None:
+@pytest.mark.parametrize("config", [CONFIG, GRID], ids=["geometry", "grid"])
+def test_behind_beside_partly_behind_and_out_of_view(config: OcclusionConfig) -> None:
     states, valid, types = boxes_scene(
         [
             (0.0, 0.0, 0.0, 4.5, 1.8),  # ego
@@ -49,8 +52,9 @@ def test_behind_beside_partly_behind_and_out_of_view() -> None:
             (-30.0, 2.0, 0.0, 4.5, 1.8),  # behind the grid
         ]
     )
-    labels, grids = occlusion_grids(states, valid, types, 0, [0], CONFIG)
+    labels, grids = occlusion_grids(states, valid, types, 0, [0], config)
     assert labels[:, 0].tolist() == [VISIBLE, VISIBLE, OCCLUDED, VISIBLE, VISIBLE, OUT_OF_VIEW, OUT_OF_VIEW]
+    assert grids.blocks[:, 0].tolist() == [False, True, True, True, True, False, False]
     # agent 4 really is partly hidden: its cells are a mix of seen and hidden
     xs = CONFIG.lower[0] + (np.arange(CONFIG.shape[0]) + 0.5) * CONFIG.cell_size
     ys = CONFIG.lower[1] + (np.arange(CONFIG.shape[1]) + 0.5) * CONFIG.cell_size
@@ -59,19 +63,24 @@ def test_behind_beside_partly_behind_and_out_of_view() -> None:
     assert grids.seen[0][inside].any() and not grids.seen[0][inside].all()
 
 
-def test_ego_never_occludes() -> None:
+@pytest.mark.parametrize("config", [CONFIG, GRID], ids=["geometry", "grid"])
+def test_ego_never_occludes(config: OcclusionConfig) -> None:
     # a 30 m ego: without the rule its own box would hide everything around it
     states, valid, types = boxes_scene([(0.0, 0.0, 0.0, 30.0, 3.0), (-8.2, 4.1, 0.3, 4.5, 1.8), (20.4, -0.3, 0.0, 4.5, 1.8)])
-    labels = label_visibility(states, valid, types, 0, CONFIG)
+    labels = label_visibility(states, valid, types, 0, config)
     assert (labels == VISIBLE).all()
 
 
 def test_thin_box_is_rasterised() -> None:
     # 0.1 m wide, lying between cell centres: a centre test would miss it entirely
     states, valid, types = boxes_scene([(0.0, 0.0, 0.0, 4.5, 1.8), (10.5, 3.05, 0.0, 3.0, 0.1), (20.5, 7.5, 0.0, 0.98, 0.98)])
-    labels, grids = occlusion_grids(states, valid, types, 0, [0], CONFIG)
+    labels, grids = occlusion_grids(states, valid, types, 0, [0], GRID)
     assert grids.occupied[0].sum() == 3 + 1  # 3 m x 0.1 m covers 3 x 1 cells, the other one cell
+    # the grid's cells make the thin box a metre-wide wall: the far box is OCCLUDED by the grid's
+    # semantics, though 1.3 m of its outline is in clear view (VISIBLE by the geometry: see
+    # test_occlusion_geometry.py::test_thin_box_behind_a_pedestrian_is_seen_past_it)
     assert labels[1, 0] == VISIBLE and labels[2, 0] == OCCLUDED
+    assert label_visibility(states, valid, types, 0, CONFIG)[:, 0].tolist() == [VISIBLE, VISIBLE, VISIBLE]
 
 
 def test_invalid_cells_and_invalid_ego_steps_are_unknown() -> None:
@@ -239,10 +248,21 @@ def test_ray_table_matches_brute_force() -> None:
         assert [(int(c) // shape[1], int(c) % shape[1]) for c in cells] == expected
 
 
-def test_huge_box_occupies_the_whole_grid() -> None:
+@pytest.mark.parametrize("config", [CONFIG, GRID], ids=["geometry", "grid"])
+def test_huge_boxes(config: OcclusionConfig) -> None:
+    # a bad size in the data: 500 m x 300 m around the ego. It overlaps the ego's box, so it blocks
+    # nothing (before that rule it filled the grid and hid everything)
     states, valid, types = boxes_scene([(0.0, 0.0, 0.0, 4.5, 1.8), (20.0, 0.0, 0.3, 500.0, 300.0), (30.0, 5.0, 0.0, 4.5, 1.8)])
-    labels, grids = occlusion_grids(states, valid, types, 0, [0], CONFIG)
-    assert grids.occupied[0].all() and labels[:, 0].tolist() == [VISIBLE, VISIBLE, OCCLUDED]
+    labels, grids = occlusion_grids(states, valid, types, 0, [0], config)
+    _, without = occlusion_grids(states[[0, 2]], valid[[0, 2]], types[[0, 2]], 0, [0], config)
+    np.testing.assert_array_equal(grids.occupied, without.occupied)  # only the small box's cells
+    assert labels[:, 0].tolist() == [VISIBLE, VISIBLE, VISIBLE]
+    # 300 m x 300 m starting 10 m ahead: fills the grid from there on, without blowing up the arrays
+    states, valid, types = boxes_scene([(0.0, 0.0, 0.0, 4.5, 1.8), (160.0, 0.0, 0.0, 300.0, 300.0), (30.0, 5.0, 0.0, 4.5, 1.8)])
+    labels, grids = occlusion_grids(states, valid, types, 0, [0], config)
+    ahead = int(CONFIG.behind + 10.0)  # first cell row 10 m ahead of the ego
+    assert grids.occupied[0][ahead:].all() and not grids.occupied[0][:ahead].any()
+    assert labels[:, 0].tolist() == [VISIBLE, VISIBLE, OCCLUDED]
 
 
 def test_command_line_hooks(tmp_path: Path) -> None:
@@ -260,6 +280,12 @@ def test_command_line_hooks(tmp_path: Path) -> None:
     occlusion.add_arguments(parser)
     assert occlusion.run(parser.parse_args([str(folder), "--ego", "1", "--seed", "2", "--cell-size", "0.5"])) == 0
     assert int(ScenarioCache(folder)[0]["occlusion_ego"]) == 1
+    assert occlusion.run(parser.parse_args([str(folder), "--ego", "1", "--method", "grid"])) == 0
+    row = ScenarioCache(folder)[0]
+    valid = np.asarray(row["valid"])
+    states, types = np.asarray(row["states"])[valid.any(1)], np.asarray(row["agent_type"])[valid.any(1)]
+    expected = label_visibility(states, valid[valid.any(1)], types, 1, GRID)
+    np.testing.assert_array_equal(np.asarray(row["visibility"])[valid.any(1)], expected)
     parser = argparse.ArgumentParser()
     plot_module.add_arguments(parser)
     out = tmp_path / "figure.png"

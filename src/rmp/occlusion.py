@@ -1,24 +1,47 @@
-"""Ray-traced visibility labels: which agents the ego can see at each step.
+"""Visibility labels: which agents the ego can see at each step.
 
-Following Itkina et al. (ICRA 2022, "Multi-Agent Variational Occlusion Inference Using People as
-Sensors"): at every step the other agents' oriented boxes are rasterised into a bird's-eye
-occupancy grid centred on the ego and aligned with its heading; rays cast from the ego's centre
-over the full circle are traced through the grid cell by cell. Along a ray, the cells up to and
-including the first occupied one are *seen*, the cells behind it *hidden*. An agent is VISIBLE when
-any cell of its box is seen, OCCLUDED when none is, OUT_OF_VIEW when its box lies entirely outside
-the grid; invalid cells are UNKNOWN (``rmp.scenario.Visibility``).
+An agent is VISIBLE at a step when some part of its outline is in line of sight from the ego's centre
+and inside the field of view, OCCLUDED when its box overlaps the field of view but every line of
+sight to its outline there crosses another agent's box, and OUT_OF_VIEW when its box does not
+overlap the field of view (positive area). The field of view is the ego-centred rectangle of
+``OcclusionConfig``: ``behind`` / ``ahead`` along the ego's heading, ``side`` to each side. Invalid
+cells are UNKNOWN (``rmp.scenario.Visibility``); the ego itself is VISIBLE.
 
-How it stays exact and fast:
+What blocks a line of sight:
 
-* The grid is ego-centred, so the rays' cell sequences are the same at every step. They are traced
-  once per ``OcclusionConfig`` with an exact grid traversal (Amanatides & Woo, 1987), not by sampling
-  points along the ray. Rays are aimed at the centre of every boundary cell; then, for any cell that
-  no ray has crossed yet, a ray is added through its centre. So every cell of the grid (boundary
-  cells included) is crossed by at least one ray, by construction (629 rays for the default grid).
-* A box occupies a cell when the two rectangles overlap with positive area (exact separating-axis
-  test), so thin boxes (pedestrians, cyclists seen edge-on) are never missed.
-* Per scenario, all steps and rays are handled at once: an occupancy gather along every ray, the
-  first occupied position per ray by ``argmax``, and a per-cell "any ray saw it" reduction.
+* the interior of another valid agent's box (a line that only grazes a box's edge or corner is not
+  blocked);
+* never the ego's own box;
+* never a box that overlaps the ego's box (positive area): its agent is VISIBLE when it is in the
+  field of view. Such overlaps are data artefacts (a stopped car merged with the ego, a size that is
+  too large) or contact; as walls they would hide a whole quadrant, or everything when they contain
+  the sensor.
+
+Two methods (``OcclusionConfig.method``), the same rules:
+
+``"geometry"`` (default): exact line of sight. Seen from the ego, a box covers an interval of angles
+(between its extreme corners) and, under each angle, begins where the ray enters it. Between two
+consecutive *critical angles* (box corners, the field of view's corners, crossings of the edges of
+boxes that overlap each other) the depth order of the boxes along a ray and the face each ray
+enters by stay the same, so one ray through the middle of each interval finds the box seen there,
+exactly. Whether the seen part of that box reaches into the field of view is decided at the
+interval's ends: its entry face and the field of view's edge are both straight lines there, so
+their difference changes sign at most once. About 4 N + 4 rays per step for N agents in view, all
+steps at once in numpy.
+
+``"grid"``: the reference's semantics (Itkina et al., ICRA 2022, "Multi-Agent Variational Occlusion
+Inference Using People as Sensors"). The boxes are rasterised into a bird's-eye occupancy grid over
+the field of view (a cell is occupied when a box overlaps it with positive area); rays from the
+ego's centre are traced through the grid by an exact traversal (Amanatides & Woo, 1987), cell by
+cell; along a ray the cells up to and including the first occupied one are *seen*, the cells behind
+it *hidden*; an agent is VISIBLE when any cell of its box is seen. The rays' cell sequences are the
+same at every step, so they are traced once per config: one ray aimed at the centre of every
+boundary cell, then one through the centre of each cell no ray crossed yet (256 rays for the
+default 60 x 70 grid), so every cell is crossed by at least one ray. A blocker occupies every cell
+it touches and so casts a shadow up to a cell wider than itself: at 1 m cells the grid labels
+disagree with the exact line of sight for about one agent in twenty, nearly always an agent in
+view labelled occluded (``benchmarks/occlusion_labeling.py --oracle``). Use it for the
+reference's labels or for figures of the grid.
 
 Labels depend only on relative geometry, so they are the same in any frame (source or scene).
 """
@@ -55,23 +78,29 @@ UNKNOWN, OCCLUDED, VISIBLE, OUT_OF_VIEW = (
     int(Visibility.OUT_OF_VIEW),
 )
 
+METHODS = ("geometry", "grid")
+
 # relative tolerance for "the ray crosses a cell corner exactly" in the traversal
 _TIE_TOLERANCE = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
 class OcclusionConfig:
-    """The ego-centred grid. Distances in metres, along the ego's heading (ahead / behind) and
-    across it (side, to each side). Defaults as Itkina et al.: 1 m cells, 10 m behind, 50 m ahead,
-    35 m to each side (a 60 x 70 grid)."""
+    """The field of view and how labels are computed. Distances in metres, along the ego's heading
+    (ahead / behind) and across it (side, to each side). Defaults as Itkina et al.: 10 m behind,
+    50 m ahead, 35 m to each side; ``cell_size`` (1 m: a 60 x 70 grid) and ``extra_rays`` only
+    matter to the grid (``method="grid"``, and the grid of ``occlusion_grids``)."""
 
     cell_size: float = 1.0
     behind: float = 10.0
     ahead: float = 50.0
     side: float = 35.0
-    extra_rays: int = 0  # more rays, evenly spaced over the full circle (629 ~ a 0.01 rad sweep)
+    extra_rays: int = 0  # grid only: more rays, evenly spaced over the full circle
+    method: str = "geometry"  # "geometry" (exact line of sight) or "grid" (the reference's cells)
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if not self.cell_size > 0:
             raise ValueError(f"cell_size must be positive, got {self.cell_size}")
         if self.extra_rays < 0:
@@ -95,6 +124,11 @@ class OcclusionConfig:
     def lower(self) -> tuple[float, float]:
         """Ego-frame position (x, y) in metres of the grid's rear-right corner."""
         return (-self.behind, -self.side)
+
+    @property
+    def view_box(self) -> np.ndarray:
+        """The field of view as a box [5] (x, y, heading, length, width) in the ego's frame."""
+        return np.array([(self.ahead - self.behind) / 2, 0.0, 0.0, self.ahead + self.behind, 2 * self.side])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,12 +295,13 @@ def box_sizes(states: np.ndarray, agent_type: np.ndarray) -> tuple[np.ndarray, n
 
 @dataclasses.dataclass
 class OcclusionGrids:
-    """The grids behind the labels, for figures. S = steps asked for, nx x ny cells."""
+    """The grid behind the ``"grid"`` labels, for figures. S = steps asked for, nx x ny cells."""
 
-    occupied: np.ndarray  # [S, nx, ny] bool, cells any non-ego agent's box overlaps
+    occupied: np.ndarray  # [S, nx, ny] bool, cells a blocking box overlaps
     seen: np.ndarray  # [S, nx, ny] bool, cells some ray reaches (up to its first occupied cell)
     boxes: np.ndarray  # [N, S, 5] float64, ego-frame x, y, heading, length, width of every agent
     steps: np.ndarray  # [S] int64
+    blocks: np.ndarray  # [N, S] bool, boxes that hide others (valid, not the ego, in view, not overlapping the ego)
 
 
 def _ego_frame_boxes(states: np.ndarray, agent_type: np.ndarray, ego_index: int) -> np.ndarray:
@@ -341,17 +376,228 @@ def _seen_cells(occupied: np.ndarray, table: RayTable) -> np.ndarray:
     reached = table.incidence_position[None, :] <= first[:, table.incidence_ray]  # [S, K]
     return np.logical_or.reduceat(reached, table.cell_starts, axis=1)  # [S, C]
 
+# ----------------------------------------------------------------------------- exact line of sight
 
-def _label(
-    states: np.ndarray,
+# intervals between critical angles narrower than this (radians) are ties, not views
+_MIN_INTERVAL = 1e-10
+# relative difference of entry distances under which two boxes on one ray are equally near (both seen)
+_DEPTH_TIE = 1e-9
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """Corners of oriented boxes, counter-clockwise: [..., 5] (x, y, heading, length, width; metres,
+    radians) -> [..., 4, 2] metres."""
+    cos, sin = np.cos(boxes[..., 2:3]), np.sin(boxes[..., 2:3])
+    along = boxes[..., 3:4] / 2 * np.array([1.0, -1.0, -1.0, 1.0])  # [..., 4]
+    across = boxes[..., 4:5] / 2 * np.array([1.0, 1.0, -1.0, -1.0])
+    x = boxes[..., 0:1] + cos * along - sin * across
+    y = boxes[..., 1:2] + sin * along + cos * across
+    return np.stack([x, y], axis=-1)
+
+
+def boxes_overlap(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Whether oriented boxes [..., 5] overlap with positive area (separating axes: the four box
+    axes), broadcast over the leading dimensions. Boxes that only touch do not overlap."""
+    offset = second[..., :2] - first[..., :2]  # [..., 2]
+    half = [(box[..., 3] / 2, box[..., 4] / 2, np.cos(box[..., 2]), np.sin(box[..., 2])) for box in (first, second)]
+    overlap = np.ones(np.broadcast_shapes(first.shape[:-1], second.shape[:-1]), dtype=bool)
+    for _, _, cos, sin in half:
+        for axis_x, axis_y in ((cos, sin), (-sin, cos)):
+            reach = np.zeros_like(overlap, dtype=np.float64)
+            for half_length, half_width, box_cos, box_sin in half:
+                # projections of the box's own half axes on the candidate axis
+                reach = reach + half_length * np.abs(box_cos * axis_x + box_sin * axis_y)
+                reach = reach + half_width * np.abs(-box_sin * axis_x + box_cos * axis_y)
+            overlap &= np.abs(offset[..., 0] * axis_x + offset[..., 1] * axis_y) < reach
+    return overlap
+
+
+def view_distance(angles: np.ndarray, config: OcclusionConfig) -> np.ndarray:
+    """Distance (metres) from the ego to the field of view's edge along each angle (radians, ego frame)."""
+    cos, sin = np.cos(angles), np.sin(angles)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        along = np.where(cos > 0, config.ahead / cos, np.where(cos < 0, config.behind / -cos, np.inf))
+        across = np.where(sin != 0, config.side / np.abs(sin), np.inf)
+    return np.minimum(along, across)
+
+
+def _slab(origin: np.ndarray, direction: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray parameters where a ray ``origin + t * direction`` (one box axis) enters and leaves the
+    slab ``|coordinate| <= half``; a ray parallel to the slab gets -inf / inf inside it."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / direction
+        first = (-half - origin) * inverse
+        second = (half - origin) * inverse
+    return np.minimum(first, second), np.maximum(first, second)
+
+
+def _box_frame(boxes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per box [..., 5]: cos, sin of its heading and the ego (origin) in its frame (along, across)."""
+    cos, sin = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
+    return cos, sin, -(boxes[..., 0] * cos + boxes[..., 1] * sin), -(-boxes[..., 0] * sin + boxes[..., 1] * cos)
+
+
+def _entry_distances(boxes: np.ndarray, blocks: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Distance (metres) along each ray from the ego to where it enters each box; inf where it
+    misses the box's interior or the box does not take part. boxes [S, N, 5], blocks [S, N],
+    angles [S, K] radians -> [S, K, N]."""
+    cos, sin, origin_along, origin_across = (value[:, None, :] for value in _box_frame(boxes))  # [S, 1, N]
+    ray_x, ray_y = np.cos(angles)[..., None], np.sin(angles)[..., None]  # [S, K, 1]
+    enter_along, exit_along = _slab(origin_along, ray_x * cos + ray_y * sin, boxes[:, None, :, 3] / 2)
+    enter_across, exit_across = _slab(origin_across, ray_y * cos - ray_x * sin, boxes[:, None, :, 4] / 2)
+    enter = np.maximum(enter_along, enter_across)  # [S, K, N]
+    leave = np.minimum(exit_along, exit_across)
+    return np.where(blocks[:, None, :] & (leave > enter) & (enter > 0), enter, np.inf)
+
+
+def _face_distances(boxes: np.ndarray, middle: np.ndarray, ends: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Distances (metres) along the rays ``ends`` to the line of the face by which the ray at
+    ``middle`` enters each box (inf where the line is not ahead of the ray). boxes [S, K, 5], one
+    per ray; middle and each end [S, K] radians."""
+    cos, sin, origin_along, origin_across = _box_frame(boxes)
+    ray_x, ray_y = np.cos(middle), np.sin(middle)
+    direction_along = ray_x * cos + ray_y * sin
+    direction_across = ray_y * cos - ray_x * sin
+    enter_along, _ = _slab(origin_along, direction_along, boxes[..., 3] / 2)
+    enter_across, _ = _slab(origin_across, direction_across, boxes[..., 4] / 2)
+    by_length = enter_along >= enter_across  # entered through a front / rear face (normal along the box)
+    sign = -np.sign(np.where(by_length, direction_along, direction_across))  # outward normal faces the ego
+    normal_x = sign * np.where(by_length, cos, -sin)
+    normal_y = sign * np.where(by_length, sin, cos)
+    # the face's line: normal . q = normal . centre + half size (negative: the ego is outside it)
+    level = normal_x * boxes[..., 0] + normal_y * boxes[..., 1] + np.where(by_length, boxes[..., 3], boxes[..., 4]) / 2
+    distances = []
+    for end in ends:
+        approach = normal_x * np.cos(end) + normal_y * np.sin(end)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            distances.append(np.where(approach < 0, level / approach, np.inf))
+    return distances
+
+
+def _crossing_angles(boxes: np.ndarray, corners: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """Angles (radians) of the points where the edges of two taking-part boxes cross, per step:
+    [S, X], NaN padded. boxes [S, N, 5], corners [S, N, 4, 2], blocks [S, N]."""
+    s, n = blocks.shape
+    radius = np.hypot(boxes[..., 3], boxes[..., 4]) / 2  # [S, N], bounding circles
+    gap = np.hypot(boxes[:, :, None, 0] - boxes[:, None, :, 0], boxes[:, :, None, 1] - boxes[:, None, :, 1])
+    close = blocks[:, :, None] & blocks[:, None, :] & (gap < radius[:, :, None] + radius[:, None, :])
+    close &= np.triu(np.ones((n, n), dtype=bool), k=1)
+    step, first, second = np.nonzero(close)  # row-major: grouped by step
+    if len(step) == 0:
+        return np.zeros((s, 0))
+    start = corners[step, first]  # [P, 4, 2]
+    edge = np.roll(start, -1, axis=1) - start
+    other = corners[step, second]
+    other_edge = np.roll(other, -1, axis=1) - other
+    offset = other[:, None, :, :] - start[:, :, None, :]  # [P, 4, 4, 2]
+
+    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    denominator = cross(edge[:, :, None, :], other_edge[:, None, :, :])  # [P, 4, 4]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        along = cross(offset, other_edge[:, None, :, :]) / denominator  # position on the first edge
+        along_other = cross(offset, edge[:, :, None, :]) / denominator
+        hit = (along >= 0) & (along <= 1) & (along_other >= 0) & (along_other <= 1)  # NaN: parallel edges
+        point = start[:, :, None, :] + along[..., None] * edge[:, :, None, :]
+    angles = np.where(hit, np.arctan2(point[..., 1], point[..., 0]), np.nan).reshape(-1, 16)
+    rank = np.arange(len(step)) - np.searchsorted(step, step)  # the pair's place within its step
+    out = np.full((s, 16 * (int(rank.max()) + 1)), np.nan)
+    out[step[:, None], 16 * rank[:, None] + np.arange(16)] = angles
+    return out
+
+
+def line_of_sight(boxes: np.ndarray, blocks: np.ndarray, config: OcclusionConfig) -> np.ndarray:
+    """Which boxes the ego (at the origin) sees part of the outline of, inside the field of view.
+
+    ``boxes``: [S, N, 5] ego-frame (x, y, heading, length, width), metres / radians; ``blocks``:
+    [S, N] bool, the boxes that take part (each hides the others and can be seen); none may contain
+    the origin. Returns [S, N] bool, False where ``blocks`` is False. Exact (see the module
+    docstring): one ray through the middle of every interval between critical angles.
+    """
+    s, n = blocks.shape
+    if s == 0 or n == 0:
+        return np.zeros((s, n), dtype=bool)
+    boxes = np.where(blocks[..., None], boxes, 0.0)  # invalid cells may hold anything
+    corners = box_corners(boxes)  # [S, N, 4, 2]
+    corner_angles = np.where(blocks[..., None], np.arctan2(corners[..., 1], corners[..., 0]), np.nan).reshape(s, 4 * n)
+    view_corners = np.arctan2([-config.side, config.side, config.side, -config.side], [config.ahead, config.ahead, -config.behind, -config.behind])
+    angles = np.concatenate(
+        [corner_angles, np.broadcast_to(view_corners, (s, 4)), _crossing_angles(boxes, corners, blocks)], axis=1
+    )
+    angles = np.sort(angles, axis=1)  # NaN last
+    count = np.isfinite(angles).sum(axis=1)  # >= 4: the view's corners
+    angles = angles[:, : int(count.max())]  # [S, K]
+    upper = np.concatenate([angles[:, 1:], np.full((s, 1), np.nan)], axis=1)
+    upper[np.arange(s), count - 1] = angles[:, 0] + 2 * np.pi  # the interval across -pi
+    width = upper - angles
+    with np.errstate(invalid="ignore"):
+        usable = width > _MIN_INTERVAL  # False on the NaN padding
+    middle = np.where(usable, angles + width / 2, 0.0)
+    distance = _entry_distances(boxes, blocks, middle)  # [S, K, N]
+    nearest = distance.argmin(axis=2)  # [S, K], the box seen under each middle ray
+    closest = np.take_along_axis(distance, nearest[..., None], axis=2)[..., 0]
+    seen_box = np.take_along_axis(boxes, nearest[..., None], axis=1)  # [S, K, 5]
+    lower_end, upper_end = np.where(usable, angles, 0.0), np.where(usable, upper, 0.0)
+    at_lower, at_upper = _face_distances(seen_box, middle, [lower_end, upper_end])
+    in_view = (
+        (closest < view_distance(middle, config))
+        | (at_lower < view_distance(lower_end, config))
+        | (at_upper < view_distance(upper_end, config))
+    )
+    seen_here = usable & np.isfinite(closest) & in_view  # [S, K]
+    near = distance <= closest[..., None] * (1 + _DEPTH_TIE)  # ties: boxes sharing the seen point
+    return (near & seen_here[..., None]).any(axis=1)
+
+
+def _roles(boxes: np.ndarray, valid: np.ndarray, ego_index: int, config: OcclusionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per agent-step [N, T]: ``in_view`` (a valid non-ego box overlapping the field of view) and
+    ``contact`` (in view and overlapping the ego's box: visible, never blocking). boxes [N, T, 5]."""
+    others = valid & valid[ego_index]  # [N, T], the ego's own row included
+    safe = np.where(others[..., None], boxes, 0.0)  # invalid cells may hold anything
+    others[ego_index] = False
+    in_view = others & boxes_overlap(safe, config.view_box)
+    contact = in_view & boxes_overlap(safe, safe[ego_index][None])
+    return in_view, contact
+
+
+def _label_geometry(
+    boxes_all: np.ndarray, valid: np.ndarray, ego_index: int, config: OcclusionConfig, step_chunk: int = 128
+) -> np.ndarray:
+    """``"geometry"`` labels [N, T] int8 from ego-frame boxes [N, T, 5] (see ``label_visibility``)."""
+    n, t = valid.shape
+    visibility = np.full((n, t), UNKNOWN, dtype=np.int8)
+    in_view, contact = _roles(boxes_all, valid, ego_index, config)
+    blocks = in_view & ~contact
+    seen = np.zeros((n, t), dtype=bool)
+    ego_steps = np.flatnonzero(valid[ego_index])
+    for start in range(0, len(ego_steps), step_chunk):  # chunks bound the [S, K, N] arrays' memory
+        chunk = ego_steps[start : start + step_chunk]
+        agents = np.flatnonzero(blocks[:, chunk].any(axis=1))  # only boxes in view take part
+        if len(agents):
+            step_boxes = boxes_all[agents][:, chunk].transpose(1, 0, 2)  # [S, N', 5]
+            seen[np.ix_(agents, chunk)] = line_of_sight(step_boxes, blocks[agents][:, chunk].T, config).T
+    others = valid & valid[ego_index]
+    others[ego_index] = False
+    labels = np.where(~in_view, OUT_OF_VIEW, np.where(contact | seen, VISIBLE, OCCLUDED))
+    visibility[others] = labels[others]
+    visibility[ego_index, valid[ego_index]] = VISIBLE
+    return visibility
+
+
+# ----------------------------------------------------------------------------- labels
+
+
+def _label_grid(
+    boxes_all: np.ndarray,
     valid: np.ndarray,
-    agent_type: np.ndarray,
     ego_index: int,
     config: OcclusionConfig,
     steps: np.ndarray | None = None,
     step_chunk: int = 32,
 ) -> tuple[np.ndarray, OcclusionGrids | None]:
-    """Labels [N, T] int8, and the grids of ``steps`` when asked for (see ``label_visibility``)."""
+    """``"grid"`` labels [N, T] int8 from ego-frame boxes [N, T, 5], and the grids of ``steps``
+    when asked for."""
     n, t = valid.shape
     visibility = np.full((n, t), UNKNOWN, dtype=np.int8)
     table = ray_table(config)
@@ -361,7 +607,7 @@ def _label(
         want[np.asarray(steps, dtype=np.int64)] = True
     grids_occupied: dict[int, np.ndarray] = {}
     grids_seen: dict[int, np.ndarray] = {}
-    boxes_all = _ego_frame_boxes(states, agent_type, ego_index)  # [N, T, 5]
+    in_view, contact = _roles(boxes_all, valid, ego_index, config)
     ego_steps = np.flatnonzero(valid[ego_index])
     others = valid.copy()
     others[ego_index] = False
@@ -371,16 +617,17 @@ def _label(
         mask = others[:, chunk]  # [N, S]
         agent, local = np.nonzero(mask)  # the agent-steps to label in this chunk
         cell, overlap = _rasterise(boxes_all[agent, chunk[local]], config)  # [M, K*K]
+        touching = contact[agent, chunk[local]]  # [M]
         occupied = np.zeros((s, num_cells + 1), dtype=bool)
         if len(agent):
+            blocking = overlap & ~touching[:, None]
             rows = np.broadcast_to(local[:, None], cell.shape)
-            occupied[rows[overlap], cell[overlap]] = True
+            occupied[rows[blocking], cell[blocking]] = True
         seen = np.zeros((s, num_cells + 1), dtype=bool)
         seen[:, :num_cells] = _seen_cells(occupied, table)
         if len(agent):
-            in_view = overlap.any(axis=1)
-            is_seen = (overlap & seen[local[:, None], cell]).any(axis=1)
-            labels = np.where(is_seen, VISIBLE, np.where(in_view, OCCLUDED, OUT_OF_VIEW)).astype(np.int8)
+            is_seen = (overlap & seen[local[:, None], cell]).any(axis=1) | touching
+            labels = np.where(is_seen, VISIBLE, np.where(in_view[agent, chunk[local]], OCCLUDED, OUT_OF_VIEW)).astype(np.int8)
             visibility[agent, chunk[local]] = labels
         for k, step in enumerate(chunk):
             if want[step]:
@@ -396,7 +643,26 @@ def _label(
         seen=np.stack([grids_seen.get(int(k), empty) for k in steps]) if len(steps) else np.zeros((0, *config.shape), bool),
         boxes=boxes_all[:, steps],
         steps=steps,
+        blocks=(in_view & ~contact)[:, steps],
     )
+    return visibility, grids
+
+
+def _label(
+    states: np.ndarray,
+    valid: np.ndarray,
+    agent_type: np.ndarray,
+    ego_index: int,
+    config: OcclusionConfig,
+    steps: np.ndarray | None = None,
+) -> tuple[np.ndarray, OcclusionGrids | None]:
+    """Labels [N, T] int8 by ``config.method``, and the grid of ``steps`` when asked for."""
+    boxes_all = _ego_frame_boxes(states, agent_type, ego_index)  # [N, T, 5]
+    grids = None
+    if config.method == "grid" or steps is not None:
+        visibility, grids = _label_grid(boxes_all, valid, ego_index, config, steps=steps)
+    if config.method == "geometry":
+        visibility = _label_geometry(boxes_all, valid, ego_index, config)
     return visibility, grids
 
 
@@ -422,7 +688,8 @@ def label_visibility(
 
     ``states``: [N, T, F] in ``FEATURES`` order (any frame; metres, radians), ``valid``: [N, T],
     ``agent_type``: [N]. Returns [N, T] int8 ``Visibility``: UNKNOWN where the cell is invalid or the
-    ego is invalid at that step, VISIBLE for the ego itself, else VISIBLE / OCCLUDED / OUT_OF_VIEW.
+    ego is invalid at that step, VISIBLE for the ego itself, else VISIBLE / OCCLUDED / OUT_OF_VIEW
+    by ``config.method`` (see the module docstring for the rules).
     """
     states, valid, agent_type = np.asarray(states), np.asarray(valid, dtype=bool), np.asarray(agent_type)
     _check_inputs(states, valid, agent_type, ego_index)
@@ -437,7 +704,8 @@ def occlusion_grids(
     steps: Sequence[int],
     config: OcclusionConfig = OcclusionConfig(),
 ) -> tuple[np.ndarray, OcclusionGrids]:
-    """``label_visibility`` plus the occupied / seen grids and ego-frame boxes at ``steps``."""
+    """``label_visibility`` (by ``config.method``) plus, at ``steps``, the ``"grid"`` method's
+    occupied / seen cells, the ego-frame boxes and which boxes block."""
     states, valid, agent_type = np.asarray(states), np.asarray(valid, dtype=bool), np.asarray(agent_type)
     _check_inputs(states, valid, agent_type, ego_index)
     steps_array = np.asarray(steps, dtype=np.int64)
@@ -502,6 +770,7 @@ class OcclusionSummary:
     out_of_view: int
     fallback_egos: int  # scenarios with no vehicle valid throughout: the cache's ego was used
     seconds: float
+    method: str = "geometry"  # OcclusionConfig.method
 
     def as_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)
@@ -634,6 +903,7 @@ def label_cache(
         out_of_view=int(counts[2]),
         fallback_egos=fallbacks,
         seconds=time.perf_counter() - started,
+        method=config.method,
     )
 
 
@@ -643,19 +913,23 @@ def label_cache(
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``OcclusionConfig`` options (shared by ``rmp label-occlusion`` and ``rmp plot occlusion``)."""
     default = OcclusionConfig()
-    group = parser.add_argument_group("occlusion grid (metres)")
-    group.add_argument("--cell-size", type=float, default=default.cell_size, help="grid cell size (default %(default)s)")
-    group.add_argument("--behind", type=float, default=default.behind, help="grid extent behind the ego (default %(default)s)")
-    group.add_argument("--ahead", type=float, default=default.ahead, help="grid extent ahead of the ego (default %(default)s)")
-    group.add_argument("--side", type=float, default=default.side, help="grid extent to each side (default %(default)s)")
+    group = parser.add_argument_group("occlusion labels (metres)")
+    group.add_argument(
+        "--method", choices=METHODS, default=default.method,
+        help="geometry: exact line of sight; grid: the reference's occupancy-grid ray tracing (default %(default)s)",
+    )
+    group.add_argument("--cell-size", type=float, default=default.cell_size, help="grid cell size, for --method grid and the grid figure (default %(default)s)")
+    group.add_argument("--behind", type=float, default=default.behind, help="field of view behind the ego (default %(default)s)")
+    group.add_argument("--ahead", type=float, default=default.ahead, help="field of view ahead of the ego (default %(default)s)")
+    group.add_argument("--side", type=float, default=default.side, help="field of view to each side (default %(default)s)")
 
 
 def config_from_args(args: argparse.Namespace) -> OcclusionConfig:
-    return OcclusionConfig(cell_size=args.cell_size, behind=args.behind, ahead=args.ahead, side=args.side)
+    return OcclusionConfig(cell_size=args.cell_size, behind=args.behind, ahead=args.ahead, side=args.side, method=args.method)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``rmp label-occlusion CACHE [--ego I] [--seed S] [--cell-size M] ...``."""
+    """Arguments of ``rmp label-occlusion CACHE [--ego I] [--seed S] [--method geometry|grid] ...``."""
     parser.add_argument("cache", help="scenario cache folder (one split)")
     parser.add_argument("--ego", type=int, default=None, help="agent index to use as ego in every scenario (default: a random vehicle valid throughout)")
     parser.add_argument("--seed", type=int, default=0, help="seed for the random ego (default %(default)s)")
@@ -668,3 +942,4 @@ def run(args: argparse.Namespace) -> int:
     summary = label_cache(args.cache, ego=args.ego, seed=args.seed, config=config_from_args(args), workers=args.workers, progress=True)
     print(json.dumps(summary.as_dict(), indent=2))
     return 0
+
