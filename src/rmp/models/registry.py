@@ -31,3 +31,8 @@ def list_models() -> list[str]:
 
 register_model("autobot_joint", AutoBotJoint)
 register_model("autobot_ego", AutoBotEgo)
+
+from rmp.models.hivt import HiVT64, HiVT128  # noqa: E402  (kept beside its entries)
+
+register_model("hivt64", HiVT64)
+register_model("hivt128", HiVT128)
