@@ -20,7 +20,17 @@ import numpy as np
 import pytest
 import torch
 
-from rmp.metrics import BrierMinFDE, JointMinADE, JointMinFDE, MinADE, MinFDE, MissRate, motion_metrics, top_k_modes
+from rmp.metrics import (
+    BrierMinFDE,
+    JointMinADE,
+    JointMinFDE,
+    MinADE,
+    MinFDE,
+    MissRate,
+    motion_metrics,
+    official_metrics,
+    top_k_modes,
+)
 
 
 def argoverse_reference(trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray, k: int) -> dict[str, float]:
@@ -152,3 +162,47 @@ def test_top_k_modes_sorts_and_renormalises() -> None:
     picked, probability = top_k_modes(prediction, torch.tensor([[0.2, 0.5, 0.3]]), 2)
     assert picked[0, :, 0, 0, 0].tolist() == [1.0, 2.0]
     torch.testing.assert_close(probability, torch.tensor([[[0.625, 0.375]]]))
+
+
+def test_ties_follow_each_official_code() -> None:
+    # two modes with equal probability: nuScenes ranks the last index first, Argoverse the first
+    truth = torch.zeros(1, 1, 3, 2)
+    first = torch.zeros(1, 3, 2)
+    second = torch.full((1, 3, 2), 1.0)
+    prediction = torch.stack([first, second])[None]  # [1, 2, 1, 3, 2]
+    probability = torch.tensor([[0.5, 0.5]])
+    valid = torch.ones(1, 1, 3, dtype=torch.bool)
+    reference = nuscenes_reference(prediction[0, :, 0].numpy(), probability[0].numpy(), truth[0, 0].numpy(), 1)
+    assert _compute(MinADE(1, "nuscenes"), prediction, probability, truth, valid) == pytest.approx(reference["min_ade"])
+    assert reference["min_ade"] == pytest.approx(math.sqrt(2))  # the second mode, ranked first on the tie
+    assert _compute(MinADE(1, "argoverse"), prediction, probability, truth, valid) == pytest.approx(0.0)
+    picked, _ = top_k_modes(prediction, probability, 1, ties="last")
+    assert torch.equal(picked[0, 0], second)
+
+
+def test_nan_in_padded_cells_is_masked() -> None:
+    prediction, probability, truth, valid = _hand_case()
+    valid = valid.clone()
+    valid[0, 0, 2] = False
+    truth = truth.clone()
+    truth[0, 0, 2] = float("nan")  # padding as some sources write it
+    prediction = prediction.clone()
+    prediction[0, 0, 0, 2] = float("nan")
+    for convention in ("argoverse", "nuscenes"):
+        for metric in (MinADE(2, convention), MinFDE(2, convention), MissRate(2, convention)):
+            assert math.isfinite(_compute(metric, prediction, probability, truth, valid))
+
+
+def test_official_sets_beside_the_usual_one() -> None:
+    args = _hand_case()
+    nusc = motion_metrics(10, "nuscenes")
+    assert {"min_ade_5", "min_ade_10", "miss_rate_2_5", "miss_rate_2_10", "min_fde_1"} <= set(nusc)
+    assert {"min_ade", "min_fde", "mr", "brier_min_fde"} <= set(nusc)
+    argo = motion_metrics(6, "argoverse", joint=True)
+    assert {"min_ade_1", "min_fde_1", "mr_1", "min_ade_6", "min_fde_6", "mr_6", "brier_min_fde_6", "joint_min_ade"} <= set(argo)
+    assert set(motion_metrics(6, "argoverse", official=False)) == {"min_ade", "min_fde", "mr", "brier_min_fde"}
+    # each official entry is the plain metric at its k
+    assert _compute(official_metrics("nuscenes")["min_fde_1"], *args) == pytest.approx(_compute(MinFDE(1, "nuscenes"), *args))
+    assert _compute(official_metrics("argoverse")["min_ade_6"], *args) == pytest.approx(_compute(MinADE(6, "argoverse"), *args))
+    with pytest.raises(ValueError, match="convention"):
+        official_metrics("waymo")

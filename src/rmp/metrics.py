@@ -11,9 +11,20 @@ Partially valid futures: ADE is the mean over the valid steps, FDE the error at 
 step, the nuScenes miss test the max over valid steps. Both official tools assume full futures, so
 on full futures these are exactly their numbers.
 
-Top-K: the K most probable modes (stable sort, ties keep the given order), probabilities
-renormalised over them (as argoverse-api's ``get_pruned_guesses``). ``k`` above the number of modes
-uses all of them (as nuScenes' ``desired_number_of_modes``).
+Top-K: the K most probable modes, probabilities renormalised over them (as argoverse-api's
+``get_pruned_guesses``). Ties: the argoverse convention keeps the given order (stable sort), the
+nuScenes one puts the *last* index first, as the devkit's ``np.flip(probabilities.argsort())``.
+``k`` above the number of modes uses all of them (as nuScenes' ``desired_number_of_modes``).
+NaN or infinite values in cells that are not valid (padding) are masked out, never multiplied.
+
+Official sets (``official_metrics``; ``motion_metrics`` adds them by default, so ``rmp evaluate``
+reports each benchmark's own k whatever K the model has):
+
+* argoverse: ``min_ade_1``, ``min_fde_1``, ``mr_1``, ``min_ade_6``, ``min_fde_6``, ``mr_6``,
+  ``brier_min_fde_6`` (Argoverse 1 and 2 leaderboards at K = 1 and 6);
+* nuscenes: ``min_ade_5``, ``min_ade_10``, ``miss_rate_2_5``, ``miss_rate_2_10``, ``min_fde_1``
+  (the prediction challenge's MinADE_5 / MinADE_10 / MissRateTopK_2_5 / _10 / MinFDE_1; its
+  off-road rate needs the raster map and is not computed).
 
 Conventions (``convention=``):
 
@@ -37,13 +48,14 @@ Convention = Literal["argoverse", "nuscenes"]
 
 
 def top_k_modes(
-    prediction: torch.Tensor, probability: torch.Tensor | None, k: int
+    prediction: torch.Tensor, probability: torch.Tensor | None, k: int, ties: Literal["first", "last"] = "first"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` most probable modes of each agent.
 
     ``prediction`` [B, K, N, T, 2], ``probability`` [B, K], [B, N, K] or None. Returns predictions
     [B, k', N, T, 2] sorted by probability (per agent) and renormalised probabilities [B, N, k'],
-    k' = min(k, K).
+    k' = min(k, K). ``ties``: among equal probabilities the first index comes first (argoverse) or
+    the last one (nuScenes: ``np.flip(argsort(p))``).
     """
     batch, modes, agents = prediction.shape[:3]
     k = min(k, modes)
@@ -53,7 +65,12 @@ def top_k_modes(
         probability = probability[:, None, :].expand(batch, agents, modes)  # [B, N, K]
     if probability.shape != (batch, agents, modes):
         raise ValueError(f"probability has shape {tuple(probability.shape)}, expected [B, K] or [B, N, K] = {(batch, agents, modes)}")
-    order = torch.sort(probability.float(), dim=-1, descending=True, stable=True).indices[..., :k]  # [B, N, k]
+    if ties == "first":
+        order = torch.sort(probability.float(), dim=-1, descending=True, stable=True).indices[..., :k]  # [B, N, k]
+    elif ties == "last":  # ascending stable sort, reversed: equal values come last index first
+        order = torch.sort(probability.float(), dim=-1, stable=True).indices.flip(-1)[..., :k]
+    else:
+        raise ValueError(f"ties must be 'first' or 'last', got {ties!r}")
     picked = probability.float().gather(-1, order)  # [B, N, k]
     picked = picked / picked.sum(-1, keepdim=True).clamp(min=1e-12)
     index = order.permute(0, 2, 1)[..., None, None].expand(-1, -1, -1, *prediction.shape[3:])  # [B, k, N, T, 2]
@@ -68,15 +85,16 @@ def displacement_errors(
     ``prediction`` [B, K, N, T, 2], ``target`` [B, N, T, 2], ``valid`` [B, N, T]. Returns ``ade``,
     ``fde``, ``max_error`` [B, K, N] (metres) and ``has_valid`` [B, N].
     """
-    distance = torch.linalg.vector_norm(prediction.float() - target[:, None].float(), dim=-1)  # [B, K, N, T]
     valid = valid.bool()
-    cells = valid[:, None].to(distance.dtype)  # [B, 1, N, T]
+    distance = torch.linalg.vector_norm(prediction.float() - target[:, None].float(), dim=-1)  # [B, K, N, T]
+    # masked_fill, not multiplication: NaN * 0 is NaN, and padded cells may hold NaN
+    distance = distance.masked_fill(~valid[:, None], 0.0)
     counts = valid.sum(-1)  # [B, N]
-    ade = (distance * cells).sum(-1) / counts.clamp(min=1)[:, None]  # [B, K, N]
+    ade = distance.sum(-1) / counts.clamp(min=1)[:, None]  # [B, K, N]
     steps = torch.arange(valid.shape[-1], device=valid.device)
     last = torch.where(valid, steps, -1).amax(-1).clamp(min=0)  # [B, N]
     fde = distance.gather(-1, last[:, None, :, None].expand(-1, distance.shape[1], -1, 1)).squeeze(-1)  # [B, K, N]
-    max_error = distance.masked_fill(~valid[:, None], 0.0).amax(-1)  # [B, K, N]
+    max_error = distance.amax(-1)  # [B, K, N]
     return ade, fde, max_error, counts > 0
 
 
@@ -143,11 +161,15 @@ class _DisplacementMetric(Metric):
         agent_mask: torch.Tensor | None = None,
     ) -> None:
         probability, target, valid, agent_mask = _match_agents(prediction, probability, target, valid, agent_mask)
-        prediction, probability = top_k_modes(prediction, probability, self.k)  # [B, k, N, T, 2], [B, N, k]
+        prediction, probability = top_k_modes(prediction, probability, self.k, self.ties)  # [B, k, N, T, 2], [B, N, k]
         ade, fde, max_error, has_valid = displacement_errors(prediction, target, valid)  # [B, k, N]
         value, scored = self._values(ade, fde, max_error, probability, selected_agents(has_valid, agent_mask))
         self.total += value[scored].double().sum()
         self.count += scored.sum()
+
+    @property
+    def ties(self) -> Literal["first", "last"]:
+        return "last" if self.convention == "nuscenes" else "first"
 
     def _values(
         self, ade: torch.Tensor, fde: torch.Tensor, max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor
@@ -224,7 +246,7 @@ class _JointDisplacementMetric(_DisplacementMetric):
     ) -> None:
         if probability is not None and probability.ndim != 2:
             raise ValueError(f"joint metrics need one mode distribution per scene [B, K], got {tuple(probability.shape)}")
-        prediction, _ = top_k_modes(prediction, probability, self.k)  # [B, k, N, T, 2]
+        prediction, _ = top_k_modes(prediction, probability, self.k, self.ties)  # [B, k, N, T, 2]
         ade, fde, _, has_valid = displacement_errors(prediction, target, valid)  # [B, k, N]
         scored = selected_agents(has_valid, agent_mask)  # [B, N]
         weight = scored[:, None].to(ade.dtype)  # [B, 1, N]
@@ -256,8 +278,29 @@ class JointMinFDE(_JointDisplacementMetric):
         return scene_fde.amin(dim=1)
 
 
-def motion_metrics(k: int = 6, convention: Convention = "argoverse", joint: bool = False, miss_threshold: float = 2.0) -> dict[str, Metric]:
-    """The usual set, named ``min_ade``, ``min_fde``, ``mr``, ``brier_min_fde`` (+ ``joint_min_ade`` / ``joint_min_fde``)."""
+OFFICIAL: dict[str, tuple[tuple[str, type, int], ...]] = {
+    "argoverse": (("min_ade_1", MinADE, 1), ("min_fde_1", MinFDE, 1), ("mr_1", MissRate, 1),
+                  ("min_ade_6", MinADE, 6), ("min_fde_6", MinFDE, 6), ("mr_6", MissRate, 6),
+                  ("brier_min_fde_6", BrierMinFDE, 6)),
+    "nuscenes": (("min_ade_5", MinADE, 5), ("min_ade_10", MinADE, 10), ("miss_rate_2_5", MissRate, 5),
+                 ("miss_rate_2_10", MissRate, 10), ("min_fde_1", MinFDE, 1)),
+}
+
+
+def official_metrics(convention: Convention = "argoverse", miss_threshold: float = 2.0) -> dict[str, Metric]:
+    """The benchmark's own metric set at its own k (see the module docstring); a model with fewer
+    modes than a k is scored on all of its modes there, as the nuScenes devkit does."""
+    if convention not in OFFICIAL:
+        raise ValueError(f"convention must be one of {sorted(OFFICIAL)}, got {convention!r}")
+    return {name: kind(k, convention, miss_threshold) for name, kind, k in OFFICIAL[convention]}
+
+
+def motion_metrics(
+    k: int = 6, convention: Convention = "argoverse", joint: bool = False, miss_threshold: float = 2.0,
+    *, official: bool = True,
+) -> dict[str, Metric]:
+    """The usual set at the model's K, named ``min_ade``, ``min_fde``, ``mr``, ``brier_min_fde``
+    (+ ``joint_min_ade`` / ``joint_min_fde``), and with ``official`` the benchmark's own set beside it."""
     metrics: dict[str, Metric] = {
         "min_ade": MinADE(k, convention, miss_threshold),
         "min_fde": MinFDE(k, convention, miss_threshold),
@@ -267,4 +310,6 @@ def motion_metrics(k: int = 6, convention: Convention = "argoverse", joint: bool
     if joint:
         metrics["joint_min_ade"] = JointMinADE(k, convention, miss_threshold)
         metrics["joint_min_fde"] = JointMinFDE(k, convention, miss_threshold)
+    if official:
+        metrics.update(official_metrics(convention, miss_threshold))
     return metrics
