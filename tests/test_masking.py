@@ -239,10 +239,10 @@ def test_masker_task_outputs_on_hand_grid():
     out = Masker(MaskConfig(task="conditional"))(batch)
     expected = conditional_mask(batch["history_steps"], batch["ego_index"], 3, 5) & batch["agent_valid"]
     assert torch.equal(out["shown"], expected)
-    assert torch.equal(out["target_mask"], batch["agent_valid"] & ~expected)
+    assert torch.equal(out["target_mask"], batch["agent_valid"] & ~expected & out["agent_mask"][..., None])
     assert not bool(out["target_mask"][0, 1].any())  # the ego's future is given, not predicted
     everything = Masker(MaskConfig(task="motion", target_policy="all"))(batch)
-    assert torch.equal(everything["target_mask"], batch["agent_valid"])
+    assert torch.equal(everything["target_mask"], batch["agent_valid"] & everything["agent_mask"][..., None])
 
 
 def test_occlusion_task_without_labels_says_what_to_do():
@@ -274,14 +274,14 @@ def test_invalid_cells_never_shown_nor_scored_and_hidden_cells_zeroed(config: Ma
     assert not bool((out["shown"] & ~valid).any())
     assert not bool((out["target_mask"] & ~valid).any())
     assert bool((out["input_states"][~out["shown"]] == 0).all())
-    assert torch.equal(out["input_states"][out["shown"]], batch["agent_states"][out["shown"]])
+    assert torch.equal(out["input_states"][out["shown"]], out["agent_states"][out["shown"]])
     if config.target_policy == "hidden":
-        assert torch.equal(out["target_mask"], valid & ~out["shown"])
+        assert torch.equal(out["target_mask"], valid & ~out["shown"] & out["agent_mask"][..., None])  # agents with a shown cell only
     else:
-        assert torch.equal(out["target_mask"], valid)
+        assert torch.equal(out["target_mask"], valid & out["agent_mask"][..., None])
     # a new dict; the ground truth is left as it was
     assert out is not batch and "shown" not in batch
-    assert out["agent_states"] is batch["agent_states"] and out["agent_valid"] is batch["agent_valid"]
+    assert out["agent_valid"] is batch["agent_valid"]  # agent_states move with the frame (rmp.masking.reframe)
 
 
 def test_apply_mask_and_loss_target_directly():

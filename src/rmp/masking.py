@@ -53,8 +53,9 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
-from rmp.scenario import Visibility
+from rmp.scenario import HEADING, VX, VY, X, Y, Visibility
 
 TASKS: tuple[str, ...] = ("pretrain", "motion", "conditional", "occlusion")
 PROFILES: tuple[str, ...] = ("pointwise", "patchwise", "time")
@@ -320,6 +321,141 @@ def apply_mask(
     return visible, input_states
 
 
+# ----------------------------------------------------------------------------- what the model may see
+
+
+def last_shown_index(shown: torch.Tensor) -> torch.Tensor:
+    """For each cell, the latest shown step at or before it: [B, N, T] int64, -1 where none."""
+    steps = torch.arange(shown.shape[-1], device=shown.device)
+    return torch.cummax(torch.where(shown, steps, -1), dim=-1).values
+
+
+def next_shown_index(shown: torch.Tensor) -> torch.Tensor:
+    """For each cell, the earliest shown step at or after it: [B, N, T] int64, T where none."""
+    num_steps = shown.shape[-1]
+    steps = torch.arange(num_steps, device=shown.device)
+    marked = torch.where(shown, steps, num_steps).flip(-1)
+    return torch.cummin(marked, dim=-1).values.flip(-1)
+
+
+def shown_motion(positions: torch.Tensor, shown: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step displacement of each shown cell from the agent's previous *shown* cell.
+
+    ``positions`` [B, N, T, 2] (metres), ``shown`` [B, N, T]. Returns ``displacement`` [B, N, T, 2]
+    (metres per step: (x_t - x_s) / (t - s), s the latest shown step before t) and ``known``
+    [B, N, T] bool (a shown cell with an earlier shown cell); zero where not known. Built from shown
+    cells only, so it can stand in for a velocity channel without revealing a hidden neighbour
+    (a source velocity at a shown cell gives its hidden predecessor as x_t - v_t dt).
+    """
+    latest = last_shown_index(shown)  # [B, N, T]
+    previous = F.pad(latest[..., :-1], (1, 0), value=-1)  # latest shown step strictly before t
+    known = shown & (previous >= 0)
+    source = torch.gather(positions, 2, previous.clamp(min=0)[..., None].expand_as(positions))  # [B, N, T, 2]
+    steps = torch.arange(shown.shape[-1], device=shown.device)
+    gap = (steps - previous).clamp(min=1).to(positions.dtype)  # [B, N, T]
+    displacement = torch.where(known[..., None], (positions - source) / gap[..., None], positions.new_zeros(()))
+    return displacement, known
+
+
+def anchor_positions(
+    positions: torch.Tensor, shown: torch.Tensor, steps: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each agent would be at each step if it kept moving as its shown cells say.
+
+    The anchor of step t is x_s + d_s (t - s): s is the agent's nearest shown step at or before t
+    (else the nearest one after t), x_s its position and d_s its displacement per step
+    (``shown_motion``; zero when s has no earlier shown cell). For motion prediction s is the last
+    history step, so the anchors are the constant-velocity extrapolation; inside a pretraining grid
+    each hidden cell is anchored on its shown neighbours. A function of shown cells only.
+
+    ``positions`` [B, N, T, 2], ``shown`` [B, N, T], ``steps`` [T'] int64 (None: all T). Returns
+    ``anchor`` [B, N, T', 2], ``has_anchor`` [B, N] (the agent has a shown cell; else the anchor is
+    zero) and ``ahead`` [B, N, T'] (|t - s| in steps: 0 on a shown cell, the horizon of an
+    extrapolation elsewhere).
+    """
+    num_steps = shown.shape[-1]
+    displacement, _ = shown_motion(positions, shown)
+    before, after = last_shown_index(shown), next_shown_index(shown)
+    source = torch.where(before >= 0, before, after)  # [B, N, T]
+    has_anchor = shown.any(dim=-1)  # [B, N]
+    source = source.clamp(0, num_steps - 1)
+    if steps is not None:
+        source = source[..., steps]  # [B, N, T']
+    else:
+        steps = torch.arange(num_steps, device=shown.device)
+    index = source[..., None].expand(*source.shape, 2)
+    base = torch.gather(positions, 2, index)  # [B, N, T', 2]
+    velocity = torch.gather(displacement, 2, index)
+    ahead = (steps.to(source.device) - source).to(positions.dtype)  # [B, N, T']
+    anchor = base + velocity * ahead[..., None]
+    return torch.where(has_anchor[..., None, None], anchor, positions.new_zeros(())), has_anchor, ahead.abs()
+
+
+def scene_anchor_cell(shown: torch.Tensor, history_steps: torch.Tensor, ego_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cell that fixes the scene frame, chosen among shown cells only.
+
+    In order: the focal agent's (row 0) last shown history step; else its earliest shown step; else
+    the same for the ego's row; else the first agent with a shown cell. ``shown`` [B, N, T],
+    ``history_steps`` / ``ego_index`` [B]. Returns ``row``, ``step`` [B] int64 and ``found`` [B] bool
+    (False: nothing is shown, the frame stays as it is).
+    """
+    batch, num_agents, num_steps = shown.shape
+    steps = torch.arange(num_steps, device=shown.device)
+    history = steps[None, None] < history_steps.reshape(-1, 1, 1)  # [B, 1, T]
+    last_history = torch.where(shown & history, steps, -1).amax(dim=-1)  # [B, N]
+    first_any = torch.where(shown, steps, num_steps).amin(dim=-1)  # [B, N]
+    step_of = torch.where(last_history >= 0, last_history, first_any)  # [B, N]
+    has = shown.any(dim=-1)  # [B, N]
+    arange = torch.arange(batch, device=shown.device)
+    rows = torch.arange(num_agents, device=shown.device)
+    first_row = torch.where(has, rows, num_agents).amin(dim=-1).clamp(max=num_agents - 1)  # [B]
+    ego = ego_index.to(torch.int64).clamp(0, num_agents - 1)
+    row = torch.where(has[:, 0], torch.zeros_like(ego), torch.where(has[arange, ego], ego, first_row))
+    return row, step_of[arange, row].clamp(max=num_steps - 1), has.any(dim=-1)
+
+
+def reframe(batch: Mapping[str, Any], row: torch.Tensor, step: torch.Tensor, found: torch.Tensor) -> dict[str, Any]:
+    """Move a batch into the frame of one cell per sample (origin at its position, its heading on +x).
+
+    Rigid, so distances (losses, metrics) are unchanged; ``frame`` (source-frame x, y, theta) is
+    composed so predictions still go back to the source frame. Moves ``agent_states`` and
+    ``input_states`` (positions, headings, velocities), ``map_points``; invalid cells stay zero.
+    """
+    states = batch["agent_states"]
+    arange = torch.arange(states.shape[0], device=states.device)
+    cell = states[arange, row, step]  # [B, F]
+    zero = states.new_zeros(())
+    origin = torch.where(found[:, None], cell[:, :2], zero)  # [B, 2]
+    theta = torch.where(found, cell[:, HEADING], zero)  # [B]
+    cos, sin = torch.cos(theta), torch.sin(theta)
+    rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # [B, 2, 2], R(theta)
+
+    def move(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:  # [B, N, T, F]
+        out = values.clone()
+        points = (values[..., [X, Y]] - origin[:, None, None]) @ rotation[:, None]  # R(-theta) (p - o)
+        out[..., [X, Y]] = points
+        out[..., [VX, VY]] = values[..., [VX, VY]] @ rotation[:, None]
+        out[..., HEADING] = torch.remainder(values[..., HEADING] - theta[:, None, None] + math.pi, 2 * math.pi) - math.pi
+        return torch.where(valid[..., None], out, zero)
+
+    out = dict(batch)
+    out["agent_states"] = move(states, batch["agent_valid"])
+    if "input_states" in batch:
+        out["input_states"] = move(batch["input_states"], batch["shown"])
+    if "map_points" in batch:
+        map_points = batch["map_points"]
+        moved_map = (map_points - origin[:, None, None].to(map_points.dtype)) @ rotation[:, None].to(map_points.dtype)
+        out["map_points"] = torch.where(batch["map_valid"][..., None], moved_map, map_points.new_zeros(()))
+    if "frame" in batch:
+        frame = batch["frame"].to(torch.float64)  # [B, 3]
+        c, s = torch.cos(frame[:, 2]), torch.sin(frame[:, 2])
+        ox, oy = origin[:, 0].double(), origin[:, 1].double()
+        composed = torch.stack([frame[:, 0] + c * ox - s * oy, frame[:, 1] + s * ox + c * oy, frame[:, 2] + theta.double()], -1)
+        composed[:, 2] = torch.remainder(composed[:, 2] + math.pi, 2 * math.pi) - math.pi
+        out["frame"] = composed
+    return out
+
+
 def loss_target(agent_valid: torch.Tensor, shown: torch.Tensor, policy: str = "hidden") -> torch.Tensor:
     """The cells the loss scores: ``"hidden"`` = valid cells the mask hid, ``"all"`` = every valid cell.
 
@@ -394,7 +530,15 @@ class Masker:
 
     * ``shown`` [B, N, T] bool: the cells the network sees (already ``& agent_valid``);
     * ``input_states`` [B, N, T, F]: ``agent_states`` with every cell not shown set to zero;
-    * ``target_mask`` [B, N, T] bool: the valid cells the loss scores (``config.target_policy``).
+    * ``target_mask`` [B, N, T] bool: the valid cells the loss scores (``config.target_policy``),
+      only for agents with a shown cell;
+    * ``agent_mask`` [B, N] bool: replaced by "the agent has a shown cell" (an agent seen only in
+      the future, or hidden for its whole history, does not exist for the model);
+    * ``task_sample`` [B] bool: the sample is trained and scored on this task (False only for
+      conditional prediction when the ego is the focal agent, whose future would be given).
+
+    The batch is moved into the frame of a shown cell (``scene_anchor_cell`` / ``reframe``):
+    ``agent_states``, ``input_states``, ``map_points`` and ``frame`` change together.
 
     ``agent_states`` and ``agent_valid`` stay the ground truth. ``epoch`` is the draw counter: the
     same (seed, sample index, epoch) always gives the same mask.
@@ -460,7 +604,20 @@ class Masker:
         out = dict(batch)
         out["shown"] = visible
         out["input_states"] = input_states
-        out["target_mask"] = loss_target(batch["agent_valid"], visible, self.config.target_policy)
+        # the scene frame comes from a shown cell (the cache's frame sits on the focal's last valid
+        # history cell, which a pretraining or occlusion mask may hide)
+        row, step, found = scene_anchor_cell(visible, batch["history_steps"], batch["ego_index"])
+        out = reframe(out, row, step, found)
+        # the agents that exist for the model are those with a shown cell
+        out["agent_mask"] = visible.any(dim=-1)
+        target = loss_target(batch["agent_valid"], visible, self.config.target_policy) & out["agent_mask"][..., None]
+        # a sample counts for the task unless its ego is the focal agent under conditional
+        # prediction: the focal's future would be given, so it is neither trained nor scored
+        counts = torch.ones_like(batch["ego_index"], dtype=torch.bool)
+        if self.config.task == "conditional":
+            counts = batch["ego_index"] != 0
+        out["task_sample"] = counts
+        out["target_mask"] = target & counts[:, None, None]
         return out
 
 

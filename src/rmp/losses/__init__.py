@@ -7,6 +7,7 @@ contract (see ``rmp.models``) and returns a dict with at least ``total``.
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any
 
 from torch import nn
@@ -20,12 +21,22 @@ LOSSES: dict[str, str] = {
 }
 
 
-def create_loss(name: str, **config: Any) -> nn.Module:
-    """Build the loss registered as ``name`` with ``config`` as keyword arguments."""
+def loss_class(name: str) -> type:
+    """The class registered as ``name``."""
     if name not in LOSSES:
         raise KeyError(f"unknown loss {name!r}; registered: {sorted(LOSSES)}")
     module, _, attribute = LOSSES[name].partition(":")
-    return getattr(importlib.import_module(module), attribute)(**config)
+    return getattr(importlib.import_module(module), attribute)
 
 
-__all__ = ["AutoBotLoss", "LOSSES", "bivariate_gaussian_entropy", "bivariate_gaussian_nll", "create_loss"]
+def loss_options(name: str) -> set[str]:
+    """The keyword arguments the loss registered as ``name`` takes (its config keys)."""
+    return {key for key in inspect.signature(loss_class(name).__init__).parameters if key != "self"}
+
+
+def create_loss(name: str, **config: Any) -> nn.Module:
+    """Build the loss registered as ``name`` with ``config`` as keyword arguments."""
+    return loss_class(name)(**config)
+
+
+__all__ = ["AutoBotLoss", "LOSSES", "loss_class", "loss_options", "bivariate_gaussian_entropy", "bivariate_gaussian_nll", "create_loss"]

@@ -1,24 +1,28 @@
-"""Training losses. ``AutoBotLoss``: the AutoBots objective for mixtures of per-step bivariate Gaussians.
+"""``AutoBotLoss``: the AutoBots objective for mixtures of per-step distributions, as the released
+AutoBots code computes it, each term selectable.
 
-Terms, for one sample (a scene for joint models, the focal agent for ego models) with K modes,
-predicted Gaussians ``N(loc, scale, rho)`` per mode, agent and step, and the target cells C
+Terms, for one sample (a scene for joint models; an agent when each agent has its own modes, e.g.
+AutoBot-Ego reconstructing every row in pretraining) with K modes, the predicted per-step
+distribution of mode k (``likelihood='gaussian'``: bivariate Gaussian ``loc, scale, rho``;
+``'laplace'``: independent Laplace in x and y with ``loc, scale``) and the target cells C
 (``target_mask``):
 
-* ``nll``      sum_k q_k * NLL_k, with NLL_k = -sum_{c in C} log N(target_c | mode k) and the
-               posterior q_k = softmax_k(log p_k - NLL_k) computed *without gradient* (the E-step),
-               p = softmax(mode_logits) the prior. Joint: one mode for the whole scene, so NLL_k sums
-               over all agents' target cells.
+* ``nll``      sum_k q_k * NLL_k. NLL_k = sum over steps t of the NLL of the target cells at t;
+               for a joint model with ``agent_reduction='mean'`` (the reference) the agents' NLLs at
+               step t are averaged over the agents with a target cell at t, with ``'sum'`` summed.
+               The posterior q_k = softmax_k(log p_k - NLL_k) is computed *without gradient* (the
+               E-step); p = softmax(mode_logits) the prior.
 * ``kl``       KL(q || p) = sum_k q_k (log q_k - log p_k); trains the mode logits (weight 20).
-* ``entropy``  the entropy H(p) of the prior; ``entropy_target='modes'`` *subtracts*
-               ``entropy_weight * H(p)`` (weight 40), keeping the prior spread so every mode keeps
-               being chosen by the posterior and trained. ``'gaussians'`` uses instead the term of
-               the AutoBots code: it *adds* the largest, over modes, summed entropy of the predicted
-               Gaussians on the target cells (sharper Gaussians, each covering one mode).
-* ``ade_fde``  min over modes of (ADE + FDE) on the target cells, ADE the mean L2 error over the
-               cells of each agent and FDE the error at its last target step, both averaged over the
-               agents with a target cell; gradient flows through the best mode only.
+* ``entropy``  ``entropy_target='gaussians'`` (the reference): the largest over modes of the
+               Gaussians' differential entropy summed over the target steps (averaged over agents
+               for joint models), *added* with weight 40, so each mode stays sharp instead of
+               covering several. ``'modes'``: the entropy H(p) of the prior, *subtracted* (keeps the
+               prior spread; an older variant of this project).
+* ``ade_fde``  min over modes of (ADE + FDE) on the target cells, ADE the mean L2 error over each
+               agent's target cells and FDE the error at its last one, averaged over the agents with
+               a target cell; gradient through the best mode only. Weight 100, as the reference.
 
-``total = nll + kl_weight * kl -/+ entropy_weight * entropy + ade_fde_weight * ade_fde``.
+``total = nll + kl_weight * kl +/- entropy_weight * entropy + ade_fde_weight * ade_fde``.
 A sample with no target cell contributes zero to every term and is left out of the mean.
 """
 
@@ -80,22 +84,45 @@ def _reduce(value: torch.Tensor, has_target: torch.Tensor, reduction: Reduction)
     return value.sum() / has_target.sum().clamp(min=1)
 
 
+def laplace_nll(target: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """-log of independent Laplace densities in x and y, summed: ``[..., 2]`` inputs -> ``[...]`` (nats)."""
+    return (torch.log(2.0 * scale) + (target - loc).abs() / scale).sum(-1)
+
+
+def fold_agent_modes(
+    prediction: dict[str, torch.Tensor], target: torch.Tensor, target_mask: torch.Tensor
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Per-agent modes (``mode_logits`` [B, N, K]) -> one sample per agent: [B * N, K, 1, T, ...]."""
+    loc = prediction["loc"]
+    batch, modes, agents, steps = loc.shape[:4]
+    folded = {
+        key: prediction[key].transpose(1, 2).reshape(batch * agents, modes, 1, steps, *prediction[key].shape[4:])
+        for key in ("loc", "scale", "rho")
+        if key in prediction
+    }
+    folded["mode_logits"] = prediction["mode_logits"].reshape(batch * agents, modes)
+    return folded, target.reshape(batch * agents, 1, steps, -1), target_mask.reshape(batch * agents, 1, steps)
+
+
 class AutoBotLoss(nn.Module):
     """The AutoBots mixture loss (see the module docstring).
 
     ``forward(prediction, target [B, N, T, 2], target_mask [B, N, T])``: ``prediction`` is the
-    model output (``loc``, ``scale`` [B, K, N', T, 2], ``rho`` [B, K, N', T], ``mode_logits`` [B, K]);
-    with N' = 1 (ego) the focal row 0 of the targets is used. Returns a dict of ``total``, ``nll``,
-    ``kl``, ``entropy``, ``ade_fde`` (each reduced by ``reduction``; ``'none'`` gives [B]) and the
-    detached ``posterior`` [B, K].
+    model output (``loc``, ``scale`` [B, K, N', T, 2], ``rho`` [B, K, N', T] for Gaussians,
+    ``mode_logits`` [B, K] or per agent [B, N', K]); with N' = 1 (ego) the focal row 0 of the
+    targets is used. Returns a dict of ``total``, ``nll``, ``kl``, ``entropy``, ``ade_fde`` (each
+    reduced by ``reduction``; ``'none'`` gives [B], or [B * N] with per-agent modes) and the detached
+    ``posterior``.
     """
 
     def __init__(
         self,
         kl_weight: float = 20.0,
         entropy_weight: float = 40.0,
-        ade_fde_weight: float = 1.0,
-        entropy_target: Literal["modes", "gaussians"] = "modes",
+        ade_fde_weight: float = 100.0,
+        entropy_target: Literal["gaussians", "modes"] = "gaussians",
+        likelihood: Literal["gaussian", "laplace"] = "gaussian",
+        agent_reduction: Literal["mean", "sum"] = "mean",
         reduction: Reduction = "mean",
     ):
         super().__init__()
@@ -103,27 +130,42 @@ class AutoBotLoss(nn.Module):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         if entropy_target not in ("modes", "gaussians"):
             raise ValueError(f"entropy_target must be 'modes' or 'gaussians', got {entropy_target!r}")
+        if likelihood not in ("gaussian", "laplace"):
+            raise ValueError(f"likelihood must be 'gaussian' or 'laplace', got {likelihood!r}")
+        if agent_reduction not in ("mean", "sum"):
+            raise ValueError(f"agent_reduction must be 'mean' or 'sum', got {agent_reduction!r}")
         self.kl_weight = kl_weight
         self.entropy_weight = entropy_weight
         self.ade_fde_weight = ade_fde_weight
         self.entropy_target = entropy_target
+        self.likelihood = likelihood
+        self.agent_reduction = agent_reduction
         self.reduction: Reduction = reduction
 
     def forward(
         self, prediction: dict[str, torch.Tensor], target: torch.Tensor, target_mask: torch.Tensor
     ) -> dict[str, torch.Tensor]:
         target, target_mask = select_predicted_agents(prediction, target, target_mask)
+        if prediction["mode_logits"].ndim == 3:
+            prediction, target, target_mask = fold_agent_modes(prediction, target, target_mask)
         loc = prediction["loc"].float()  # [B, K, N, T, 2]
         scale = prediction["scale"].float()
-        rho = prediction["rho"].float()  # [B, K, N, T]
+        rho = prediction["rho"].float() if "rho" in prediction else torch.zeros_like(scale[..., 0])  # [B, K, N, T]
         log_prior = F.log_softmax(prediction["mode_logits"].float(), dim=-1)  # [B, K]
         target = target[:, None, ..., :2].float()  # [B, 1, N, T, 2]
         cells = target_mask[:, None].to(loc.dtype)  # [B, 1, N, T]
         # cells outside the target get the mean as target: finite, then zeroed by the mask
         target = torch.where(target_mask[:, None, ..., None], target, loc.detach())
 
-        cell_nll = bivariate_gaussian_nll(target, loc, scale, rho) * cells  # [B, K, N, T]
-        mode_nll = cell_nll.sum(dim=(2, 3))  # [B, K]
+        if self.likelihood == "gaussian":
+            cell_nll = bivariate_gaussian_nll(target, loc, scale, rho) * cells  # [B, K, N, T]
+        else:
+            cell_nll = laplace_nll(target, loc, scale) * cells
+        if self.agent_reduction == "mean":  # per step, the mean over the agents with a target there
+            active = cells.sum(dim=2).clamp(min=1)  # [B, 1, T]
+            mode_nll = (cell_nll.sum(dim=2) / active).sum(-1)  # [B, K]
+        else:
+            mode_nll = cell_nll.sum(dim=(2, 3))  # [B, K]
         with torch.no_grad():
             log_posterior = F.log_softmax(log_prior - mode_nll, dim=-1)  # [B, K]
             posterior = log_posterior.exp()
@@ -133,8 +175,10 @@ class AutoBotLoss(nn.Module):
             entropy = -(log_prior.exp() * log_prior).sum(-1)  # [B]
             entropy_sign = -1.0
         else:
-            gaussian = bivariate_gaussian_entropy(scale, rho) * cells  # [B, K, N, T]
-            entropy = gaussian.sum(dim=(2, 3)).amax(dim=-1)  # [B]
+            gaussian = (bivariate_gaussian_entropy(scale, rho) * cells).sum(-1)  # [B, K, N], over steps
+            has_cells = target_mask.any(-1)[:, None].to(loc.dtype)  # [B, 1, N]
+            per_mode = (gaussian * has_cells).sum(-1) / has_cells.sum(-1).clamp(min=1)  # [B, K], mean over agents
+            entropy = per_mode.amax(dim=-1)  # [B]
             entropy_sign = 1.0
         ade_fde = _best_mode_ade_fde(loc, target, target_mask)  # [B]
 

@@ -38,10 +38,11 @@ from rmp.models.layers import (
     SelfAttentionLayer,
     SinusoidalEncoding,
 )
-from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType, PolylineType
+from rmp.masking import anchor_positions, shown_motion
+from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, WIDTH, X, Y, AgentType, PolylineType
 
-# x, y, cos heading, sin heading, vx, vy, length, width, shown flag
-AGENT_INPUT_FEATURES = 9
+# x, y, cos heading, sin heading, displacement per step (dx, dy), displacement known, length, width, shown
+AGENT_INPUT_FEATURES = 10
 # x, y, direction to the next point (dx, dy), valid flag
 MAP_POINT_FEATURES = 5
 
@@ -54,13 +55,19 @@ def _type_index(types: torch.Tensor, num_types: int) -> torch.Tensor:
 class AgentEncoder(nn.Module):
     """Embeds every shown cell and runs axial (temporal, then social) attention blocks.
 
-    ``forward(input_states [B, N, T, F], shown [B, N, T], agent_type [B, N], agent_mask [B, N],
-    steps [T] | None)`` returns the encoded cells [B, N, T, D]; ``steps`` are the step indices of the
-    T columns for the time encoding (None: 0 .. T - 1), so a caller may pass a subset of the steps.
+    ``forward(input_states [B, N, T, F], displacement [B, N, T, 2], known [B, N, T], shown [B, N, T],
+    agent_type [B, N], agent_mask [B, N], steps [T] | None)`` returns the encoded cells [B, N, T, D].
+    ``displacement`` / ``known`` come from ``rmp.masking.shown_motion`` (motion between shown cells:
+    the source's velocity channel is not read, since it would reveal a hidden neighbour). ``steps``
+    are the step indices of the T columns for the time encoding (None: 0 .. T - 1).
     Keys are restricted to shown cells of real agents and a query always sees itself, so a hidden
     cell is a key for itself only: the encoding of every shown cell is independent of the hidden
     ones (which lets ``AutoBot`` drop steps hidden everywhere), and agents with no shown cell stay
     finite.
+
+    Each of the ``num_blocks`` blocks is ``temporal_layers`` temporal layers (the time encoding added
+    before each one with ``time_encoding_every_layer``, as AutoBots does; else once at the input)
+    followed by one social layer.
     """
 
     def __init__(
@@ -73,26 +80,32 @@ class AgentEncoder(nn.Module):
         num_agent_types: int = len(AgentType),
         max_steps: int = 256,
         position_scale: float = 10.0,
-        velocity_scale: float = 10.0,
+        displacement_scale: float = 1.0,
         size_scale: float = 5.0,
+        temporal_layers: int = 2,
+        time_encoding_every_layer: bool = True,
     ):
         super().__init__()
         self.num_agent_types = num_agent_types
         self.position_scale = position_scale
-        self.velocity_scale = velocity_scale
+        self.displacement_scale = displacement_scale
         self.size_scale = size_scale
+        self.time_encoding_every_layer = time_encoding_every_layer
         self.input_projection = nn.Linear(AGENT_INPUT_FEATURES, hidden_dim)
         self.type_embedding = nn.Embedding(num_agent_types + 1, hidden_dim)
         self.time_encoding = SinusoidalEncoding(hidden_dim, max_steps)
         self.temporal_blocks = nn.ModuleList(
-            SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) for _ in range(num_blocks)
+            nn.ModuleList(SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) for _ in range(temporal_layers))
+            for _ in range(num_blocks)
         )
         self.social_blocks = nn.ModuleList(
             SelfAttentionBlock(hidden_dim, num_heads, feedforward_dim, dropout) for _ in range(num_blocks)
         )
 
-    def features(self, input_states: torch.Tensor, shown: torch.Tensor) -> torch.Tensor:
-        """[B, N, T, F] states (FEATURES order) -> [B, N, T, 9] scaled inputs, zero where hidden."""
+    def features(
+        self, input_states: torch.Tensor, displacement: torch.Tensor, known: torch.Tensor, shown: torch.Tensor
+    ) -> torch.Tensor:
+        """[B, N, T, F] states, [B, N, T, 2] displacements -> [B, N, T, 10] scaled inputs, zero where hidden."""
         flag = shown.to(input_states.dtype)  # [B, N, T]
         heading = input_states[..., HEADING]
         features = torch.stack(
@@ -101,19 +114,22 @@ class AgentEncoder(nn.Module):
                 input_states[..., Y] / self.position_scale,
                 torch.cos(heading),
                 torch.sin(heading),
-                input_states[..., VX] / self.velocity_scale,
-                input_states[..., VY] / self.velocity_scale,
+                displacement[..., 0] / self.displacement_scale,
+                displacement[..., 1] / self.displacement_scale,
+                known.to(input_states.dtype),
                 input_states[..., LENGTH] / self.size_scale,
                 input_states[..., WIDTH] / self.size_scale,
                 torch.ones_like(heading),
             ],
             dim=-1,
-        )  # [B, N, T, 9]
+        )  # [B, N, T, 10]
         return features * flag[..., None]
 
     def forward(
         self,
         input_states: torch.Tensor,
+        displacement: torch.Tensor,
+        known: torch.Tensor,
         shown: torch.Tensor,
         agent_type: torch.Tensor,
         agent_mask: torch.Tensor,
@@ -121,18 +137,24 @@ class AgentEncoder(nn.Module):
     ) -> torch.Tensor:
         batch, agents, num_steps, _ = input_states.shape
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
-        x = self.input_projection(self.features(input_states, shown))  # [B, N, T, D]
+        x = self.input_projection(self.features(input_states, displacement, known, shown))  # [B, N, T, D]
         x = x + self.type_embedding(_type_index(agent_type, self.num_agent_types))[:, :, None]
-        x = x + self.time_encoding(num_steps if steps is None else steps)  # [B, N, T, D]
+        time = self.time_encoding(num_steps if steps is None else steps)  # [T, D]
+        if not self.time_encoding_every_layer:
+            x = x + time
         dim = x.shape[-1]
         temporal_keys = shown.reshape(batch * agents, num_steps)  # [B * N, T]
         social_keys = shown.transpose(1, 2).reshape(batch * num_steps, agents)  # [B * T, N]
-        for temporal, social in zip(self.temporal_blocks, self.social_blocks):
-            x = temporal(x.reshape(batch * agents, num_steps, dim), temporal_keys)  # [B * N, T, D]
+        x = x.reshape(batch * agents, num_steps, dim)  # [B * N, T, D]
+        for temporal_layers, social in zip(self.temporal_blocks, self.social_blocks):
+            for temporal in temporal_layers:
+                if self.time_encoding_every_layer:
+                    x = x + time
+                x = temporal(x, temporal_keys)  # [B * N, T, D]
             x = x.view(batch, agents, num_steps, dim).transpose(1, 2).reshape(batch * num_steps, agents, dim)  # [B * T, N, D]
             x = social(x, social_keys)  # [B * T, N, D]
-            x = x.view(batch, num_steps, agents, dim).transpose(1, 2)  # [B, N, T, D]
-        return x.contiguous()  # [B, N, T, D]
+            x = x.view(batch, num_steps, agents, dim).transpose(1, 2).reshape(batch * agents, num_steps, dim)  # [B * N, T, D]
+        return x.view(batch, agents, num_steps, dim)  # [B, N, T, D]
 
 
 class MapEncoder(nn.Module):
@@ -174,14 +196,16 @@ class MapEncoder(nn.Module):
 
 
 class DecoderBlock(nn.Module):
-    """One decoder block on [B, N, K, T, D]: temporal self-attention, cross-attention to the agent's
-    encoded track and (``map_attention``) to the map, FFN, then (``social``) attention across agents
-    at each step and FFN."""
+    """One decoder block on [B, N, K, T, D]: temporal self-attention (``causal``: each step sees the
+    earlier ones only, as AutoBots), cross-attention to the agent's encoded track and
+    (``map_attention``) to the map, FFN, then (``social``) attention across agents at each step and FFN."""
 
     def __init__(
-        self, hidden_dim: int, num_heads: int, feedforward_dim: int, dropout: float, social: bool, map_attention: bool
+        self, hidden_dim: int, num_heads: int, feedforward_dim: int, dropout: float, social: bool, map_attention: bool,
+        causal: bool = True,
     ):
         super().__init__()
+        self.causal = causal
         self.temporal = SelfAttentionLayer(hidden_dim, num_heads, dropout)
         self.context = CrossAttentionLayer(hidden_dim, num_heads, dropout)
         self.map = CrossAttentionLayer(hidden_dim, num_heads, dropout) if map_attention else None
@@ -201,7 +225,7 @@ class DecoderBlock(nn.Module):
         """``x`` [B, N, K, T, D] -> [B, N, K, T, D]; ``temporal_done``: the caller already applied ``self.temporal``."""
         batch, agents, modes, steps, dim = x.shape
         if not temporal_done:
-            x = self.temporal(x.reshape(batch * agents * modes, steps, dim))  # [B * N * K, T, D]
+            x = self.temporal(x.reshape(batch * agents * modes, steps, dim), causal=self.causal)  # [B * N * K, T, D]
         x = self.context(x.view(batch * agents, modes * steps, dim), context, context_mask)  # [B * N, K * T, D]
         x = x.view(batch, agents * modes * steps, dim)  # [B, N * K * T, D]
         if self.map is not None:
@@ -221,11 +245,17 @@ class AutoBotDecoder(nn.Module):
     ``forward`` takes the encoded tracks of the decoded agents ``context`` [B, N', T_c, D] with their
     ``context_mask`` (shown cells) [B, N', T_c], ``agent_type`` / ``agent_mask`` [B, N'], the map
     (``map_features`` [B, S, D], ``map_mask`` [B, S]), the memory the mode queries attend to
-    (``scene`` [B, M, D], ``scene_mask`` [B, M]) and the indices of the steps to decode ``steps``
-    [T'] (int64; their time encodings are those of the real steps). The context steps need not be
-    the decoded ones. Temporal self-attention runs over the decoded steps only, so decoding a
-    subset (e.g. the future, as the official AutoBots does) is its own computation, not a slice
-    of decoding every step.
+    (``scene`` [B, M, D], ``scene_mask`` [B, M]; or one memory per decoded agent, [B * N', M, D],
+    with ``per_agent_modes``), the indices of the steps to decode ``steps`` [T'] (int64) and the
+    ``anchor`` [B, N', T', 2] of each decoded cell and its distance in steps from the shown cell it
+    comes from, ``ahead`` [B, N', T'] (``rmp.masking.anchor_positions``): the network predicts an
+    offset from the anchor in units of ``step_scale * (ahead + 1)`` metres (and the spread in the
+    same units), and its last layer starts at zero, so an untrained decoder predicts the anchor.
+
+    Decoder queries: ``seeds="step_mode"`` learns one seed per (step, mode), as AutoBots does;
+    ``"mode_sinusoid"`` adds a learned seed per mode to the sinusoidal encoding of the step.
+    Temporal self-attention runs over the decoded steps only (a subset such as the future is its
+    own computation, not a slice of decoding every step).
     """
 
     def __init__(
@@ -243,27 +273,51 @@ class AutoBotDecoder(nn.Module):
         min_scale: float = 0.01,
         max_correlation: float = 0.95,
         map_in_every_block: bool = False,
+        seeds: str = "step_mode",
+        seed_steps: int = 128,
+        causal: bool = True,
+        probability_attends_map: bool = True,
+        step_scale: float = 0.5,
     ):
         super().__init__()
+        self.step_scale = step_scale
+        if seeds not in ("step_mode", "mode_sinusoid"):
+            raise ValueError(f"decoder seeds must be 'step_mode' or 'mode_sinusoid', got {seeds!r}")
         self.num_agent_types = num_agent_types
         self.position_scale = position_scale
         self.min_scale = min_scale
         self.max_correlation = max_correlation
-        self.mode_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
+        self.seeds = seeds
+        if seeds == "step_mode":
+            self.step_mode_seeds = nn.Parameter(torch.randn(seed_steps, num_modes, hidden_dim))  # [T_max, K, D]
+        else:
+            self.mode_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
+            self.time_encoding = SinusoidalEncoding(hidden_dim, max_steps)
+        self.num_modes = num_modes
         self.type_embedding = nn.Embedding(num_agent_types + 1, hidden_dim)
-        self.time_encoding = SinusoidalEncoding(hidden_dim, max_steps)
         # AutoBots attends to the map once, before its last decoder layer; every block is an option
         self.blocks = nn.ModuleList(
             DecoderBlock(
-                hidden_dim, num_heads, feedforward_dim, dropout, social, map_in_every_block or index == num_blocks - 1
+                hidden_dim, num_heads, feedforward_dim, dropout, social, map_in_every_block or index == num_blocks - 1, causal
             )
             for index in range(num_blocks)
         )
         self.output = MLP(hidden_dim, (hidden_dim,), 5)
+        nn.init.zeros_(self.output[-1].weight)  # offset 0 from the anchor, unit-ish scales, rho 0
+        nn.init.zeros_(self.output[-1].bias)
         self.probability_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
         self.probability_attention = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.probability_map = CrossAttentionLayer(hidden_dim, num_heads, dropout) if probability_attends_map else None
         self.probability_feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
         self.probability_output = nn.Linear(hidden_dim, 1)
+
+    def queries(self, steps: torch.Tensor) -> torch.Tensor:
+        """The decoder's input per (mode, step): [K, T', D]."""
+        if self.seeds == "step_mode":
+            if int(steps.max()) >= self.step_mode_seeds.shape[0]:
+                raise ValueError(f"step {int(steps.max())} is beyond the decoder's seed_steps={self.step_mode_seeds.shape[0]}")
+            return self.step_mode_seeds[steps].transpose(0, 1)  # [K, T', D]
+        return self.mode_seeds[:, None] + self.time_encoding(steps)[None]  # [K, T', D]
 
     def forward(
         self,
@@ -276,34 +330,46 @@ class AutoBotDecoder(nn.Module):
         scene: torch.Tensor,
         scene_mask: torch.Tensor,
         steps: torch.Tensor,
+        anchor: torch.Tensor,
+        ahead: torch.Tensor,
+        per_agent_modes: bool = False,
     ) -> dict[str, torch.Tensor]:
         batch, agents, context_steps, dim = context.shape
-        modes = self.mode_seeds.shape[0]
-        time = self.time_encoding(steps)  # [T', D]
-        steps = time.shape[0]
+        modes = self.num_modes
+        queries = self.queries(steps)  # [K, T', D]
+        num_steps = queries.shape[1]
         # The decoder input depends only on (agent type, mode, step), so the first block's temporal
         # self-attention is computed once per (type present, mode) and gathered: the same numbers
         # for at most (types + 1) * K sequences instead of B * N * K.
         present, row = torch.unique(_type_index(agent_type, self.num_agent_types), return_inverse=True)  # [U], [B, N]
-        seeds = (
-            self.type_embedding(present)[:, None, None]
-            + self.mode_seeds[None, :, None]
-            + time[None, None]
-        )  # [U, K, T', D]
-        first = self.blocks[0].temporal(seeds.view(-1, steps, dim)).view_as(seeds)  # [U, K, T', D]
+        seeds = self.type_embedding(present)[:, None, None] + queries[None]  # [U, K, T', D]
+        first = self.blocks[0].temporal(seeds.reshape(-1, num_steps, dim), causal=self.blocks[0].causal).view_as(seeds)
         x = first[row]  # [B, N, K, T', D]
         context = context.reshape(batch * agents, context_steps, dim)  # [B * N, T_c, D]
         context_mask = context_mask.reshape(batch * agents, context_steps)  # [B * N, T_c]
         for index, block in enumerate(self.blocks):
             x = block(x, context, context_mask, map_features, map_mask, agent_mask, temporal_done=index == 0)
         raw = self.output(x).permute(0, 2, 1, 3, 4)  # [B, K, N, T', 5]
-        loc = raw[..., 0:2] * self.position_scale  # [B, K, N, T', 2], metres
-        scale = F.softplus(raw[..., 2:4]) * self.position_scale + self.min_scale  # [B, K, N, T', 2], metres
+        # offsets and spreads grow with the distance in steps from the anchor's shown cell, so a
+        # cell next to a shown one starts close to it and far horizons may move further
+        reach = (ahead.to(raw.dtype) + 1.0)[:, None, ..., None] * self.step_scale  # [B, 1, N, T', 1], metres
+        loc = anchor[:, None] + raw[..., 0:2] * reach  # [B, K, N, T', 2], metres
+        scale = F.softplus(raw[..., 2:4]) * reach + self.min_scale  # [B, K, N, T', 2], metres
         rho = torch.tanh(raw[..., 4]) * self.max_correlation  # [B, K, N, T']
 
-        queries = self.probability_seeds.expand(batch, modes, dim)  # [B, K, D]
-        queries = self.probability_attention(queries, scene, scene_mask)  # [B, K, D]
-        mode_logits = self.probability_output(self.probability_feed_forward(queries)).squeeze(-1)  # [B, K]
+        memory = batch * agents if per_agent_modes else batch
+        queries = self.probability_seeds.expand(memory, modes, dim)  # [B | B * N, K, D]
+        queries = self.probability_attention(queries, scene, scene_mask)
+        if self.probability_map is not None:
+            if per_agent_modes:
+                features = map_features[:, None].expand(-1, agents, -1, -1).reshape(memory, *map_features.shape[1:])
+                mask = map_mask[:, None].expand(-1, agents, -1).reshape(memory, -1)
+            else:
+                features, mask = map_features, map_mask
+            queries = self.probability_map(queries, features, mask)
+        mode_logits = self.probability_output(self.probability_feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
+        if per_agent_modes:
+            mode_logits = mode_logits.view(batch, agents, modes)  # [B, N, K]
         return {"loc": loc, "scale": scale, "rho": rho, "mode_logits": mode_logits}
 
 
@@ -313,17 +379,23 @@ class AutoBot(nn.Module):
     ``forward(batch)`` reads ``input_states`` [B, N, T, F] (FEATURES order, zero where hidden),
     ``shown`` [B, N, T] bool, ``agent_mask`` [B, N], ``agent_type`` [B, N] (-1 padding),
     ``map_points`` [B, S, P, 2], ``map_valid`` [B, S, P], ``map_type`` [B, S] and returns, for
-    N' = N (joint) or 1 (ego) decoded agents and the T' decoded steps, in scene-frame metres:
+    N' decoded agents and the T' decoded steps, in scene-frame metres (the common output contract):
 
-    * ``loc``   [B, K, N', T', 2]  Gaussian means
+    * ``loc``   [B, K, N', T', 2]  Gaussian means (anchor + learned offset)
     * ``scale`` [B, K, N', T', 2]  standard deviations (> 0)
     * ``rho``   [B, K, N', T']     correlations in (-max_correlation, max_correlation)
-    * ``mode_logits`` [B, K]       unnormalised mode log-probabilities (scene-level for joint)
+    * ``mode_logits`` [B, K]       unnormalised mode log-probabilities (scene-level for joint), or
+                                   [B, N', K] when each agent has its own modes
     * ``steps`` [T'] int64         the decoded step indices
 
-    ``forward(batch, steps)``: ``steps`` [T'] are the step indices to decode (e.g. the future steps
-    for motion prediction); None decodes all T. The decoder's temporal self-attention runs over the
-    decoded steps only (see ``AutoBotDecoder``).
+    ``forward(batch, steps, agents)``: ``steps`` [T'] are the step indices to decode (e.g. the future
+    steps for motion prediction); None decodes all T. ``agents="all"`` decodes every row (pretraining
+    reconstructs every agent); AutoBot-Ego then decodes each row as its own ego, with per-agent modes.
+    ``agents=None``: the backbone's own set (joint: every row; ego: the focal row 0, N' = 1).
+
+    Only shown cells reach the network: positions, headings and sizes of shown cells, the motion
+    between shown cells (``rmp.masking.shown_motion``) and the anchors of the predictions
+    (``rmp.masking.anchor_positions``), so the outputs are a function of the shown cells.
 
     With ``drop_hidden_steps`` (the default) the steps hidden in every cell of the batch are
     removed before the encoder: no attention ever uses a hidden cell as a key (except for itself),
@@ -347,12 +419,19 @@ class AutoBot(nn.Module):
         num_polyline_types: int = len(PolylineType),
         max_steps: int = 256,
         position_scale: float = 10.0,
-        velocity_scale: float = 10.0,
+        displacement_scale: float = 1.0,
         size_scale: float = 5.0,
         min_scale: float = 0.01,
         max_correlation: float = 0.95,
         map_in_every_block: bool = False,
         drop_hidden_steps: bool = True,
+        temporal_layers: int = 2,
+        time_encoding_every_layer: bool = True,
+        decoder_seeds: str = "step_mode",
+        seed_steps: int = 128,
+        causal_decoder: bool = True,
+        probability_attends_map: bool = True,
+        step_scale: float = 0.5,
     ):
         super().__init__()
         self.joint = joint
@@ -360,34 +439,47 @@ class AutoBot(nn.Module):
         self.num_modes = num_modes
         self.encoder = AgentEncoder(
             hidden_dim, num_encoder_blocks, num_heads, feedforward_dim, dropout, num_agent_types, max_steps,
-            position_scale, velocity_scale, size_scale,
+            position_scale, displacement_scale, size_scale, temporal_layers, time_encoding_every_layer,
         )  # fmt: skip
         self.map_encoder = MapEncoder(hidden_dim, feedforward_dim, dropout, num_polyline_types, position_scale)
         self.decoder = AutoBotDecoder(
             hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
-            max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block,
+            max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block, decoder_seeds,
+            seed_steps, causal_decoder, probability_attends_map, step_scale,
         )  # fmt: skip
 
-    def forward(self, batch: Mapping[str, torch.Tensor], steps: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, batch: Mapping[str, torch.Tensor], steps: torch.Tensor | None = None, agents: str | None = None
+    ) -> dict[str, torch.Tensor]:
+        if agents not in (None, "all"):
+            raise ValueError(f"agents must be None (the backbone's own set) or 'all', got {agents!r}")
         input_states, shown, agent_mask, agent_type = _check_inputs(batch)
         num_steps = input_states.shape[2]
         steps = _check_steps(steps, num_steps, input_states.device)  # [T']
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
+        positions = input_states[..., [X, Y]]
+        displacement, known = shown_motion(positions, shown)  # [B, N, T, 2], [B, N, T]
+        anchor, _, ahead = anchor_positions(positions, shown, steps)  # [B, N, T', 2], [B, N], [B, N, T']
         encoded = self.encoded_steps(shown)  # [T_c] or None (all)
         if encoded is not None:
             input_states, shown = input_states[:, :, encoded], shown[:, :, encoded]  # [B, N, T_c, ...]
-        context = self.encoder(input_states, shown, agent_type, agent_mask, encoded)  # [B, N, T_c, D]
+            displacement, known = displacement[:, :, encoded], known[:, :, encoded]
+        context = self.encoder(input_states, displacement, known, shown, agent_type, agent_mask, encoded)  # [B, N, T_c, D]
         map_features, map_mask = self.map_encoder(batch["map_points"], batch["map_valid"], batch["map_type"])
-        batch_size, _, _, dim = context.shape
+        batch_size, num_agents, context_steps, dim = context.shape
+        per_agent = False
         if self.joint:
             decoded = slice(None)
             scene, scene_mask = context.reshape(batch_size, -1, dim), shown.reshape(batch_size, -1)  # [B, N * T, D]
+        elif agents == "all":  # every row decoded as its own ego, each with its own modes
+            decoded, per_agent = slice(None), True
+            scene, scene_mask = context.reshape(-1, context_steps, dim), shown.reshape(-1, context_steps)  # [B * N, T_c, D]
         else:  # the focal agent is row 0 (see rmp.data.loader)
             decoded = slice(0, 1)
             scene, scene_mask = context[:, 0], shown[:, 0]  # [B, T_c, D]
         output = self.decoder(
             context[:, decoded], shown[:, decoded], agent_type[:, decoded], agent_mask[:, decoded],
-            map_features, map_mask, scene, scene_mask, steps,
+            map_features, map_mask, scene, scene_mask, steps, anchor[:, decoded], ahead[:, decoded], per_agent,
         )  # fmt: skip
         output["steps"] = steps
         return output

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 from typing import Callable
 
 from torch import nn
@@ -23,6 +25,29 @@ def create_model(name: str, **config) -> nn.Module:
     if name not in MODELS:
         raise KeyError(f"unknown model {name!r}; registered: {sorted(MODELS)}")
     return MODELS[name](**config)
+
+
+def model_options(name: str) -> set[str]:
+    """The keyword arguments the model registered as ``name`` takes (its ``model.*`` config keys).
+
+    A subclass that forwards ``**config`` to its parent is followed up the class hierarchy.
+    """
+    if name not in MODELS:
+        raise KeyError(f"unknown model {name!r}; registered: {sorted(MODELS)}")
+    builder = MODELS[name]
+    fixed: set[str] = set()
+    if isinstance(builder, functools.partial):
+        fixed = set(builder.keywords)
+        builder = builder.func
+    targets = [klass.__init__ for klass in builder.__mro__ if "__init__" in vars(klass)] if isinstance(builder, type) else [builder]
+    options: set[str] = set()
+    for target in targets:
+        parameters = inspect.signature(target).parameters
+        options |= {key for key, p in parameters.items() if key != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
+        if not any(p.kind == p.VAR_KEYWORD for p in parameters.values()):
+            break
+    # AutoBotJoint / AutoBotEgo fix ``joint`` themselves
+    return options - fixed - ({"joint"} if name.startswith("autobot") else set())
 
 
 def list_models() -> list[str]:

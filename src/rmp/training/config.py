@@ -28,16 +28,8 @@ DEFAULTS: dict[str, Any] = {
         "workers": 2,
         "limit_train": None,
     },
-    "model": {
-        "name": "autobot_joint",
-        "hidden_dim": 128,
-        "num_heads": 16,
-        "num_encoder_blocks": 2,
-        "num_decoder_blocks": 2,
-        "feedforward_dim": 384,
-        "dropout": 0.1,
-        "num_modes": 6,
-    },
+    # the rest of a model's keys are its constructor's (configs/*/MODEL/model.yaml; rmp.models)
+    "model": {"name": "autobot_joint", "num_modes": 6},
     "mask": {
         "task": "pretrain",  # pretrain | motion | conditional | occlusion
         "profile": "pointwise",  # pointwise | patchwise | time
@@ -47,13 +39,17 @@ DEFAULTS: dict[str, Any] = {
         "always_show_ego": False,
         "hide_out_of_view": True,
     },
-    "loss": {"kl_weight": 20.0, "entropy_weight": 40.0, "ade_fde_weight": 1.0},
+    # the rest of the loss keys are its constructor's (rmp.losses; AutoBots' defaults there)
+    "loss": {"name": "autobot"},
     "optim": {
         "lr": 7.5e-4,
         "adam_eps": 1e-4,
         "weight_decay": 0.0,
         "grad_clip": 5.0,
-        "milestones": [5, 10, 15, 20],  # epochs at which the learning rate halves (AutoBots' schedule)
+        "schedule": "cosine",  # cosine (warm-up, then decay over the step or time budget) | multistep | constant
+        "warmup_steps": 100,
+        "min_lr_ratio": 0.01,  # the cosine ends at lr * min_lr_ratio
+        "milestones": [5, 10, 15, 20],  # multistep: epochs at which the learning rate halves (AutoBots' schedule)
         "gamma": 0.5,
     },
     "trainer": {
@@ -120,16 +116,48 @@ def _check(config: DictConfig) -> None:
     if unknown:
         raise ValueError(f"unknown config keys {sorted(unknown)}; known: {sorted(DEFAULTS)}")
     for group, values in DEFAULTS.items():
-        if isinstance(values, dict) and group not in ("model", "trainer"):  # these two pass through to their constructors
+        # model, loss and trainer keys go to constructors: they are checked against those below
+        if isinstance(values, dict) and group not in ("model", "loss", "trainer"):
             extra = set(config[group].keys()) - set(values)
             if extra:
                 raise ValueError(f"unknown keys in '{group}': {sorted(extra)}; known: {sorted(values)}")
+    _check_constructor_keys(config)
     if config.stage not in ("pretrain", "finetune", "scratch"):
         raise ValueError(f"stage must be pretrain, finetune or scratch, got {config.stage!r}")
     if config.stage == "pretrain" and config.mask.task != "pretrain":
         raise ValueError("a pretraining run needs mask.task=pretrain")
     if config.stage != "pretrain" and config.mask.task == "pretrain":
         raise ValueError(f"a {config.stage} run needs a task mask (mask.task=motion|conditional|occlusion)")
+
+
+def _check_constructor_keys(config: DictConfig) -> None:
+    """``model.*`` against the registered model's constructor, ``loss.*`` against the named loss's,
+    ``trainer.*`` against Lightning's ``Trainer``: a misspelt key fails here, before any set-up."""
+    import inspect
+
+    import lightning as L
+
+    from rmp.losses import LOSSES, loss_options
+    from rmp.models.registry import MODELS, model_options
+
+    name = config.model.get("name")
+    if name not in MODELS:
+        raise ValueError(f"unknown model.name {name!r}; registered: {sorted(MODELS)}")
+    allowed = model_options(name) | {"name"}
+    extra = set(config.model.keys()) - allowed
+    if extra:
+        raise ValueError(f"unknown keys in 'model' for {name}: {sorted(extra)}; known: {sorted(allowed)}")
+    loss = config.loss.get("name", "autobot")
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss.name {loss!r}; registered: {sorted(LOSSES)}")
+    allowed = loss_options(loss) | {"name"}
+    extra = set(config.loss.keys()) - allowed
+    if extra:
+        raise ValueError(f"unknown keys in 'loss' for {loss}: {sorted(extra)}; known: {sorted(allowed)}")
+    allowed = set(inspect.signature(L.Trainer.__init__).parameters) - {"self"}
+    extra = set(config.trainer.keys()) - allowed - set(DEFAULTS["trainer"])
+    if extra:
+        raise ValueError(f"unknown keys in 'trainer': {sorted(extra)}; see lightning.Trainer for the valid ones")
 
 
 def to_dict(config: DictConfig) -> dict[str, Any]:

@@ -16,7 +16,10 @@ from torch import nn
 
 from torchmetrics import MetricCollection
 
-from rmp.losses import AutoBotLoss
+import math
+import time
+
+from rmp.losses import create_loss
 from rmp.masking import MaskConfig, Masker
 from rmp.metrics import agent_set, motion_metrics
 from rmp.models.registry import create_model
@@ -47,9 +50,12 @@ class _Stage(L.LightningModule):
         model_cfg = dict(config["model"])
         name = model_cfg.pop("name")
         self.network: nn.Module = create_model(name, **model_cfg)
-        self.is_joint = name.endswith("joint")
+        # scene-level modes over every agent (AutoBot-Joint) or one predicted agent per sample
+        self.is_joint = bool(getattr(self.network, "joint", False))
         self.masker = Masker(_mask_config(config["mask"]), seed=int(config["seed"]), time_step=time_step)
-        self.criterion = AutoBotLoss(**config["loss"])
+        loss_cfg = dict(config["loss"])
+        self.criterion = create_loss(loss_cfg.pop("name", "autobot"), **loss_cfg)
+        self._fit_start: float | None = None
 
     # ------------------------------------------------------------------ steps
     def decode_steps(self) -> torch.Tensor | None:
@@ -59,11 +65,12 @@ class _Stage(L.LightningModule):
             return None
         return torch.arange(self.history_steps, self.history_steps + self.future_steps, device=self.device)
 
+    # the agents the network decodes: every row when pretraining (every agent's hidden cells are
+    # reconstructed, whichever backbone), the backbone's own set for a task
+    decode_agents: str | None = None
+
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        steps = self.decode_steps()
-        if steps is None:
-            return self.network(batch)
-        return self.network(batch, steps=steps)
+        return self.network(batch, steps=self.decode_steps(), agents=self.decode_agents)
 
     @staticmethod
     def _at_steps(values: torch.Tensor, output: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -75,8 +82,10 @@ class _Stage(L.LightningModule):
         # evaluation masks are fixed (epoch 0) so every validation pass sees the same input
         return self.masker(batch, epoch=self.current_epoch if train else 0)
 
-    def _predicted_rows(self, batch: dict[str, torch.Tensor]) -> slice:
-        return slice(None) if self.is_joint else slice(0, 1)
+    @staticmethod
+    def _predicted_rows(batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> slice:
+        """The agent rows the output covers: every row, or the focal row 0 alone (N' = 1)."""
+        return slice(None) if output["loc"].shape[2] == batch["agent_states"].shape[1] else slice(0, 1)
 
     def _loss(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         losses = self.criterion(output, self._at_steps(batch["agent_states"][..., :2], output), self._at_steps(batch["target_mask"], output))
@@ -102,28 +111,76 @@ class _Stage(L.LightningModule):
             (no_decay if param.ndim <= 1 or "norm" in name or "embedding" in name else decay).append(param)
         groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}]
         optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"])
-        milestones = list(optim["milestones"] or [])
-        if not milestones:
+        schedule = optim.get("schedule", "cosine")
+        if schedule == "multistep":
+            milestones = list(optim["milestones"] or [])
+            if not milestones:
+                return optimizer
+            scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=optim["gamma"])
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        if schedule == "constant":
             return optimizer
-        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=optim["gamma"])
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        if schedule != "cosine":
+            raise ValueError(f"optim.schedule must be cosine, multistep or constant, got {schedule!r}")
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._cosine_factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def budget_progress(self) -> float:
+        """How far training is through its budget, in [0, 1]: the larger of the share of steps done
+        (``trainer.max_steps`` or the epochs' batches) and of the wall-clock budget used
+        (``trainer.max_time``), so a schedule fits a time-limited run as well as a step-limited one."""
+        trainer = self._trainer
+        if trainer is None:
+            return 0.0
+        progress = 0.0
+        total = trainer.estimated_stepping_batches
+        if total and math.isfinite(total):
+            progress = trainer.global_step / max(float(total), 1.0)
+        limit = self.config["trainer"].get("max_time")
+        if limit:
+            seconds = _seconds(limit)
+            if self._fit_start is None:
+                self._fit_start = time.monotonic()
+            progress = max(progress, (time.monotonic() - self._fit_start) / max(seconds, 1.0))
+        return min(progress, 1.0)
+
+    def _cosine_factor(self, step: int) -> float:
+        """Linear warm-up over ``optim.warmup_steps``, then a cosine decay to ``optim.min_lr_ratio``."""
+        optim = self.config["optim"]
+        warmup = int(optim.get("warmup_steps", 0) or 0)
+        if step < warmup:
+            return (step + 1) / warmup
+        floor = float(optim.get("min_lr_ratio", 0.01))
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * self.budget_progress()))
+
+    def on_train_start(self) -> None:
+        self._fit_start = time.monotonic()
 
 
 class PretrainModule(_Stage):
     """Random-mask pretraining: K completions of every agent over every step."""
 
+    decode_agents = "all"
+
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         batch = self._masked(batch, train=False)
         output = self(batch)
         losses = self._loss(batch, output)
-        rows = self._predicted_rows(batch)
-        # reconstruction error of the best mode on the hidden cells
-        hidden = batch["agent_valid"][:, rows] & ~batch["shown"][:, rows]
+        rows = self._predicted_rows(batch, output)
+        # reconstruction error of the best mode on the hidden cells of the agents the model sees
+        hidden = batch["agent_valid"][:, rows] & ~batch["shown"][:, rows] & batch["agent_mask"][:, rows, None]
         error = (output["loc"] - batch["agent_states"][:, None, rows, :, :2]).norm(dim=-1)  # [B, K, N, T]
-        per_mode = (error * hidden[:, None]).sum(dim=(2, 3)) / hidden.sum(dim=(1, 2)).clamp(min=1)[:, None]
+        if output["mode_logits"].ndim == 3:  # per-agent modes: the best mode of each agent
+            per_agent = (error * hidden[:, None]).sum(-1) / hidden.sum(-1).clamp(min=1)[:, None]  # [B, K, N]
+            best = per_agent.min(dim=1).values  # [B, N]
+            has = hidden.any(-1)
+            value = (best * has).sum() / has.sum().clamp(min=1)
+        else:
+            per_mode = (error * hidden[:, None]).sum(dim=(2, 3)) / hidden.sum(dim=(1, 2)).clamp(min=1)[:, None]
+            value = per_mode.min(dim=1).values.mean()
         size = batch["agent_states"].shape[0]
         self.log("val/loss", losses["total"], batch_size=size, prog_bar=True, sync_dist=True)
-        self.log("val/hidden_min_ade", per_mode.min(dim=1).values.mean(), batch_size=size, prog_bar=True, sync_dist=True)
+        self.log("val/hidden_min_ade", value, batch_size=size, prog_bar=True, sync_dist=True)
 
 
 class TaskModule(_Stage):
@@ -138,20 +195,21 @@ class TaskModule(_Stage):
         )
         self.test_metrics = self.val_metrics.clone(prefix="test/")
 
-    def evaluation_agents(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """[B, N'] which predicted rows are scored: focal, scored or all agents with a future."""
-        rows = self._predicted_rows(batch)
+    def evaluation_agents(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[B, N'] which predicted rows are scored: focal, scored or all agents with a future, among
+        the agents the model sees (a shown cell) and the samples that count for the task."""
+        rows = self._predicted_rows(batch, output)
         future_valid = batch["agent_valid"][:, rows, self.history_steps :]
-        has_future = future_valid.any(dim=-1)
+        has_future = future_valid.any(dim=-1) & batch["agent_mask"][:, rows]
         which = "focal" if not self.is_joint else self.config["eval"]["agents"]
         agents = agent_set(which, batch["scored"][:, rows], has_future)
-        if self.config["mask"]["task"] == "conditional" and self.is_joint:
+        if self.config["mask"]["task"] == "conditional" and agents.shape[1] > 1:
             ego = batch["ego_index"]
             agents[torch.arange(len(ego)), ego] = False  # the ego's future is given, not predicted
-        return agents
+        return agents & batch["task_sample"][:, None]
 
     def future_outputs(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]):
-        rows = self._predicted_rows(batch)
+        rows = self._predicted_rows(batch, output)
         h = self.history_steps
         steps = output.get("steps")
         if steps is None:
@@ -163,7 +221,7 @@ class TaskModule(_Stage):
         prediction = prediction.float()  # [B, K, N', Tf, 2]
         truth = batch["agent_states"][:, rows, h:, :2]
         valid = batch["agent_valid"][:, rows, h:]
-        probabilities = output["mode_logits"].float().softmax(dim=-1)  # [B, K]
+        probabilities = output["mode_logits"].float().softmax(dim=-1)  # [B, K] or per agent [B, N', K]
         return prediction, probabilities, truth, valid
 
     def _evaluate(self, batch: dict[str, torch.Tensor], metrics, stage: str) -> None:
@@ -171,7 +229,7 @@ class TaskModule(_Stage):
         output = self(batch)
         losses = self._loss(batch, output)
         prediction, probabilities, truth, valid = self.future_outputs(batch, output)
-        agents = self.evaluation_agents(batch)
+        agents = self.evaluation_agents(batch, output)
         metrics.update(prediction, probabilities, truth, valid, agents)
         size = batch["agent_states"].shape[0]
         self.log(f"{stage}/loss", losses["total"], batch_size=size, sync_dist=True)
@@ -187,14 +245,14 @@ class TaskModule(_Stage):
         batch = self._masked(batch, train=False)
         output = self(batch)
         prediction, probabilities, truth, valid = self.future_outputs(batch, output)
-        rows = self._predicted_rows(batch)
+        rows = self._predicted_rows(batch, output)
         result = {
             "prediction": prediction,
             "probabilities": probabilities,
             "truth": truth,
             "valid": valid,
-            "agents": self.evaluation_agents(batch),
-            "has_future": valid.any(dim=-1),
+            "agents": self.evaluation_agents(batch, output),
+            "has_future": valid.any(dim=-1) & batch["agent_mask"][:, rows] & batch["task_sample"][:, None],
             "frame": batch["frame"],
             "index": batch["index"],
         }
@@ -202,6 +260,17 @@ class TaskModule(_Stage):
             history = batch["visibility"][:, rows, : self.history_steps]
             result["occluded_in_history"] = (history == int(Visibility.OCCLUDED)).any(dim=-1)
         return result
+
+
+def _seconds(limit: str | int | float) -> float:
+    """A Lightning ``max_time`` ("DD:HH:MM:SS", or seconds) in seconds."""
+    if isinstance(limit, (int, float)):
+        return float(limit)
+    parts = [float(part) for part in str(limit).split(":")]
+    seconds = 0.0
+    for part, unit in zip(reversed(parts), (1, 60, 3600, 86400)):
+        seconds += part * unit
+    return seconds
 
 
 STAGES = {"pretrain": PretrainModule, "finetune": TaskModule, "scratch": TaskModule}

@@ -99,17 +99,21 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
+        """``causal``: position i attends to positions <= i only (the decoder's temporal attention)."""
         batch, length, dim = x.shape
         group = self.pack_length // length if self.pack_length else 1
         group = max(1, min(group, batch))
         if group > 1:
-            return self._packed(x, key_mask, group)
+            return self._packed(x, key_mask, group, causal)
         mask = None if key_mask is None else self_attention_mask(key_mask)  # [B, L, L]
+        if causal:
+            lower = torch.ones(length, length, dtype=torch.bool, device=x.device).tril()[None]  # [1, L, L]
+            mask = lower if mask is None else mask & lower
         q, k, v = self.qkv(x).chunk(3, dim=-1)  # 3 x [B, L, D]
         return self.out(attend(q, k, v, self.num_heads, mask))  # [B, L, D]
 
-    def _packed(self, x: torch.Tensor, key_mask: torch.Tensor | None, group: int) -> torch.Tensor:
+    def _packed(self, x: torch.Tensor, key_mask: torch.Tensor | None, group: int, causal: bool = False) -> torch.Tensor:
         batch, length, dim = x.shape
         padded = -batch % group
         if padded:
@@ -120,6 +124,9 @@ class SelfAttention(nn.Module):
         x = x.reshape(packs, group * length, dim)  # [B / G, G * L, D]
         block = torch.arange(group * length, device=x.device) // length  # [G * L], the sequence of each slot
         mask = block[:, None] == block[None, :]  # [G * L, G * L], block-diagonal (includes the diagonal)
+        if causal:
+            slot = torch.arange(group * length, device=x.device) % length
+            mask = mask & (slot[:, None] >= slot[None, :])
         if key_mask is None:
             mask = mask[None]  # [1, G * L, G * L]
         else:

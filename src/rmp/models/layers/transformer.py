@@ -24,8 +24,8 @@ class SelfAttentionLayer(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
-        return self.norm(x + self.dropout(self.attention(x, key_mask)))  # [B, L, D]
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
+        return self.norm(x + self.dropout(self.attention(x, key_mask, causal)))  # [B, L, D]
 
 
 class CrossAttentionLayer(nn.Module):

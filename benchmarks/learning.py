@@ -1,0 +1,128 @@
+"""Does a model learn? Train from scratch for a wall-clock budget, then read it against constant velocity.
+
+Trains one backbone for motion prediction on the SUMO benchmark (or any cache root), evaluates it on
+the test split with the Argoverse convention, scores constant velocity on the same agents, and
+prints the ratios the project asks of a model that learns (minFDE_6 <= 0.5 x CV, minADE_6 <= 0.7 x
+CV, MR_6 below CV's, brier-minFDE_6 below CV's FDE), the best mode's error at future steps 1, 5, 10
+and 30 and the mean predicted probability of the best mode.
+
+    rmp data sumo data/sumo
+    python benchmarks/learning.py --model autobot_ego --minutes 20 --out reports/learning/ego.json
+    python benchmarks/learning.py --model autobot_joint --minutes 20 --out reports/learning/joint.json
+
+``--preset cpu`` (default) merges ``configs/presets/cpu.yaml`` (the CPU-scale network); ``--preset
+paper`` trains the paper-size network. Extra ``key=value`` overrides go to the training config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import torch
+
+from rmp.baselines import evaluate_constant_velocity
+from rmp.data.loader import ScenarioDataset
+from rmp.training.checkpoints import load_module
+from rmp.training.commands import collect_predictions, evaluate_checkpoint, fit, format_table
+from rmp.training.config import load_config, to_dict
+from rmp.training.modules import build_metrics
+
+REPORT_STEPS = (1, 5, 10, 30)
+
+
+def minutes_to_max_time(minutes: float) -> str:
+    seconds = max(int(round(minutes * 60)), 1)
+    return f"00:{seconds // 3600:02d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def horizon_errors(checkpoint: str, data: Path, split: str = "test") -> dict[str, float]:
+    """Best mode (by endpoint error) per scored agent: its error at chosen future steps, and its probability."""
+    module = load_module(checkpoint)
+    module.eval()
+    config = module.config
+    dataset = ScenarioDataset(data / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    out = collect_predictions(module, dataset, batch_size=64)
+    prediction, truth, valid = out["prediction"], out["truth"], out["valid"]  # [B, K, N, T, 2], [B, N, T, 2], [B, N, T]
+    probabilities = out["probabilities"]
+    if probabilities.ndim == 2:
+        probabilities = probabilities[:, None].expand(-1, prediction.shape[2], -1)  # [B, N, K]
+    if truth.shape[1] != prediction.shape[2]:
+        truth, valid = truth[:, :1], valid[:, :1]
+    agents = out["agents"]
+    distance = (prediction - truth[:, None]).norm(dim=-1)  # [B, K, N, T]
+    steps = torch.arange(valid.shape[-1])
+    last = torch.where(valid, steps, -1).amax(-1).clamp(min=0)  # [B, N]
+    endpoint = distance.gather(-1, last[:, None, :, None].expand(-1, distance.shape[1], -1, 1)).squeeze(-1)  # [B, K, N]
+    best = endpoint.argmin(dim=1)  # [B, N]
+    best_distance = distance.gather(1, best[:, None, :, None].expand(-1, 1, -1, distance.shape[-1])).squeeze(1)  # [B, N, T]
+    result: dict[str, float] = {}
+    for step in REPORT_STEPS:
+        if step > valid.shape[-1]:
+            continue
+        cells = agents & valid[..., step - 1]
+        result[f"best_mode_error_step_{step}"] = float(best_distance[..., step - 1][cells].mean())
+    result["best_mode_probability"] = float(probabilities.gather(-1, best[..., None]).squeeze(-1)[agents].mean())
+    result["uniform_probability"] = 1.0 / prediction.shape[1]
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("data/sumo"))
+    parser.add_argument("--model", default="autobot_ego")
+    parser.add_argument("--minutes", type=float, default=20.0)
+    parser.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--run-dir", type=Path, default=None, help="default: a temporary folder")
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+
+    files = [f"sumo/{args.model}/scratch.yaml"] + (["presets/cpu.yaml"] if args.preset == "cpu" else [])
+    run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="rmp-learning-"))
+    overrides = [
+        f"data.root={args.data}", f"run_dir={run_dir}", f"seed={args.seed}", f"trainer.max_time={minutes_to_max_time(args.minutes)}",
+        "trainer.val_check_interval=200", "trainer.check_val_every_n_epoch=null", "trainer.limit_val_batches=10",
+        "trainer.enable_progress_bar=false",
+    ] + list(args.overrides)
+    config = load_config(files, overrides)
+    summary = fit(config)
+    # the last state: a time-budgeted cosine run ends at its lowest learning rate
+    results = evaluate_checkpoint(summary["last"], args.data, "test")
+    config_dict = to_dict(config)
+    dataset = ScenarioDataset(args.data / "test", config_dict["data"]["max_agents"], config_dict["data"]["max_polylines"])
+    joint = bool(results["model"].endswith("joint"))
+    cv_metrics = build_metrics(1, "argoverse", joint, 2.0)
+    cv = evaluate_constant_velocity(dataset, cv_metrics, "focal" if not joint else config_dict["eval"]["agents"])
+    model = results["metrics"]
+    horizon = horizon_errors(summary["last"], args.data)
+    prefix = "joint_" if joint else ""
+    ratios = {
+        "min_fde_over_cv": model[f"{prefix}min_fde"] / cv[f"{prefix}min_fde"],
+        "min_ade_over_cv": model[f"{prefix}min_ade"] / cv[f"{prefix}min_ade"],
+        "mr_minus_cv": model["mr"] - cv["mr"],
+        "brier_min_fde_minus_cv_fde": model["brier_min_fde"] - cv["min_fde"],
+    }
+    passed = {
+        "min_fde": ratios["min_fde_over_cv"] <= 0.5,
+        "min_ade": ratios["min_ade_over_cv"] <= 0.7,
+        "mr": ratios["mr_minus_cv"] < 0,
+        "brier": ratios["brier_min_fde_minus_cv_fde"] < 0,
+    }
+    keys = [k for k in ("min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents") if k in model]
+    print(f"{args.model} ({args.preset}), {summary['steps']} steps in {summary['train_seconds'] / 60:.1f} min, test split of {args.data}")
+    print(format_table({args.model: model, "constant velocity (K=1)": cv}, keys))
+    print(json.dumps({"ratios": ratios, "passed": passed, "horizon": horizon}, indent=2))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        report = {"model": args.model, "preset": args.preset, "seed": args.seed, "minutes": args.minutes, "train": summary,
+                  "metrics": model, "constant_velocity": cv, "ratios": ratios, "passed": passed, "horizon": horizon,
+                  "config": config_dict}
+        args.out.write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
