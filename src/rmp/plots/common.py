@@ -6,8 +6,11 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import textwrap  # noqa: E402
+
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from rmp.scenario import HEADING, LENGTH, WIDTH, X, Y, AgentType, PolylineType  # noqa: E402
@@ -26,6 +29,12 @@ AGENT_COLOR = {
 }
 EGO_COLOR = "#d62728"
 FOCAL_COLOR = "#ff7f0e"
+MAP_LABEL = {
+    PolylineType.LANE_CENTERLINE: "lane centreline",
+    PolylineType.LANE_BOUNDARY: "lane boundary",
+    PolylineType.ROAD_EDGE: "road edge",
+    PolylineType.CROSSWALK: "crosswalk",
+}
 
 
 def draw_map(ax, map_points: np.ndarray, map_valid: np.ndarray, map_type: np.ndarray) -> None:
@@ -47,12 +56,34 @@ def draw_box(ax, state: np.ndarray, color: str, alpha: float = 0.8, zorder: int 
     ax.add_patch(Polygon(box_corners(state), closed=True, facecolor=color, edgecolor="black", lw=0.5, alpha=alpha, zorder=zorder, **kwargs))
 
 
+def map_legend_handles(map_type: np.ndarray) -> list[Line2D]:
+    """Legend entries for the map line types present in ``map_type`` [S]."""
+    present = {int(k) for k in np.asarray(map_type).reshape(-1) if k >= 0}
+    return [Line2D([], [], label=MAP_LABEL[kind], **MAP_STYLE[kind]) for kind in PolylineType if int(kind) in present]
+
+
+def outside_legend(ax, handles: list) -> None:
+    """The legend beside the axes (right), so it never hides the agents or their futures."""
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=7, frameon=False)
+
+
+def wrap_title(*parts: str, width: int = 70) -> str:
+    """A title whose parts (e.g. a 76-character scenario id) each wrap at ``width`` characters."""
+    return "\n".join(textwrap.fill(str(part), width, break_long_words=True) for part in parts if part)
+
+
+def check_index(index: int, count: int, where: str) -> int:
+    """``index`` if it names one of ``count`` rows, else a ``ValueError`` naming the valid range."""
+    if not -count <= index < count:
+        raise ValueError(f"{where}: --index {index} out of range; it holds {count} scenarios (0..{count - 1})")
+    return index % count
+
+
 def finish(fig, ax, out, title: str | None = None) -> None:
     ax.set_aspect("equal")
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out, dpi=150)
+    fig.savefig(out, dpi=150, bbox_inches="tight")  # keeps the title and the outside legend whole
     plt.close(fig)
 
 

@@ -7,6 +7,7 @@ how the predictions react to the ego's plan.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -15,7 +16,18 @@ import torch
 from matplotlib.lines import Line2D
 
 from rmp.data.loader import ScenarioDataset
-from rmp.plots.common import EGO_COLOR, FOCAL_COLOR, draw_box, draw_map, finish, view_limits
+from rmp.plots.common import (
+    EGO_COLOR,
+    FOCAL_COLOR,
+    check_index,
+    draw_box,
+    draw_map,
+    finish,
+    map_legend_handles,
+    outside_legend,
+    view_limits,
+    wrap_title,
+)
 from rmp.scenario import X, Y, last_observed
 
 
@@ -29,8 +41,17 @@ def predict_scene(module, dataset: ScenarioDataset, index: int) -> dict[str, np.
         "batch": {k: v[0].numpy() for k, v in batch.items()},
         "prediction": prediction[0].numpy(),  # [K, N', Tf, 2]
         "probabilities": probabilities[0].numpy(),  # [K]
-        "agents": module.evaluation_agents(batch)[0].numpy(),
+        "agents": _evaluation_agents(module, batch, output)[0].numpy(),
     }
+
+
+def _evaluation_agents(module, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The module's scored rows; newer modules also read the model output (which rows it predicted)."""
+    import inspect
+
+    if len(inspect.signature(module.evaluation_agents).parameters) >= 2:
+        return module.evaluation_agents(batch, output)
+    return module.evaluation_agents(batch)
 
 
 def draw_predictions(ax, result: dict, history_steps: int, conditional: bool, max_agents: int = 8) -> None:
@@ -65,9 +86,11 @@ def plot_predictions(checkpoint: Path, data_root: Path, split: str, index: int, 
     module = load_module(checkpoint).eval()
     config = module.config
     dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    index = check_index(index, len(dataset), str(dataset.cache.path))
     result = predict_scene(module, dataset, index)
+    scenario_id = str(dataset.cache[index]["scenario_id"])
     conditional = config["mask"]["task"] == "conditional"
-    fig, ax = plt.subplots(figsize=(7, 7))
+    fig, ax = plt.subplots(figsize=(8.5, 7))
     draw_predictions(ax, result, module.history_steps, conditional)
     agents = np.flatnonzero(result["agents"])
     xy = result["prediction"][:, agents].reshape(-1, 2)
@@ -81,9 +104,14 @@ def plot_predictions(checkpoint: Path, data_root: Path, split: str, index: int, 
         Line2D([], [], color=EGO_COLOR, lw=4, label="ego" + (" (future given)" if conditional else "")),
         Line2D([], [], color=FOCAL_COLOR, lw=4, label="predicted agents"),
     ]
-    ax.legend(handles=handles, loc="upper right", fontsize=7)
+    outside_legend(ax, handles + map_legend_handles(batch["map_type"]))
+    ax.set_xlabel("x (m, scene frame: focal agent at the origin, heading +x)")
+    ax.set_ylabel("y (m)")
     stage = config["stage"]
-    finish(fig, ax, out, f"{config['model']['name']} ({stage}, task {config['mask']['task']}), {split} #{index}")
+    title = wrap_title(f"{split} #{index}: {scenario_id}",
+                       f"{config['model']['name']} ({stage}, task {config['mask']['task']}), "
+                       f"{module.future_steps} future steps")
+    finish(fig, ax, out, title)
     return out
 
 
@@ -96,7 +124,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rmp.data.cache import CacheError
+
     out = args.out or Path(f"predictions_{args.index}.png")
-    plot_predictions(args.checkpoint, args.data, args.split, args.index, out)
+    try:
+        plot_predictions(args.checkpoint, args.data, args.split, args.index, out)
+    except (CacheError, ValueError, OSError) as error:
+        print(f"rmp plot predictions: {error}", file=sys.stderr)
+        return 2
     print(f"wrote {out}")
     return 0

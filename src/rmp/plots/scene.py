@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -10,7 +11,19 @@ import numpy as np
 from matplotlib.lines import Line2D
 
 from rmp.data.cache import ScenarioCache
-from rmp.plots.common import AGENT_COLOR, EGO_COLOR, FOCAL_COLOR, draw_box, draw_map, finish, view_limits
+from rmp.plots.common import (
+    AGENT_COLOR,
+    EGO_COLOR,
+    FOCAL_COLOR,
+    check_index,
+    draw_box,
+    draw_map,
+    finish,
+    map_legend_handles,
+    outside_legend,
+    view_limits,
+    wrap_title,
+)
 from rmp.scenario import AgentType, Scenario, X, Y, last_observed
 
 
@@ -34,25 +47,35 @@ def draw_scene(ax, scenario: Scenario, show_future: bool = True) -> None:
 
 
 def plot_scene(cache_path: Path, index: int, out: Path) -> Path:
+    """Draw cache row ``index`` into ``out`` (PNG); ``ValueError`` for a row the cache does not hold."""
     cache = ScenarioCache(cache_path)
-    scenario = cache.scenario(index)
-    fig, ax = plt.subplots(figsize=(7, 7))
+    index = check_index(index, len(cache), str(cache.path))
+    fig, ax = scene_figure(cache.scenario(index), index)
+    finish(fig, ax, out, ax.get_title())
+    return out
+
+
+def scene_figure(scenario: Scenario, index: int | None = None):
+    """(figure, axes) of one scenario: map, tracks, boxes, a legend beside the axes, a wrapped title."""
+    fig, ax = plt.subplots(figsize=(8.5, 7))
     draw_scene(ax, scenario)
     xy = scenario.states[..., [X, Y]][scenario.valid]
     view_limits(ax, xy)
+    present = {int(k) for k in scenario.agent_type[scenario.valid.any(axis=1)] if k >= 0}
     handles = [
         Line2D([], [], color="k", ls="-", label="history"),
         Line2D([], [], color="k", ls=":", label="future"),
         Line2D([], [], color=EGO_COLOR, lw=4, label="ego"),
         Line2D([], [], color=FOCAL_COLOR, lw=4, label="focal"),
-    ] + [Line2D([], [], color=c, lw=4, label=k.name.lower()) for k, c in AGENT_COLOR.items()]
-    ax.legend(handles=handles, loc="upper right", fontsize=7)
-    ax.set_xlabel("x (m, scene frame)")
+    ] + [Line2D([], [], color=c, lw=4, label=k.name.lower()) for k, c in AGENT_COLOR.items() if int(k) in present]
+    outside_legend(ax, handles + map_legend_handles(scenario.map_type))
+    ax.set_xlabel("x (m, scene frame: focal agent at the origin, heading +x)")
     ax.set_ylabel("y (m)")
-    title = f"{scenario.source} {scenario.scenario_id} ({np.count_nonzero(scenario.valid.any(1))} agents, " \
-        f"{scenario.history_steps}+{scenario.future_steps} steps at {scenario.time_step} s)"
-    finish(fig, ax, out, title)
-    return out
+    title = wrap_title(f"{scenario.source}{'' if index is None else f' #{index}'}: {scenario.scenario_id}",
+                       f"{np.count_nonzero(scenario.valid.any(1))} agents, "
+                       f"{scenario.history_steps} + {scenario.future_steps} steps at {scenario.time_step} s")
+    ax.set_title(title, fontsize=9)
+    return fig, ax
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,7 +85,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rmp.data.cache import CacheError
+
     out = args.out or Path(f"scene_{args.index}.png")
-    plot_scene(args.path, args.index, out)
+    try:
+        plot_scene(args.path, args.index, out)
+    except (CacheError, ValueError, OSError) as error:
+        print(f"rmp plot scene: {error}", file=sys.stderr)
+        return 2
     print(f"wrote {out}")
     return 0
