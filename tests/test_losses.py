@@ -28,9 +28,15 @@ def _tiny_case() -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     return prediction, target, torch.ones(1, 1, 2, dtype=torch.bool)
 
 
-def test_loss_matches_hand_computation() -> None:
+def _gaussian_entropy(sx: float, sy: float, rho: float) -> float:
+    return 1 + math.log(2 * math.pi) + math.log(sx) + math.log(sy) + 0.5 * math.log(1 - rho * rho)
+
+
+def test_loss_matches_the_reference_formula() -> None:
+    """The released AutoBots objective: posterior-weighted NLL + 20 KL + 40 max_k summed Gaussian
+    entropy + 100 min_k (ADE + FDE)."""
     prediction, target, mask = _tiny_case()
-    terms = AutoBotLoss(kl_weight=20.0, entropy_weight=40.0, ade_fde_weight=1.0)(prediction, target, mask)
+    terms = AutoBotLoss()(prediction, target, mask)
 
     mode_nll = [
         _nll(1, 0, 1, 0, 1, 1, 0.0) + _nll(2, 1, 2, 0, 1, 2, 0.5),
@@ -41,10 +47,13 @@ def test_loss_matches_hand_computation() -> None:
     posterior = [u / sum(unnormalised) for u in unnormalised]
     nll = sum(q * n for q, n in zip(posterior, mode_nll))
     kl = sum(q * math.log(q / p) for q, p in zip(posterior, prior))
-    entropy = -sum(p * math.log(p) for p in prior)
+    entropy = max(
+        _gaussian_entropy(1, 1, 0.0) + _gaussian_entropy(1, 2, 0.5),
+        _gaussian_entropy(2, 1, 0.0) + _gaussian_entropy(1, 1, 0.0),
+    )
     # mode 0 errors (0, 1): ADE 0.5 + FDE 1; mode 1 errors (1, 0): ADE 0.5 + FDE 0
     ade_fde = min(0.5 + 1.0, 0.5 + 0.0)
-    total = nll + 20 * kl - 40 * entropy + ade_fde
+    total = nll + 20 * kl + 40 * entropy + 100 * ade_fde
 
     for name, expected in [("nll", nll), ("kl", kl), ("entropy", entropy), ("ade_fde", ade_fde), ("total", total)]:
         assert terms[name].item() == pytest.approx(expected, rel=1e-5, abs=1e-6), name
@@ -52,15 +61,47 @@ def test_loss_matches_hand_computation() -> None:
     assert not terms["posterior"].requires_grad
 
 
-def test_gaussian_entropy_variant() -> None:
+def test_joint_nll_averages_over_the_agents_active_at_each_step() -> None:
+    """Joint: per step, the NLL summed over the agents with a target there, divided by their count."""
+    loc = torch.zeros(1, 1, 2, 2, 2)  # one mode, two agents, two steps
+    scale = torch.ones(1, 1, 2, 2, 2)
+    rho = torch.zeros(1, 1, 2, 2)
+    prediction = {"loc": loc, "scale": scale, "rho": rho, "mode_logits": torch.zeros(1, 1)}
+    target = torch.tensor([[[[1.0, 0.0], [0.0, 2.0]], [[3.0, 0.0], [9.0, 9.0]]]])  # [1, 2, 2, 2]
+    mask = torch.tensor([[[True, True], [True, False]]])  # agent 1 has no target at step 1
+    terms = AutoBotLoss()(prediction, target, mask)
+    step0 = (_nll(1, 0, 0, 0, 1, 1, 0) + _nll(3, 0, 0, 0, 1, 1, 0)) / 2
+    step1 = _nll(0, 2, 0, 0, 1, 1, 0) / 1
+    assert terms["nll"].item() == pytest.approx(step0 + step1, rel=1e-6)
+    summed = AutoBotLoss(agent_reduction="sum")(prediction, target, mask)
+    assert summed["nll"].item() == pytest.approx(_nll(1, 0, 0, 0, 1, 1, 0) + _nll(3, 0, 0, 0, 1, 1, 0) + _nll(0, 2, 0, 0, 1, 1, 0), rel=1e-6)
+    # entropy: per agent summed over its target steps, averaged over agents, max over modes
+    assert terms["entropy"].item() == pytest.approx((2 * _gaussian_entropy(1, 1, 0) + _gaussian_entropy(1, 1, 0)) / 2, rel=1e-6)
+    # ADE + FDE per agent, averaged over agents: agent 0 (1 + 2) / 2 + 2, agent 1: 3 + 3
+    assert terms["ade_fde"].item() == pytest.approx(((1.5 + 2.0) + (3.0 + 3.0)) / 2, rel=1e-6)
+
+
+def test_laplace_likelihood_and_per_agent_modes() -> None:
     prediction, target, mask = _tiny_case()
-    terms = AutoBotLoss(entropy_target="gaussians")(prediction, target, mask)
-    # per mode: sum over the two cells of 1 + log(2 pi) + log sx + log sy + 0.5 log(1 - rho^2)
-    base = 1 + math.log(2 * math.pi)
-    mode0 = 2 * base + math.log(2.0) + 0.5 * math.log(0.75)
-    mode1 = 2 * base + math.log(2.0)
-    assert terms["entropy"].item() == pytest.approx(max(mode0, mode1), rel=1e-6)
-    expected = terms["nll"] + 20 * terms["kl"] + 40 * terms["entropy"] + terms["ade_fde"]
+    laplace = AutoBotLoss(likelihood="laplace")(prediction, target, mask)
+    mode0 = (math.log(2) + 0) + (math.log(2) + 0) + (math.log(2) + 0) + (math.log(4) + 0.5)
+    mode1 = (math.log(4) + 0.5) + math.log(2) + math.log(2) + math.log(2)
+    prior = [0.25, 0.75]
+    unnormalised = [p * math.exp(-n) for p, n in zip(prior, (mode0, mode1))]
+    posterior = [u / sum(unnormalised) for u in unnormalised]
+    assert laplace["nll"].item() == pytest.approx(posterior[0] * mode0 + posterior[1] * mode1, rel=1e-5)
+    # per-agent modes ([B, N, K]) are scored as one sample per agent
+    per_agent = {**prediction, "mode_logits": prediction["mode_logits"][:, None]}
+    folded = AutoBotLoss()(per_agent, target, mask)
+    assert folded["total"].item() == pytest.approx(AutoBotLoss()(prediction, target, mask)["total"].item(), rel=1e-6)
+
+
+def test_prior_entropy_variant() -> None:
+    prediction, target, mask = _tiny_case()
+    terms = AutoBotLoss(entropy_target="modes", ade_fde_weight=1.0)(prediction, target, mask)
+    entropy = -(0.25 * math.log(0.25) + 0.75 * math.log(0.75))
+    assert terms["entropy"].item() == pytest.approx(entropy, rel=1e-6)
+    expected = terms["nll"] + 20 * terms["kl"] - 40 * terms["entropy"] + terms["ade_fde"]
     assert terms["total"].item() == pytest.approx(expected.item(), rel=1e-6)
 
 

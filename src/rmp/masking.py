@@ -38,6 +38,23 @@ Task masks (no randomness):
   flag lets an experiment separate "behind an obstacle" from "beyond sensor range".
   ``UNKNOWN`` (unlabelled) cells are left shown.
 
+The rule: nothing hidden or future reaches the model. A *shown* cell is a valid history cell that
+the task shows (and, for pretraining, that the profile did not hide; future cells the task shows,
+such as the ego's plan, count too). The model's inputs, the scene frame, the anchor of its
+predictions and the set of agents it attends to are functions of the shown cells only:
+
+* ``Masker`` zeroes every cell not shown (``apply_mask``), moves the batch into the frame of a shown
+  cell (``scene_anchor_cell``: the focal agent's last shown history cell; ``reframe``) and sets
+  ``agent_mask`` to "has a shown cell", so agents seen only in the future, or hidden for their whole
+  history, do not exist for the model;
+* velocity-like inputs are the displacement between shown cells (``shown_motion``), never a stored
+  velocity channel, which would give a hidden predecessor as x_t - v_t dt;
+* predictions are anchored on shown cells (``anchor_positions``: the nearest shown cell at or before
+  each step, else the nearest after it, extrapolated with its shown displacement).
+
+``tests/test_leakage.py`` enforces it for every backbone, task and pretraining profile: scrambling
+every cell that is not shown leaves the outputs unchanged.
+
 Reproducibility. Random masks come from a counter-based hash (splitmix64 finaliser in vectorised
 int64 torch ops) of ``(seed, epoch, sample index, agent row, step)``, never from a stateful
 generator. The mask of a sample therefore depends only on the seed, its row in the cache

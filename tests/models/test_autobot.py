@@ -271,3 +271,26 @@ def test_bad_steps_raise(steps: torch.Tensor) -> None:
     model = create_model("autobot_joint", **TINY)
     with pytest.raises(ValueError, match="steps"):
         model(make_batch(1, 2, 4, 5), steps=steps)
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+def test_untrained_model_predicts_the_anchor(name: str) -> None:
+    """Motion input: the anchor of every future step is the constant-velocity extrapolation of the
+    last two shown cells, and an untrained network outputs exactly that in every mode."""
+    torch.manual_seed(0)
+    model = create_model(name, **TINY).eval()
+    history, future = 5, 6
+    batch = _motion_batch(history_steps=history, future_steps=future)
+    batch["shown"][:, :, : history - 2] = False  # only the last two history cells: the velocity is theirs
+    batch["input_states"] = batch["input_states"] * batch["shown"][..., None]
+    steps = torch.arange(history, history + future)
+    with torch.no_grad():
+        output = model(batch, steps=steps)
+    xy = batch["agent_states"][..., :2]
+    velocity = xy[:, :, history - 1] - xy[:, :, history - 2]  # [B, N, 2] per step
+    ahead = torch.arange(1, future + 1, dtype=torch.float32)
+    expected = xy[:, :, history - 1, None] + velocity[:, :, None] * ahead[None, None, :, None]  # [B, N, Tf, 2]
+    rows = slice(None) if name == "autobot_joint" else slice(0, 1)
+    both = batch["shown"][:, rows, history - 2] & batch["shown"][:, rows, history - 1]
+    for mode in range(output["loc"].shape[1]):
+        torch.testing.assert_close(output["loc"][:, mode][both], expected[:, rows][both], atol=1e-5, rtol=0)

@@ -21,3 +21,27 @@ def test_dataset_groups_override_the_shared_model_config():
     assert nuscenes.data.root == "data/nuscenes"
     interaction = load_config(["interaction/autobot_joint/finetune.yaml"])
     assert interaction.eval.agents == "scored" and interaction.model.hidden_dim == 128
+
+
+def test_every_model_and_loss_option_is_accepted_and_a_misspelt_one_is_named():
+    from rmp.losses import loss_options
+    from rmp.models.registry import model_options
+
+    defaults = {"kl_weight": 1.0, "entropy_weight": 2.0, "ade_fde_weight": 3.0, "entropy_target": "modes",
+                "likelihood": "laplace", "agent_reduction": "sum", "reduction": "mean"}
+    assert set(defaults) == loss_options("autobot")
+    config = load_config(["sumo/autobot_joint/scratch.yaml"], [f"loss.{k}={v}" for k, v in defaults.items()])
+    assert config.loss.likelihood == "laplace" and config.loss.ade_fde_weight == 3.0
+    model_values = {"temporal_layers": 1, "time_encoding_every_layer": False, "decoder_seeds": "mode_sinusoid", "seed_steps": 64,
+                    "causal_decoder": False, "probability_attends_map": False, "step_scale": 0.3, "map_in_every_block": True}
+    assert set(model_values) <= model_options("autobot_joint")
+    config = load_config(["sumo/autobot_joint/scratch.yaml"], [f"model.{k}={v}" for k, v in model_values.items()])
+    assert config.model.decoder_seeds == "mode_sinusoid"
+    with pytest.raises(ValueError, match=r"unknown keys in 'loss'.*kl_wieght.*known: .*kl_weight"):
+        load_config(["sumo/autobot_joint/scratch.yaml"], ["loss.kl_wieght=3"])
+    with pytest.raises(ValueError, match=r"unknown keys in 'model'.*temporal_layer\b.*known: .*temporal_layers"):
+        load_config(["sumo/autobot_joint/scratch.yaml"], ["model.temporal_layer=3"])
+    with pytest.raises(ValueError, match="unknown model.name 'bogus'"):
+        load_config(["sumo/autobot_joint/scratch.yaml"], ["model.name=bogus"])
+    with pytest.raises(ValueError, match="unknown keys in 'trainer'"):
+        load_config(["sumo/autobot_joint/scratch.yaml"], ["trainer.max_epoch=3"])

@@ -4,7 +4,8 @@
 2. pretrain AutoBot-Ego (or ``--model autobot_joint``) with 75 % pointwise random masks over history
    and future;
 3. fine-tune the pretrained encoder for motion prediction;
-4. train the same model on the same task from scratch, for the same time as the fine-tuning;
+4. train the same model on the same task from scratch, for the time of pretraining + fine-tuning
+   together (equal compute);
 5. evaluate both on the test split, print the comparison and write a report folder.
 """
 
@@ -22,21 +23,17 @@ from rmp.training.config import load_config, to_dict
 
 log = logging.getLogger(__name__)
 
-# Model sizes and schedules that learn something within the demo's minutes on 2 cores. AutoBot-Ego
-# (the focal agent, as the RMP paper runs it on Argoverse and nuScenes) is paper size; AutoBot-Joint,
-# which decodes every agent, is made smaller.
+# The CPU-scale preset (configs/presets/cpu.yaml: d = 64, 4 heads, 8 agents, 64 polylines) learns
+# within the demo's minutes on 2 cores; the paper-size networks need hours there.
 DEMO_COMMON = [
-    "data.max_agents=8", "data.max_polylines=64", "data.batch_size=32", "data.eval_batch_size=64",
-    "optim.lr=1e-3", "optim.milestones=[]", "trainer.max_epochs=1000", "trainer.log_every_n_steps=10",
+    "data.batch_size=32", "data.eval_batch_size=64", "trainer.log_every_n_steps=10",
     "trainer.val_check_interval=100", "trainer.check_val_every_n_epoch=null", "trainer.limit_val_batches=5",
 ]
-DEMO_MODEL = {
-    "autobot_ego": [],
-    "autobot_joint": ["model.hidden_dim=64", "model.num_heads=4", "model.feedforward_dim=192"],
-}
+DEMO_MODELS = ("autobot_ego", "autobot_joint")
 PRESETS = {
-    # name: (train, val, test windows, pretrain minutes, fine-tune minutes, SUMO networks)
-    "default": (6000, 600, 1000, 3.5, 2.25, None),  # None: every network of rmp.data.sumo.NETWORKS
+    # name: (train, val, test windows, pretrain minutes, fine-tune minutes, SUMO networks); the
+    # scratch baseline trains for pretrain + fine-tune minutes: the same compute as RMP
+    "default": (6000, 600, 1000, 3.0, 2.0, None),  # None: every network of rmp.data.sumo.NETWORKS
     "tiny": (60, 20, 20, 0.1, 0.1, ("grid",)),
 }
 
@@ -74,28 +71,32 @@ def run_demo(
                            networks=networks, progress=preset != "tiny")
     timings["simulate_s"] = time.perf_counter() - start
 
-    if model not in DEMO_MODEL:
-        raise ValueError(f"--model must be one of {sorted(DEMO_MODEL)}, got {model!r}")
-    common = DEMO_COMMON + DEMO_MODEL[model] + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
+    if model not in DEMO_MODELS:
+        raise ValueError(f"--model must be one of {DEMO_MODELS}, got {model!r}")
+    common = DEMO_COMMON + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
     if preset == "tiny":
         common += ["trainer.enable_progress_bar=false", "data.workers=0", "trainer.val_check_interval=null",
                    "trainer.check_val_every_n_epoch=1"]
     base = f"sumo/{model}"
-    pre = fit(load_config([f"{base}/pretrain.yaml"], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
+    preset_file = "presets/cpu.yaml"
+    pre = fit(load_config([f"{base}/pretrain.yaml", preset_file], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
     timings["pretrain_s"] = pre["train_seconds"]
-    tuned_config = load_config([f"{base}/finetune.yaml"], common + [
+    tuned_config = load_config([f"{base}/finetune.yaml", preset_file], common + [
         f"run_dir={out}/finetune", f"trainer.max_time={_minutes(fine_min)}", f"finetune.pretrained={pre['best']}",
         # a short budget: start from the whole pretrained model, as the authors' code does
         "finetune.init_decoder=true",
     ])
     tuned = fit(tuned_config)
     timings["finetune_s"] = tuned["train_seconds"]
-    scratch = fit(load_config([f"{base}/scratch.yaml"], common + [f"run_dir={out}/scratch", f"trainer.max_time={_minutes(fine_min)}"]))
+    # equal compute: the scratch baseline gets the pretraining time too
+    scratch = fit(load_config([f"{base}/scratch.yaml", preset_file],
+                              common + [f"run_dir={out}/scratch", f"trainer.max_time={_minutes(pre_min + fine_min)}"]))
     timings["scratch_s"] = scratch["train_seconds"]
 
     results = {}
     for name, run in (("finetuned (RMP)", tuned), ("scratch", scratch)):
-        results[name] = evaluate_checkpoint(run["best"], data, "test")
+        # the last state: a time-budgeted cosine schedule ends at its lowest learning rate
+        results[name] = evaluate_checkpoint(run["last"], data, "test")
     table_rows = {name: {**r["metrics"]} for name, r in results.items()}
     table_rows["constant velocity (K=1)"] = _constant_velocity_row(to_dict(tuned_config), data)
     keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents"]
@@ -108,7 +109,7 @@ def run_demo(
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "comparison.txt").write_text(table + "\n")
-    _figures(out, data, tuned["best"], scratch["best"])
+    _figures(out, data, tuned["last"], scratch["last"])
     print(f"\nTest split of {data} ({results['scratch']['scenarios']} scenarios), "
           f"{results['scratch']['convention']} convention, K={results['scratch'].get('k', 6)}:")
     print(table)
@@ -152,9 +153,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--train-windows", type=int, default=None)
     parser.add_argument("--pretrain-minutes", type=float, default=None)
-    parser.add_argument("--finetune-minutes", type=float, default=None, help="also the scratch baseline's budget")
-    parser.add_argument("--model", choices=sorted(DEMO_MODEL), default="autobot_ego",
-                        help="AutoBot-Ego (focal agent, paper size) or AutoBot-Joint (every agent, smaller)")
+    parser.add_argument("--finetune-minutes", type=float, default=None,
+                        help="the scratch baseline trains for pretrain + fine-tune minutes (equal compute)")
+    parser.add_argument("--model", choices=DEMO_MODELS, default="autobot_ego",
+                        help="AutoBot-Ego (focal agent) or AutoBot-Joint (every agent), CPU-scale preset")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides for all three runs")
 
 
