@@ -1,12 +1,17 @@
 """Reader throughput: sequences per second on one core, on format-exact generated files.
 
     python benchmarks/readers.py [--count 300] [--readers argoverse1 argoverse2 ...] [--cache]
+    python benchmarks/readers.py --constant-velocity [--count 100]
 
 Files are written by ``tests/readers/reader_fixtures.py`` into a temporary folder, sized like the real
 data where it matters for speed (Argoverse 1: ~30 agents per sequence and a city map of 20,000 lanes;
-Argoverse 2: ~40 tracks and ~100 lane segments per scenario). Each reader's ``convert`` runs in this
-one process; the one-time costs (city map index, nuScenes tables, INTERACTION file) are paid by a
-warm-up item and reported apart. ``--cache`` also times the whole ``write_cache`` path (encode + shards).
+Argoverse 2: ~40 tracks and ~100 lane segments per scenario; ScenarioNet: nuScenes conversions of
+~800 KB per pickle, 50 tracks of 66-81 steps and 80 lanes with their polygons, as the real files).
+Each reader's ``convert`` runs in this one process; the one-time costs (city map index, nuScenes
+tables, INTERACTION file) are paid by a warm-up item and reported apart. ``--cache`` also times the
+whole ``write_cache`` path (encode + shards). ``--constant-velocity`` converts the ScenarioNet
+nuScenes files twice, with the velocity they store (a forward difference) and with the reader's
+backward differences, and scores constant velocity on both (nuScenes convention, focal = ego).
 """
 
 from __future__ import annotations
@@ -74,8 +79,32 @@ def make_nuscenes(root: Path, count: int) -> tuple[str, str]:
 
 
 def make_scenarionet(root: Path, count: int) -> tuple[str, str]:
-    F.write_scenarionet(root, count)
+    pasts = tuple((4, 4, 4, 3, 2, 1)[k % 6] for k in range(count))  # 81, 76, 71, 66 steps as real files
+    F.write_scenarionet_nuscenes(root, pasts, agents=50, lanes=80)
     return "scenarionet", "train"
+
+
+def constant_velocity_on_scenarionet(count: int) -> None:
+    """Constant velocity (K = 1) with the stored forward-difference velocity and the backward one."""
+    import tempfile
+
+    from rmp.data.cache import write_cache
+    from rmp.data.loader import ScenarioDataset
+    from rmp.baselines import evaluate_constant_velocity
+    from rmp.training.modules import build_metrics
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "snet"
+        make_scenarionet(root, count)
+        print(f"{'velocity':<34} {'minADE_1':>9} {'minFDE_1':>9} {'MR_1':>6}")
+        for velocity, label in (("source", "stored (forward difference)"), ("auto", "reader (backward differences)")):
+            plan = plan_dataset("scenarionet", root, "train", velocity=velocity)
+            write_cache(Path(tmp) / velocity, plan.items, plan.convert, source="scenarionet", split="test",
+                        time_step=plan.time_step, history_steps=plan.history_steps, future_steps=plan.future_steps,
+                        progress=False)
+            metrics = build_metrics(k=1, convention="nuscenes", joint=False, miss_threshold=2.0)
+            values = evaluate_constant_velocity(ScenarioDataset(Path(tmp) / velocity), metrics, agents="focal")
+            print(f"{label:<34} {values['min_ade']:>9.3f} {values['min_fde']:>9.3f} {values['mr']:>6.3f}")
 
 
 MAKERS: dict[str, Callable[[Path, int], tuple[str, str]]] = {
@@ -105,7 +134,12 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=300, help="sequences per reader")
     parser.add_argument("--readers", nargs="*", default=list(MAKERS), choices=list(MAKERS))
     parser.add_argument("--cache", action="store_true", help="also time write_cache (one worker)")
+    parser.add_argument("--constant-velocity", action="store_true",
+                        help="score constant velocity on ScenarioNet nuScenes files, stored vs derived velocity")
     args = parser.parse_args()
+    if args.constant_velocity:
+        constant_velocity_on_scenarionet(args.count)
+        return
     print(f"{'reader':<12} {'seq/s/core':>10} {'first item s':>12} {'agents':>7}" + ("  write_cache seq/s" if args.cache else ""))
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.readers:

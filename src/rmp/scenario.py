@@ -267,16 +267,14 @@ def heading_from_positions(
     if n == 0 or t == 0:
         return heading
     steps = np.arange(t)
-    earlier = steps[None, :] < steps[:, None]  # [T (cell), T (earlier cell)]
-    # [N, T, T]: displacement from every earlier cell s to cell t
-    delta = xy[:, :, None, :] - xy[:, None, :, :]
-    far = np.einsum("ntsd,ntsd->nts", delta, delta) >= min_distance * min_distance
-    ok = far & earlier[None] & valid[:, :, None] & valid[:, None, :]
-    latest = np.where(ok, steps[None, None, :], -1).max(axis=2)  # [N, T], -1 where none
-    reliable = latest >= 0
-    source = np.maximum(latest, 0)
-    picked = np.take_along_axis(delta, source[:, :, None, None], axis=2)[:, :, 0]  # [N, T, 2]
-    raw = np.arctan2(picked[..., 1], picked[..., 0])
+    x, y = xy[..., 0], xy[..., 1]
+    # [N, T (cell), T (earlier cell)]: is the earlier cell far enough, valid and really earlier?
+    far = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 >= min_distance * min_distance
+    far &= (steps[None, :] < steps[:, None])[None] & valid[:, None, :]
+    latest = np.where(far, steps[None, None, :], -1).max(axis=2)  # [N, T], -1 where none
+    reliable = (latest >= 0) & valid
+    source = np.take_along_axis(xy[..., :2], np.maximum(latest, 0)[..., None], axis=1)  # [N, T, 2]
+    raw = np.arctan2(y - source[..., 1], x - source[..., 0])
     # carry the last reliable heading forward, never backward
     last = np.maximum.accumulate(np.where(reliable, steps[None], -1), axis=1)
     carried = np.take_along_axis(raw, np.maximum(last, 0), axis=1)
@@ -297,14 +295,15 @@ def velocity_from_positions(
     xy = np.asarray(xy, dtype=np.float64)
     valid = np.asarray(valid, dtype=bool)
     vel = np.zeros(xy.shape[:2] + (2,), dtype=np.float64)
-    done = ~valid.copy()
+    done = ~valid
     for gap in range(1, max(int(max_gap), 1) + 1):
-        if gap >= valid.shape[1]:
+        if gap >= valid.shape[1] or done.all():
             break
         # cells whose previous valid cell is exactly ``gap`` steps back (nearer ones are done already)
         hit = ~done[:, gap:] & valid[:, :-gap]
         diff = (xy[:, gap:, :2] - xy[:, :-gap, :2]) / (gap * time_step)
-        vel[:, gap:][hit] = diff[hit]
+        vel[:, gap:] = np.where(hit[..., None], diff, vel[:, gap:])
+        done = done.copy()
         done[:, gap:] |= hit
     return vel
 

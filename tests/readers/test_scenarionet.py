@@ -190,6 +190,12 @@ def test_swapped_sizes_fixed_and_noted(nuscenes_root, tmp_path):
     assert any("ego" in note and "swapped" in note for note in scenario.metadata["notes"])
     summary = convert_dataset("scenarionet", nuscenes_root, tmp_path / "c", "train", progress=False)
     assert summary.num_notes >= 4 and any("swapped" in note for note in summary.notes)
+    from rmp.data.cache import ScenarioCache
+    from rmp.data.info import cache_statistics, format_statistics
+
+    stats = cache_statistics(ScenarioCache(tmp_path / "c"))
+    assert stats["notes"] == summary.num_notes and "reader notes" in format_statistics(stats)
+    assert "nuscenes: 6 s future counted from the end" in format_statistics(stats)
 
 
 def test_long_ids_survive_the_cache(nuscenes_root, tmp_path):

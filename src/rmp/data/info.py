@@ -52,6 +52,11 @@ def cache_statistics(cache: ScenarioCache) -> dict[str, Any]:
         "track_length_histogram": {str(length): int(count) for length, count in enumerate(track_lengths) if count},
         "polyline_types": {kind.name.lower(): int(map_counts[kind]) for kind in PolylineType},
         "arrays": cache.arrays,
+        "notes": int(cache.manifest.get("num_notes", 0)),
+        "note_examples": list(cache.manifest.get("notes", []))[:5],
+        "horizon_rules": cache.manifest.get("extra", {}).get("horizon_rules", {}),
+        "scenario_lengths": cache.manifest.get("extra", {}).get("scenario_lengths", {}),
+        "split_of": cache.manifest.get("extra", {}).get("split_of", ""),
     }
 
 
@@ -78,6 +83,13 @@ def format_statistics(stats: dict[str, Any], bins: int = 10) -> str:
         count = sum(v for k, v in hist.items() if lo < k <= hi or (lo == 0 and k == 0))
         lines.append(f"    {lo + 1:>3}-{hi:<3}    {count:>9}  {_bar(count, total)}")
     lines.append("  map polylines: " + ", ".join(f"{k} {v}" for k, v in stats["polyline_types"].items()))
+    if stats.get("horizon_rules"):
+        lines.append(f"  'now' found by: {stats['horizon_rules']}; source lengths (steps): {stats['scenario_lengths']}")
+    if stats.get("split_of"):
+        lines.append(f"  split from {stats['split_of']}")
+    if stats.get("notes"):
+        lines.append(f"  {stats['notes']} reader notes (corrections), e.g.:")
+        lines += [f"    {note}" for note in stats["note_examples"]]
     return "\n".join(lines)
 
 

@@ -142,6 +142,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-dir", default=None, help="Argoverse 1: folder of the vector maps (default IN/map_files)")
     parser.add_argument("--sample-rate", type=float, default=None, help="INTERACTION: 10 (default) or 5 Hz")
     parser.add_argument("--version", default=None, help="nuScenes: table folder (default: the one in IN, e.g. v1.0-trainval)")
+    parser.add_argument("--scene-split-file", default=None,
+                        help="nuScenes: JSON {split: [scene names]} when the devkit (its splits.py) is not installed")
     parser.add_argument("--map-radius", type=float, default=None, help="metres kept around the focal agent (per source default)")
     parser.add_argument("--retry-skipped", action="store_true",
                         help="re-run the shards of an earlier run that skipped items (after fixing the input files)")
@@ -164,6 +166,8 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
         options["sample_rate_hz"] = args.sample_rate
     if getattr(args, "version", None) and args.source == "nuscenes":
         options["version"] = args.version
+    if getattr(args, "scene_split_file", None) and args.source == "nuscenes":
+        options["scene_split_file"] = args.scene_split_file
     if getattr(args, "map_radius", None) is not None:
         options["map_radius"] = args.map_radius
     scenarionet = ("current_index", "future_seconds", "history_steps", "future_steps", "velocity")

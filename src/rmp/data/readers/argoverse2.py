@@ -86,7 +86,8 @@ def _flat_points(records: list[Any], path: Path, names: list[str]) -> list[np.nd
         return [_points(r, path, name) for r, name in zip(records, names)]  # slow path: names the bad record
     if min(sizes, default=1) == 0 or not np.isfinite(flat).all():
         return [_points(r, path, name) for r, name in zip(records, names)]
-    return np.split(flat, np.cumsum(sizes)[:-1]) if records else []
+    ends = np.cumsum(sizes).tolist()
+    return [flat[end - size : end] for end, size in zip(ends, sizes)]
 
 
 def _unique_lines(lines: list[np.ndarray]) -> list[int]:
@@ -101,14 +102,9 @@ def _unique_lines(lines: list[np.ndarray]) -> list[int]:
     swap = (first[:, 0] > last[:, 0]) | ((first[:, 0] == last[:, 0]) & (first[:, 1] > last[:, 1]))
     low, high = np.where(swap[:, None], last, first), np.where(swap[:, None], first, last)
     sums = np.round(np.add.reduceat(flat, starts, axis=0), 1)
-    keys = np.concatenate([low, high, sums, sizes[:, None]], axis=1).tolist()
-    seen: set[tuple[float, ...]] = set()
-    keep = []
-    for index, key in enumerate(map(tuple, keys)):
-        if key not in seen:
-            seen.add(key)
-            keep.append(index)
-    return keep
+    keys = np.concatenate([low, high, sums, sizes[:, None]], axis=1) + 0.0  # + 0.0: -0.0 == 0.0
+    _, first_rows = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first_rows).tolist()
 
 
 def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:

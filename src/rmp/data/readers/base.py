@@ -89,7 +89,7 @@ def check_sizes(states: np.ndarray, valid: np.ndarray, agent_type: np.ndarray, t
     """
     notes: list[str] = []
     length, width = states[..., LENGTH], states[..., WIDTH]
-    bad = valid & ~((length > 0) & (width > 0))
+    bad = valid & ((length <= 0) | (width <= 0) | np.isnan(length) | np.isnan(width))
     if bad.any():
         defaults = np.array([DEFAULT_SIZE[AgentType(t)] for t in range(len(AgentType))])
         kinds = np.clip(np.asarray(agent_type, dtype=np.int64), 0, len(AgentType) - 1)
@@ -98,7 +98,8 @@ def check_sizes(states: np.ndarray, valid: np.ndarray, agent_type: np.ndarray, t
             states[agent, cells, LENGTH], states[agent, cells, WIDTH] = defaults[kinds[agent]]
             notes.append(f"track {track_ids[agent]}: {int(cells.sum())} cells without a positive size; "
                          f"{AgentType(kinds[agent]).name.lower()} default used")
-    elongated = np.isin(np.asarray(agent_type), ELONGATED_TYPES)[:, None]
+    kinds = np.asarray(agent_type)
+    elongated = ((kinds == ELONGATED_TYPES[0]) | (kinds == ELONGATED_TYPES[1]))[:, None]
     swap = valid & elongated & (states[..., WIDTH] > states[..., LENGTH])
     if swap.any():
         for agent in np.flatnonzero(swap.any(axis=1)):
