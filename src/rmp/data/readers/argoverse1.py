@@ -341,4 +341,5 @@ def plan(
     files = sorted(folder.glob("*.csv"), key=lambda p: (len(p.stem), p.stem))
     test = SPLITS[split] == "test_obs"
     items = [SequenceItem(str(f), str(maps), test, map_radius) for f in take_limit(files, limit)]
-    return DatasetPlan(SOURCE, split, items, convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS, items_per_shard=1024)
+    return DatasetPlan(SOURCE, split, items, convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS, items_per_shard=1024,
+                       extra={"ego": "recording vehicle (the AV track)"})

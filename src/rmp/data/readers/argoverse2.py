@@ -299,4 +299,5 @@ def plan(in_dir: Path, split: str, limit: int | None = None, **_: Any) -> Datase
         raise ReaderError(f"{folder}: no scenario folders")
     paths = [d / f"scenario_{d.name}.parquet" for d in scenario_dirs]
     items = [ScenarioItem(str(p), split == "test") for p in take_limit(paths, limit)]
-    return DatasetPlan(SOURCE, split, items, convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS, items_per_shard=512)
+    return DatasetPlan(SOURCE, split, items, convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS, items_per_shard=512,
+                       extra={"ego": "recording vehicle (track AV)"})

@@ -499,4 +499,5 @@ def plan(
         if limit is not None and len(items) >= limit:
             break
     return DatasetPlan(SOURCE, split, take_limit(items, limit), convert_item, time_step, history, future,
-                       items_per_shard=512, extra={"sample_rate_hz": float(sample_rate_hz)})
+                       items_per_shard=512,
+                       extra={"sample_rate_hz": float(sample_rate_hz), "ego": "focal agent (drone data: no recording vehicle)"})

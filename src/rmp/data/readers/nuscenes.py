@@ -475,7 +475,7 @@ def plan(
     if not items:
         raise ReaderError(f"{in_dir}: no prediction pairs for split {split!r} in version {version}")
     return DatasetPlan(SOURCE, split, take_limit(items, limit), convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS,
-                       items_per_shard=512, extra={"version": version})
+                       items_per_shard=512, extra={"version": version, "ego": "focal agent (the tables hold no ego track)"})
 
 
 def json_names(path: Path) -> list[str]:

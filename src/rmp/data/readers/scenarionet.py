@@ -508,5 +508,6 @@ def plan(
         "shorter_future": sum(f < future for f in futures),
         "cut_history": sum(h > history for h in histories),
         "cut_future": sum(f > future for f in futures),
+        "ego": "recording vehicle (metadata sdc_id)",
     }
     return DatasetPlan(SOURCE, split, items, convert_item, time_step, history, future, items_per_shard=256, extra=extra)
