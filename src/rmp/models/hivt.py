@@ -14,8 +14,9 @@ they hold) change nothing, and an agent with no shown cell influences nobody.
 * ``local_encoder.``      per agent, in its own frame:
   - ``agent_agent``   at every step, attention of the agent's cell over the neighbours shown at that
                       step within ``local_radius`` (distance between the two positions at that step);
-                      a cell is its motion (displacement from the previous step where both are shown,
-                      else zero and a flag; velocity; heading; size) rotated into the agent's frame;
+                      a cell is its motion (``rmp.masking.shown_motion``: the displacement per step
+                      from the previous shown cell, else zero and a flag; never the stored velocity,
+                      which would reveal a hidden predecessor), heading and size, in the agent's frame;
   - ``temporal``      a transformer over the agent's steps with a class token; only shown steps are
                       keys, so the same encoder reads a history (motion prediction) or a random
                       subset of history and future (pretraining);
@@ -47,10 +48,11 @@ from torch import nn
 
 from rmp.models.layers.attention import attend
 from rmp.models.layers.edge_attention import EdgeAttentionBlock
-from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType, PolylineType
+from rmp.masking import shown_motion
+from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, WIDTH, X, Y, AgentType, PolylineType
 
-# displacement (2), displacement flag, velocity (2), cos / sin heading, length, width
-MOTION_FEATURES = 9
+# displacement per step (2), its flag, cos / sin heading, length, width
+MOTION_FEATURES = 7
 
 
 def _type_index(types: torch.Tensor, num_types: int) -> torch.Tensor:
@@ -104,26 +106,20 @@ def agent_frames(input_states: torch.Tensor, shown: torch.Tensor, history_steps:
 
 
 def motion_features(
-    displacement: torch.Tensor,
-    moved: torch.Tensor,
-    states: torch.Tensor,
-    cos: torch.Tensor,
-    sin: torch.Tensor,
-    velocity_scale: float,
-    size_scale: float,
+    displacement: torch.Tensor, known: torch.Tensor, states: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, size_scale: float
 ) -> torch.Tensor:
-    """One cell as seen from a frame at angle theta: [..., 9] = displacement (metres) and its flag,
-    velocity / ``velocity_scale``, cos / sin of the heading relative to theta, size / ``size_scale``.
+    """One cell as seen from a frame at angle theta: [..., 7] = displacement (metres per step) and its
+    flag, cos / sin of the heading relative to theta, size / ``size_scale``.
 
-    ``displacement`` [..., 2], ``moved`` [...] bool, ``states`` [..., F], ``cos`` / ``sin`` [...].
+    ``displacement`` [..., 2], ``known`` [...] bool (``shown_motion``), ``states`` [..., F],
+    ``cos`` / ``sin`` [...].
     """
     heading = states[..., HEADING]
     cos_heading, sin_heading = torch.cos(heading), torch.sin(heading)
     return torch.cat(
         [
             to_frame(displacement, cos, sin),
-            moved[..., None].to(states.dtype),
-            to_frame(states[..., VX : VY + 1], cos, sin) / velocity_scale,
+            known[..., None].to(states.dtype),
             torch.stack([cos_heading * cos + sin_heading * sin, sin_heading * cos - cos_heading * sin], dim=-1),
             states[..., LENGTH : WIDTH + 1] / size_scale,
         ],
@@ -168,14 +164,12 @@ class AgentAgentEncoder(nn.Module):
     """
 
     def __init__(
-        self, dim: int, num_heads: int, dropout: float, radius: float, num_agent_types: int,
-        position_scale: float, velocity_scale: float, size_scale: float,
-    ):  # fmt: skip
+        self, dim: int, num_heads: int, dropout: float, radius: float, num_agent_types: int, position_scale: float, size_scale: float
+    ):
         super().__init__()
         self.radius = radius
         self.num_agent_types = num_agent_types
         self.position_scale = position_scale
-        self.velocity_scale = velocity_scale
         self.size_scale = size_scale
         self.cell_embedding = MultiInputEmbedding([MOTION_FEATURES], dim, num_agent_types + 1)
         self.neighbour_embedding = MultiInputEmbedding([MOTION_FEATURES, 2], dim, num_agent_types + 1)
@@ -184,21 +178,18 @@ class AgentAgentEncoder(nn.Module):
     def forward(self, input_states: torch.Tensor, shown: torch.Tensor, agent_type: torch.Tensor, frames: AgentFrames) -> torch.Tensor:
         batch, agents, steps, _ = input_states.shape
         position = input_states[..., X : Y + 1]  # [B, N, T, 2]
-        moved = shown & F.pad(shown[..., :-1], (1, 0))  # [B, N, T], shown here and at the step before
-        previous = F.pad(position[:, :, :-1], (0, 0, 1, 0))  # [B, N, T, 2]
-        displacement = torch.where(moved[..., None], position - previous, position.new_zeros(()))  # [B, N, T, 2]
+        displacement, known = shown_motion(position, shown)  # [B, N, T, 2] metres per step, [B, N, T]
 
         flat_states = input_states.reshape(-1, input_states.shape[-1])  # [B * N * T, F]
-        flat_displacement, flat_moved = displacement.reshape(-1, 2), moved.reshape(-1)
+        flat_displacement, flat_known = displacement.reshape(-1, 2), known.reshape(-1)
         types = _type_index(agent_type, self.num_agent_types).reshape(-1)  # [B * N]
         frame_cos, frame_sin = frames.cos.reshape(-1), frames.sin.reshape(-1)  # [B * N]
 
         cells = shown.reshape(-1).nonzero().squeeze(1)  # [M], flat (agent, step) index
         cell_agent = cells // steps  # [M]
         features = motion_features(
-            flat_displacement[cells], flat_moved[cells], flat_states[cells], frame_cos[cell_agent], frame_sin[cell_agent],
-            self.velocity_scale, self.size_scale,
-        )  # fmt: skip
+            flat_displacement[cells], flat_known[cells], flat_states[cells], frame_cos[cell_agent], frame_sin[cell_agent], self.size_scale
+        )
         x = self.cell_embedding([features], types[cell_agent])  # [M, D]
 
         shown_by_step = shown.transpose(1, 2)  # [B, T, N]
@@ -213,9 +204,8 @@ class AgentAgentEncoder(nn.Module):
         slot[cells] = torch.arange(cells.numel(), device=shown.device)
         cos, sin = frame_cos[receiver_agent], frame_sin[receiver_agent]  # [E], the receiver's frame
         neighbour = motion_features(
-            flat_displacement[neighbour_cell], flat_moved[neighbour_cell], flat_states[neighbour_cell], cos, sin,
-            self.velocity_scale, self.size_scale,
-        )  # fmt: skip  # [E, 9]
+            flat_displacement[neighbour_cell], flat_known[neighbour_cell], flat_states[neighbour_cell], cos, sin, self.size_scale
+        )  # [E, 7]
         offset = flat_states[neighbour_cell, X : Y + 1] - flat_states[receiver_cell, X : Y + 1]  # [E, 2]
         relative = to_frame(offset, cos, sin) / self.position_scale  # [E, 2]
         memory = self.neighbour_embedding([neighbour, relative], types[neighbour_agent])  # [E, D]
@@ -320,12 +310,10 @@ class LocalEncoder(nn.Module):
 
     def __init__(
         self, dim: int, num_heads: int, dropout: float, num_temporal_layers: int, local_radius: float, max_steps: int,
-        num_agent_types: int, num_polyline_types: int, position_scale: float, velocity_scale: float, size_scale: float,
+        num_agent_types: int, num_polyline_types: int, position_scale: float, size_scale: float,
     ):  # fmt: skip
         super().__init__()
-        self.agent_agent = AgentAgentEncoder(
-            dim, num_heads, dropout, local_radius, num_agent_types, position_scale, velocity_scale, size_scale
-        )
+        self.agent_agent = AgentAgentEncoder(dim, num_heads, dropout, local_radius, num_agent_types, position_scale, size_scale)
         self.temporal = TemporalEncoder(dim, num_heads, dropout, num_temporal_layers, max_steps)
         self.agent_lane = AgentLaneEncoder(dim, num_heads, dropout, local_radius, num_polyline_types, position_scale)
 
@@ -441,7 +429,8 @@ class HiVT(nn.Module):
     where ``shown`` is True are read), ``shown`` [B, N, T] bool, ``agent_mask`` [B, N],
     ``agent_type`` [B, N] (-1 padding), ``history_steps`` [B], ``map_points`` [B, S, P, 2],
     ``map_valid`` [B, S, P], ``map_type`` [B, S]; ``steps`` [T'] int64 are the steps to decode (None:
-    all T). Returns, for K modes and all N agents:
+    all T); ``agents`` None (the backbone's own set) or ``"all"`` are the same here: HiVT decodes
+    every row. Returns, for K modes and all N agents:
 
     * ``loc``    [B, K, N, T', 2]  Laplace locations, scene-frame metres (anchor + offset)
     * ``scale``  [B, K, N, T', 2]  Laplace scales b (metres, > 0) along each agent's own axes
@@ -470,7 +459,6 @@ class HiVT(nn.Module):
         num_agent_types: int = len(AgentType),
         num_polyline_types: int = len(PolylineType),
         position_scale: float = 10.0,
-        velocity_scale: float = 10.0,
         size_scale: float = 5.0,
         min_scale: float = 1e-3,
     ):
@@ -479,7 +467,7 @@ class HiVT(nn.Module):
         self.max_steps = max_steps
         self.local_encoder = LocalEncoder(
             embed_dim, num_heads, dropout, num_temporal_layers, local_radius, max_steps, num_agent_types,
-            num_polyline_types, position_scale, velocity_scale, size_scale,
+            num_polyline_types, position_scale, size_scale,
         )  # fmt: skip
         self.global_interactor = GlobalInteractor(embed_dim, num_heads, dropout, num_global_layers, num_modes, position_scale)
         self.decoder = MultimodalDecoder(embed_dim, max_steps, position_scale, min_scale)
@@ -488,7 +476,11 @@ class HiVT(nn.Module):
         nn.init.normal_(self.local_encoder.temporal.step_embedding, std=0.02)
         self.decoder.reset_offsets()
 
-    def forward(self, batch: Mapping[str, torch.Tensor], steps: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, batch: Mapping[str, torch.Tensor], steps: torch.Tensor | None = None, agents: str | None = None
+    ) -> dict[str, torch.Tensor]:
+        if agents not in (None, "all"):
+            raise ValueError(f"agents must be None (the backbone's own set) or 'all', got {agents!r}")
         input_states, shown, agent_mask, agent_type, history_steps = _check_batch(batch, self.max_steps)
         steps = _check_steps(steps, input_states.shape[2], input_states.device)  # [T']
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
