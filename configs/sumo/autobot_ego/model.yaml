@@ -19,7 +19,7 @@ model:
 loss:
   name: autobot
   kl_weight: 20.0
-  entropy_weight: 40.0
+  entropy_weight: 0.0           # measured: 40 (the reference) sent the NLL up 100x within 60 steps; see README
   entropy_target: gaussians     # + max over modes of the Gaussians' entropy; or modes (- H(prior))
   ade_fde_weight: 100.0
   likelihood: gaussian          # or laplace
