@@ -638,7 +638,7 @@ def write_scenarionet_nuscenes(root: Path, pasts: tuple[int, ...] = (4, 3, 2, 1)
     (root / subfolder).mkdir(parents=True, exist_ok=True)
     summary, mapping, names = {}, {}, []
     for k, past in enumerate(pasts):
-        scenario_id = NUSC_SNET_ID[:-3] + f"{k:03d}"
+        scenario_id = f"scene-{100 + k // 2:04d}" + NUSC_SNET_ID[10:-3] + f"{k:03d}"  # two samples per scene
         scenario = scenarionet_nuscenes_scenario(past, seed=k, scenario_id=scenario_id, **options)
         name = f"sd_nuscenes_v1.0-trainval_{scenario_id}.pkl"
         with open(root / subfolder / name, "wb") as handle:

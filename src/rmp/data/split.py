@@ -174,4 +174,9 @@ def run(args: argparse.Namespace) -> int:
     for name, rows in result.rows.items():
         print(f"{name}: {len(rows)} scenarios from {len(result.groups[name])} {'logs' if args.by == 'log' else 'scenarios'}"
               f" -> {args.out / name}")
+    empty = [name for name, rows in result.rows.items() if not rows]
+    if empty:
+        logs = len({g for groups in result.groups.values() for g in groups})
+        print(f"rmp data split: warning: {', '.join(empty)} got no scenario: only {logs} logs to deal out"
+              f" (--by scenario splits inside logs, at the cost of overlapping windows across splits)", file=sys.stderr)
     return 0
