@@ -22,6 +22,7 @@ from rmp.scenario import Visibility, normalize
 HISTORY, FUTURE = 6, 8
 TINY = {
     "autobot": dict(hidden_dim=32, num_encoder_blocks=1, num_decoder_blocks=1, num_heads=4, feedforward_dim=64, dropout=0.0),
+    "hivt": dict(embed_dim=32, num_heads=4, num_temporal_layers=1, num_global_layers=1, dropout=0.0),
 }
 CASES = [
     ("motion", "pointwise"),

@@ -164,3 +164,20 @@ def test_evaluate_occlusion_task_reports_occluded_agents(synthetic_root, tmp_pat
         from rmp.training.commands import evaluate_checkpoint
 
         evaluate_checkpoint(run["best"], synthetic_root, "test", task="occlusion")
+
+
+def test_hivt_pretrains_transfers_and_evaluates_through_the_same_stages(synthetic_root, tmp_path, capsys):
+    """A second backbone runs through the same stages, losses by name and output contract."""
+    small = ["model.num_heads=4", "model.num_temporal_layers=1", "model.num_global_layers=1", "model.dropout=0.0",
+             "data.max_agents=6", "data.max_polylines=16", "data.batch_size=16", "data.eval_batch_size=32", "data.workers=0",
+             "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false", "trainer.max_epochs=1",
+             f"data.root={synthetic_root}"]
+    pre = fit(load_config(["sumo/hivt64/pretrain.yaml"], small + [f"run_dir={tmp_path / 'p'}"]))
+    tuned = fit(load_config(["sumo/hivt64/finetune.yaml"], small + [f"run_dir={tmp_path / 'f'}", f"finetune.pretrained={pre['best']}"]))
+    pretrained = read_checkpoint(pre["best"])["state_dict"]
+    module = load_module(tuned["best"])
+    key = next(k for k in pretrained if k.startswith("network.local_encoder."))
+    assert pretrained[key].shape == module.state_dict()[key].shape
+    assert main(["evaluate", tuned["best"], "--data", str(synthetic_root), "--out", str(tmp_path / "m.json")]) == 0
+    metrics = json.loads((tmp_path / "m.json").read_text())["metrics"]
+    assert metrics["num_agents"] > 0 and np.isfinite(metrics["min_fde"])

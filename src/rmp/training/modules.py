@@ -89,7 +89,7 @@ class _Stage(L.LightningModule):
 
     def _loss(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         losses = self.criterion(output, self._at_steps(batch["agent_states"][..., :2], output), self._at_steps(batch["target_mask"], output))
-        losses.pop("posterior")
+        losses.pop("posterior", None)
         return losses
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
