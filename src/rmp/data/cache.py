@@ -28,7 +28,12 @@ import numpy as np
 
 from rmp.scenario import (
     FEATURES,
+    HEADING,
+    LENGTH,
     NUM_FEATURES,
+    VX,
+    VY,
+    WIDTH,
     X,
     Y,
     Scenario,
@@ -141,9 +146,46 @@ def rank_polylines(
     return np.argsort(gap, kind="stable")
 
 
+# The largest physically sensible magnitude of each quantity; beyond it a value is a unit or parsing
+# error (a 1e30 coordinate), not a road user, and would blow up the loss.
+BOUNDS = {
+    "position": 1.0e7,  # metres from the source origin (UTM northings reach 1e7)
+    "speed": 200.0,  # metres per second, per velocity component
+    "size": 100.0,  # metres, length and width
+    "heading": 1.0e3,  # radians (headings need not be wrapped, but not absurd)
+}
+
+
+def check_values(scenario: Scenario) -> None:
+    """Raise ``ScenarioError`` naming the first agent / polyline whose valid cells are non-finite or
+    beyond ``BOUNDS`` (every reader's scenarios pass through here before they are stored)."""
+    valid = np.asarray(scenario.valid, bool)
+    states = np.asarray(scenario.states, np.float64)
+    checks = (("position", [X, Y]), ("speed", [VX, VY]), ("size", [LENGTH, WIDTH]), ("heading", [HEADING]))
+    for what, columns in checks:
+        values = states[..., columns]
+        for problem, bad in (("NaN", np.isnan(values)), ("infinite", np.isinf(values)),
+                             (f"beyond {BOUNDS[what]:g}", np.abs(np.nan_to_num(values, posinf=0, neginf=0)) > BOUNDS[what])):
+            bad = bad.any(axis=-1) & valid
+            if bad.any():
+                agent, step = (int(i[0]) for i in np.nonzero(bad))
+                example = states[agent, step, columns].tolist()
+                raise ScenarioError(f"scenario {scenario.scenario_id!r}: agent {scenario.track_ids[agent]!r} step {step}: "
+                                    f"{what} {example} is {problem} ({int(bad.sum())} cells like it)")
+    points = np.asarray(scenario.map_points, np.float64)
+    if points.size:
+        point_valid = np.asarray(scenario.map_valid, bool)
+        bad = (~np.isfinite(points) | (np.abs(np.nan_to_num(points)) > BOUNDS["position"])).any(axis=-1) & point_valid
+        if bad.any():
+            line = int(np.nonzero(bad)[0][0])
+            raise ScenarioError(f"scenario {scenario.scenario_id!r}: map polyline {line}: a point is NaN, infinite or beyond "
+                                f"{BOUNDS['position']:g} m ({int(bad.sum())} points like it)")
+
+
 def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str, np.ndarray]:
     """One scenario -> the fixed-shape arrays of one cache row, in the scene frame."""
     scenario.validate()
+    check_values(scenario)
     if scenario.num_steps != num_steps:
         raise ScenarioError(f"scenario {scenario.scenario_id!r} has {scenario.num_steps} steps, cache expects {num_steps}")
     scene = normalize(scenario, config.anchor)

@@ -94,11 +94,23 @@ class ScenarioDataset(Dataset):
                 gathered["visibility"] = arrays["visibility"][local, :n]
             if "occlusion_ego" in arrays:
                 gathered["occlusion_ego"] = arrays["occlusion_ego"][local]
+            self._require_finite(int(shard), local, gathered)
             for key, value in gathered.items():
                 parts.setdefault(key, []).append(value)
         inverse = np.argsort(np.concatenate(order), kind="stable")
         data = {key: np.concatenate(values)[inverse] for key, values in parts.items()}
         return self._to_tensors(data, indices)
+
+    def _require_finite(self, shard: int, local: np.ndarray, gathered: dict[str, np.ndarray]) -> None:
+        """A NaN or infinity in a shard (damage, or a cache from an older reader) never reaches a model."""
+        for name in ("states", "map_points", "frame"):
+            values = gathered[name]
+            finite = np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+            if not finite.all():
+                row = int(local[np.flatnonzero(~finite)[0]])
+                folder = self.cache.shard_folders()[shard]
+                raise CacheError(f"{folder / (name + '.npy')}: row {row} holds NaN or infinite values "
+                                 f"({int((~finite).sum())} of {len(values)} rows in this batch); convert the data again")
 
     def _to_tensors(self, data: dict[str, np.ndarray], indices: np.ndarray) -> dict[str, torch.Tensor]:
         pad_n, pad_s = self.pad_agents, self.pad_polylines

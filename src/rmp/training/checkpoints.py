@@ -1,34 +1,127 @@
 """The one checkpoint loader, and the transfer of pretrained weights by parameter-name prefix.
 
 Checkpoints are read with ``torch.load(weights_only=True)``: tensors and plain containers only,
-no code is unpickled. The stage, config and horizons come from the checkpoint's hyperparameters.
+no code is unpickled, whatever torch's default or ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD`` say (an
+explicit ``weights_only=True`` wins over both). Lightning's own resume goes through
+``SafeCheckpointIO``, so it reads the same way. The stage, config and horizons come from the
+checkpoint's hyperparameters.
+
+Checkpoints are written to a temporary file in their own folder, fsynced and renamed over the old
+one: never through ``$TMPDIR`` (a move across filesystems is a truncate-then-copy), and the previous
+checkpoint stays whole until the new one is complete.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from torch import nn
 
 from rmp.training.modules import STAGES
+
+
+log = logging.getLogger(__name__)
+
+TEMP_PREFIX = "."  # temporary checkpoints: ".NAME.tmp-PID" beside the final file
 
 
 class CheckpointError(RuntimeError):
     pass
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+def _reason(error: Exception) -> str:
+    """The first line of torch's message, without its advice to load unsafely (never follow it)."""
+    if isinstance(error, EOFError) or "EOF" in str(error)[:200]:
+        return "the file is empty or cut short (a save that did not finish)"
+    if "weights_only" in str(error) or "Unsupported global" in str(error) or "GLOBAL" in str(error):
+        return "it holds objects other than tensors and plain containers, which rmp never loads (they can run code)"
+    first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    return f"{type(error).__name__}: {first[:200]}"
+
+
+def read_payload(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
+    """``torch.load`` with ``weights_only=True``; any failure is a ``CheckpointError`` naming the file."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise
-    except Exception as error:  # a corrupt file or one holding pickled code
-        raise CheckpointError(f"{path}: not a loadable rmp checkpoint ({type(error).__name__}: {error})") from error
+    except Exception as error:  # a corrupt file, a truncated one or one holding pickled code
+        raise CheckpointError(f"{path}: not a loadable checkpoint: {_reason(error)}") from None
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{path}: not a checkpoint (holds a {type(payload).__name__}, not a dict)")
+    return payload
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    payload = read_payload(path)
     if "state_dict" not in payload or "hyper_parameters" not in payload or "config" not in payload["hyper_parameters"]:
         raise CheckpointError(f"{path}: no rmp state_dict / hyper_parameters in this checkpoint")
     return payload
+
+
+def write_checkpoint(payload: dict[str, Any], path: str | os.PathLike) -> None:
+    """Write atomically in ``path``'s folder: temporary file, fsync, rename, fsync the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TEMP_PREFIX}{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        reason = error.strerror or str(error)
+        raise CheckpointError(f"{path}: checkpoint not written ({reason}); the previous one, if any, is kept") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def remove_temporary(folder: str | os.PathLike) -> int:
+    """Delete checkpoint temp files a killed save left in ``folder``; returns how many."""
+    count = 0
+    for stale in Path(folder).glob(f"{TEMP_PREFIX}*.ckpt.tmp-*"):
+        stale.unlink(missing_ok=True)
+        count += 1
+    return count
+
+
+def newest_loadable(folder: str | os.PathLike, preferred: str = "last.ckpt") -> Path | None:
+    """``preferred`` if it loads, else the newest other ``*.ckpt`` that does (with a warning)."""
+    folder = Path(folder)
+    candidates = sorted(folder.glob("*.ckpt"), key=lambda p: (p.name != preferred, -p.stat().st_mtime))
+    for candidate in candidates:
+        try:
+            read_checkpoint(candidate)
+        except CheckpointError as error:
+            log.warning("%s; trying an older checkpoint", error)
+            continue
+        if candidate.name != preferred:
+            log.warning("resuming from %s instead of %s", candidate, folder / preferred)
+        return candidate
+    return None
+
+
+class SafeCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint I/O, with the atomic write and the weights-only read above."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+        write_checkpoint(checkpoint, path)
+
+    def load_checkpoint(self, path: Any, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+        return read_payload(path, map_location if map_location is not None else "cpu")
 
 
 def load_module(path: str | os.PathLike, config_overrides: dict[str, Any] | None = None):

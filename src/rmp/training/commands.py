@@ -2,7 +2,12 @@
 
 Every training command takes ``--config FILE`` (repeatable) and ``key=value`` overrides, writes
 a run folder (``run_dir``): ``config.yaml``, ``checkpoints/{best,last}.ckpt``, TensorBoard and CSV
-logs. ``--resume`` continues the run from ``checkpoints/last.ckpt``.
+logs. ``--resume`` continues the run from ``checkpoints/last.ckpt`` (or, when that one is damaged,
+the newest checkpoint that loads) with the run's own config: a different config is refused, listing
+the differing keys, unless ``--allow-change KEY`` names each of them.
+
+Faults: SIGTERM saves ``last.ckpt`` at the stop point and exits 143; a non-finite training loss
+stops the run with an error, and no checkpoint holding non-finite weights is ever written.
 """
 
 from __future__ import annotations
@@ -10,6 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,13 +24,22 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import OmegaConf
 
 from rmp.data.loader import ScenarioDataModule, ScenarioDataset, make_loader
 from rmp.scenario import Visibility, to_source_frame
-from rmp.training.checkpoints import freeze, load_module, transfer_pretrained
+from rmp.training.checkpoints import (
+    CheckpointError,
+    SafeCheckpointIO,
+    freeze,
+    load_module,
+    newest_loadable,
+    remove_temporary,
+    transfer_pretrained,
+)
 from rmp.training.config import load_config, to_dict
 from rmp.training.modules import STAGES, build_metrics
 
@@ -56,15 +72,71 @@ def build_module(config: dict[str, Any], data: ScenarioDataModule):
     return module
 
 
+SIGTERM_EXIT = 143  # 128 + SIGTERM, what a shell reports for a job stopped by the signal
+
+
+class NonFiniteError(RuntimeError):
+    pass
+
+
+class Terminated(RuntimeError):
+    """Training stopped by SIGTERM (a checkpoint was saved at the stop point)."""
+
+
+def _non_finite_parameters(module) -> list[str]:
+    return [name for name, param in module.named_parameters() if not torch.isfinite(param).all()]
+
+
+class StopOnNonFinite(Callback):
+    """Stop at the first non-finite training loss, before the optimiser step spreads it to the weights
+    (cheaper than ``detect_anomaly``: one check per batch)."""
+
+    def on_before_backward(self, trainer, pl_module, loss) -> None:
+        if not torch.isfinite(loss.detach()).all():
+            raise NonFiniteError(
+                f"training loss is {float(loss.detach().float().mean())} at step {trainer.global_step} "
+                f"(epoch {trainer.current_epoch}); stopped before the weights were touched; the checkpoints keep the "
+                "last finite state. Check the data (`rmp data verify CACHE`) or lower optim.lr"
+            )
+
+
+class FiniteCheckpoint(ModelCheckpoint):
+    """A ``ModelCheckpoint`` that never writes non-finite weights, nor a "best" with a non-finite score."""
+
+    def _save_checkpoint(self, trainer, filepath: str) -> None:
+        bad = _non_finite_parameters(trainer.lightning_module)
+        if bad:
+            raise NonFiniteError(f"{filepath}: not written: non-finite weights ({bad[:3]}) at step {trainer.global_step}")
+        if self.monitor is not None:
+            score = trainer.callback_metrics.get(self.monitor)
+            if score is not None and not math.isfinite(float(score)):
+                raise NonFiniteError(f"{filepath}: not written: {self.monitor} is {float(score)} at step {trainer.global_step}")
+        super()._save_checkpoint(trainer, filepath)
+
+
+class CheckpointOnSigterm(Callback):
+    """On SIGTERM (how batch schedulers stop jobs) save ``last.ckpt`` at the stop point."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.saved = False
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        if isinstance(exception, SIGTERMException) and trainer.global_step > 0 and not _non_finite_parameters(pl_module):
+            trainer.save_checkpoint(self.path)
+            self.saved = True
+
+
 def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list | None = None) -> L.Trainer:
     tcfg = dict(config["trainer"])
     monitor, mode = MONITOR[config["stage"]]
     folder = run_dir / "checkpoints"
-    best = ModelCheckpoint(dirpath=folder, filename="best", monitor=monitor, mode=mode, save_top_k=1,
-                           save_on_train_epoch_end=False, enable_version_counter=False)
+    best = FiniteCheckpoint(dirpath=folder, filename="best", monitor=monitor, mode=mode, save_top_k=1,
+                            save_on_train_epoch_end=False, enable_version_counter=False)
     # the latest state after every validation, whether or not it is the best (for --resume)
-    last = ModelCheckpoint(dirpath=folder, filename="last", monitor=None, save_top_k=1,
-                           save_on_train_epoch_end=False, enable_version_counter=False)
+    last = FiniteCheckpoint(dirpath=folder, filename="last", monitor=None, save_top_k=1,
+                            save_on_train_epoch_end=False, enable_version_counter=False)
+    guards = [StopOnNonFinite(), CheckpointOnSigterm(folder / "last.ckpt")]
     # a new version folder per (re)start, so resuming never overwrites the earlier logs
     loggers = [TensorBoardLogger(run_dir / "logs", name="tensorboard"), CSVLogger(run_dir / "logs", name="csv")]
     return L.Trainer(
@@ -72,7 +144,8 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
         max_epochs=tcfg.pop("max_epochs"),
         max_time=tcfg.pop("max_time"),
         gradient_clip_val=config["optim"]["grad_clip"],
-        callbacks=[best, last, LearningRateMonitor(logging_interval="epoch")] + (extra_callbacks or []),
+        callbacks=[best, last, LearningRateMonitor(logging_interval="epoch")] + guards + (extra_callbacks or []),
+        plugins=[SafeCheckpointIO()],
         logger=loggers,
         deterministic=False,
         num_sanity_val_steps=0,
@@ -80,13 +153,62 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     )
 
 
-def fit(config_node, resume: bool = False) -> dict[str, Any]:
-    """Train one stage; returns the run folder, the best checkpoint and the wall time."""
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        out.update(_flatten(value, f"{prefix}{key}." if isinstance(value, dict) and value else f"{prefix}{key}"))
+    return out
+
+
+def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Dotted keys whose values differ between two configs (missing on one side counts)."""
+    a, b = _flatten(old), _flatten(new)
+    return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
+
+
+def check_resume_config(run_dir: Path, config: dict[str, Any], allow_change: list[str] = ()) -> None:
+    """Refuse to resume ``run_dir`` with a config other than its own, except for the keys allowed
+    (a key, or a group such as ``trainer``)."""
+    path = run_dir / "config.yaml"
+    if not path.exists():
+        return
+    try:
+        old = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except Exception as error:
+        raise ValueError(f"{path}: unreadable run config ({type(error).__name__}: {error})") from None
+    changed = config_changes(old, config)
+    allowed = tuple(allow_change)
+    refused = [k for k in changed if not any(k == a or k.startswith(a + ".") for a in allowed)]
+    if refused:
+        flat_old, flat_new = _flatten(old), _flatten(config)
+        listed = "; ".join(f"{k}: {flat_old.get(k, '<absent>')!r} -> {flat_new.get(k, '<absent>')!r}" for k in refused[:20])
+        flags = " ".join(f"--allow-change {k}" for k in refused[:20])
+        raise ValueError(f"{run_dir}: --resume with a config that differs from {path} in {len(refused)} keys ({listed}); "
+                         f"resume with the same config, or pass {flags} if the change is intended")
+
+
+def fit(config_node, resume: bool = False, allow_change: list[str] = ()) -> dict[str, Any]:
+    """Train one stage; returns the run folder, the best checkpoint and the wall time.
+
+    Raises ``Terminated`` after a SIGTERM (``last.ckpt`` then holds the stop point) and
+    ``NonFiniteError`` on a non-finite loss."""
     config = to_dict(config_node)
     run_dir = Path(config["run_dir"])
-    last = run_dir / "checkpoints" / "last.ckpt"
+    folder = run_dir / "checkpoints"
+    last = folder / "last.ckpt"
     if not resume and last.exists():
         raise FileExistsError(f"{run_dir}: holds a run already; pass --resume to continue it or choose another run_dir")
+    if folder.exists():
+        remove_temporary(folder)  # left by a save that was killed
+    start_from = None
+    if resume:
+        check_resume_config(run_dir, config, allow_change)
+        if folder.exists() and any(folder.glob("*.ckpt")):
+            start_from = newest_loadable(folder)
+            if start_from is None:
+                raise CheckpointError(f"{folder}: no checkpoint there loads (see the warnings above); start a new run_dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(config_node, run_dir / "config.yaml")
     L.seed_everything(config["seed"], workers=True)
@@ -95,7 +217,12 @@ def fit(config_node, resume: bool = False) -> dict[str, Any]:
     module = build_module(config, data)
     trainer = build_trainer(config, run_dir)
     start = time.perf_counter()
-    trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume and last.exists() else None)
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=str(start_from) if start_from else None, weights_only=True)
+    except SIGTERMException:
+        guard = next(c for c in trainer.callbacks if isinstance(c, CheckpointOnSigterm))
+        where = f"saved {guard.path} at step {trainer.global_step}" if guard.saved else "no checkpoint saved (no step done yet)"
+        raise Terminated(f"{run_dir}: stopped by SIGTERM; {where}; continue with --resume") from None
     seconds = time.perf_counter() - start
     best = trainer.checkpoint_callback.best_model_path or str(last)
     if not Path(best).exists():
@@ -192,6 +319,8 @@ def format_table(rows: dict[str, dict[str, float]], keys: list[str] | None = Non
 def _add_training_arguments(parser: argparse.ArgumentParser, default_config: str) -> None:
     parser.add_argument("--config", action="append", default=None, help=f"YAML config(s), merged in order (default {default_config})")
     parser.add_argument("--resume", action="store_true", help="continue the run in run_dir from its last checkpoint")
+    parser.add_argument("--allow-change", action="append", default=[], metavar="KEY",
+                        help="with --resume: a config key (or group, e.g. trainer) that may differ from the run's config")
     parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. trainer.max_epochs=3 data.root=data/sumo")
     parser.set_defaults(_default_config=default_config)
 
@@ -199,7 +328,11 @@ def _add_training_arguments(parser: argparse.ArgumentParser, default_config: str
 def _run_training(args: argparse.Namespace, stage: str, extra: list[str]) -> int:
     files = args.config or [args._default_config]
     config = load_config(files, list(args.overrides) + extra)
-    summary = fit(config, resume=args.resume)
+    try:
+        summary = fit(config, resume=args.resume, allow_change=args.allow_change)
+    except Terminated as stop:
+        print(f"rmp: {stop}", file=sys.stderr)
+        return SIGTERM_EXIT
     if summary["global_rank"] == 0:
         print(json.dumps(summary, indent=2))
     return 0
