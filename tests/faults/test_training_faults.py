@@ -164,7 +164,7 @@ def test_1_resume_falls_back_to_the_newest_loadable_checkpoint(synthetic_root, t
     (run / "checkpoints" / "last.ckpt").write_bytes(b"")  # what the cross-filesystem move left
     resumed = fit(config(synthetic_root, run, "trainer.max_epochs=2"), resume=True, allow_change=["trainer.max_epochs"])
     assert resumed["epochs"] == 2
-    assert "last.ckpt: not a loadable checkpoint: the file is empty or cut short" in caplog.text
+    assert "last.ckpt: not a loadable rmp checkpoint: the file is empty or cut short" in caplog.text
     assert "resuming from" in caplog.text and "best.ckpt" in caplog.text
 
 

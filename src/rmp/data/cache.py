@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
+import re
 import shutil
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -44,6 +46,8 @@ from rmp.scenario import (
     normalize,
     pack_polylines,
 )
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -277,12 +281,84 @@ def write_shard(
             handle.flush()
             os.fsync(handle.fileno())
     meta = {"count": len(rows), "skipped": [dataclasses.asdict(s) for s in skipped], "arrays": names,
-            "num_notes": len(notes), "notes": list(notes[:MAX_NOTES])}
+            "num_notes": len(notes), "notes": list(notes[:MAX_NOTES]), "files": {n: file_record(tmp / f"{n}.npy") for n in names}}
     _write_json_atomic(tmp / "meta.json", meta)
     _fsync_dir(tmp)
     os.rename(tmp, final)
     _fsync_dir(folder)
     return len(rows)
+
+
+def file_record(path: Path) -> dict[str, Any]:
+    """Size and SHA-256 of a file, as recorded in ``meta.json`` at write time."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return {"bytes": path.stat().st_size, "sha256": digest.hexdigest()}
+
+
+def _read_json(path: Path) -> Any:
+    """JSON of a cache file; a damaged one is a ``CacheError`` naming it."""
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CacheError(f"{path}: damaged JSON ({error}); delete it and rerun the conversion") from None
+
+
+def check_shard(folder: Path, checksums: bool = True) -> str | None:
+    """What is wrong with a finished shard folder (``None`` if nothing): ``meta.json`` missing or
+    damaged, a file missing, or its size / checksum not the one recorded at write time."""
+    meta_path = folder / "meta.json"
+    if not meta_path.exists():
+        return f"{meta_path}: missing (a shard folder that was never finished)"
+    try:
+        meta = json.loads(meta_path.read_text())
+        count, names, files = int(meta["count"]), list(meta["arrays"]), meta.get("files", {})
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as error:
+        return f"{meta_path}: damaged ({type(error).__name__}: {error})"
+    for name in names:
+        path = folder / f"{name}.npy"
+        if not path.exists():
+            return f"{path}: missing"
+        record = files.get(name)
+        if record is None:  # written before checksums were recorded: the shape is all we can check
+            try:
+                length = np.load(path, mmap_mode="r", allow_pickle=False).shape[:1]
+            except (OSError, ValueError, EOFError) as error:
+                return f"{path}: unreadable ({type(error).__name__}: {error})"
+            if count and length != (count,):
+                return f"{path}: {length[0] if length else 0} rows, meta.json says {count}"
+            continue
+        size = path.stat().st_size
+        if size != record["bytes"]:
+            return f"{path}: {size} bytes, {record['bytes']} when written (truncated or overwritten)"
+        if checksums and file_record(path)["sha256"] != record["sha256"]:
+            return f"{path}: checksum differs from the one recorded when it was written (damaged)"
+    return None
+
+
+def verify_cache(folder: str | os.PathLike, checksums: bool = True) -> list[str]:
+    """Every problem of a cache folder: the manifest against its schema, then each shard's files
+    (sizes, checksums) and array shapes. An empty list: the cache is sound."""
+    folder = Path(folder)
+    try:
+        cache = ScenarioCache(folder)
+    except CacheError as error:
+        return [str(error)]
+    problems = []
+    for index, shard in enumerate(cache.shard_folders()):
+        problem = check_shard(shard, checksums)
+        if problem is None:
+            try:
+                cache._shard(index)
+            except CacheError as error:
+                problem = str(error)
+        if problem:
+            problems.append(problem)
+    return problems
 
 
 ConvertFn = Callable[[Any], Iterable["Scenario | Skip"]]
@@ -329,6 +405,7 @@ class CacheSummary:
     shards: int
     resumed_shards: int
     retried_shards: int = 0
+    repaired_shards: int = 0  # finished shards found damaged on resume and converted again
     notes: list[str] = dataclasses.field(default_factory=list)
     num_notes: int = 0
     horizons: str = ""
@@ -380,7 +457,7 @@ def write_cache(
     plan = json.loads(json.dumps(plan, default=str))
     plan_path = out / PLAN
     if plan_path.exists():
-        previous = json.loads(plan_path.read_text())
+        previous = _read_json(plan_path)
         if previous != plan:
             changed = sorted(k for k in set(plan) | set(previous) if plan.get(k) != previous.get(k))
             raise CacheError(f"{out}: this folder holds a cache made with a different plan (differs in {changed}); use a new folder")
@@ -397,6 +474,15 @@ def write_cache(
             if meta_path.exists() and json.loads(meta_path.read_text()).get("skipped"):
                 shutil.rmtree(out / shard_name(i))
                 retried += 1
+    repaired = 0
+    for i in range(len(groups)):  # a finished shard is trusted only if its files are those written
+        shard = out / shard_name(i)
+        if shard.exists():
+            problem = check_shard(shard)
+            if problem:
+                log.warning("rebuilding %s: %s", shard, problem)
+                shutil.rmtree(shard)
+                repaired += 1
     todo = [i for i in range(len(groups)) if not (out / shard_name(i) / "meta.json").exists()]
     resumed = len(groups) - len(todo)
     num_steps = history_steps + future_steps
@@ -417,19 +503,19 @@ def write_cache(
     summary = finalize(out)
     if strict and summary.skipped:
         raise CacheError(f"{out}: {len(summary.skipped)} items skipped (strict): first: {summary.skipped[0]}")
-    return dataclasses.replace(summary, resumed_shards=resumed, retried_shards=retried)
+    return dataclasses.replace(summary, resumed_shards=resumed, retried_shards=retried, repaired_shards=repaired)
 
 
 def finalize(folder: Path) -> CacheSummary:
     """Write the manifest from the plan and the completed shards."""
-    plan = json.loads((folder / PLAN).read_text())
+    plan = _read_json(folder / PLAN)
     shards, skipped, notes, count, num_notes = [], [], [], 0, 0
     arrays: set[str] | None = None
     for i in range(plan["num_shards"]):
         meta_path = folder / shard_name(i) / "meta.json"
         if not meta_path.exists():
             raise CacheError(f"{folder}: {shard_name(i)} is missing; rerun the conversion to finish it")
-        meta = json.loads(meta_path.read_text())
+        meta = _read_json(meta_path)
         shards.append({"name": shard_name(i), "count": meta["count"]})
         skipped.extend(meta["skipped"])
         notes.extend(meta.get("notes", [])[: max(MAX_NOTES - len(notes), 0)])
@@ -477,6 +563,56 @@ def _progress(total: int, initial: int, desc: str, enabled: bool):
 # ----------------------------------------------------------------------------- reading
 
 
+SHARD_NAME = re.compile(r"shard_\d{5}")
+MANIFEST_KEYS = {  # key -> type; the optional ones are those older versions did not write
+    "format_version": int, "source": str, "split": str, "time_step": (int, float), "history_steps": int,
+    "future_steps": int, "cache_config": dict, "features": list, "count": int, "shards": list, "arrays": list,
+}
+OPTIONAL_MANIFEST_KEYS = {"extra": dict, "num_skipped": int, "skipped": list, "num_notes": int, "notes": list}
+
+
+def validate_manifest(manifest: Any, path: Path) -> None:
+    """Check a manifest against its schema; a bad one is a ``CacheError`` naming the file and the key."""
+    def bad(message: str) -> CacheError:
+        return CacheError(f"{path}: {message}; not a manifest rmp wrote (convert the data again)")
+
+    if not isinstance(manifest, dict):
+        raise bad(f"holds a {type(manifest).__name__}, not an object")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CacheError(f"{path.parent}: cache format version {version}, this rmp reads version {FORMAT_VERSION}; "
+                         "convert the data again")
+    missing = sorted(set(MANIFEST_KEYS) - set(manifest))
+    extra = sorted(set(manifest) - set(MANIFEST_KEYS) - set(OPTIONAL_MANIFEST_KEYS))
+    if missing or extra:
+        raise bad(f"missing keys {missing}, unknown keys {extra}")
+    for key, kind in {**MANIFEST_KEYS, **OPTIONAL_MANIFEST_KEYS}.items():
+        if key in manifest and (not isinstance(manifest[key], kind) or isinstance(manifest[key], bool)):
+            raise bad(f"'{key}' is a {type(manifest[key]).__name__}")
+    fields = {field.name for field in dataclasses.fields(CacheConfig)}
+    if set(manifest["cache_config"]) != fields:
+        raise bad(f"'cache_config' has keys {sorted(manifest['cache_config'])}, expected {sorted(fields)}")
+    if manifest["history_steps"] < 1 or manifest["future_steps"] < 0:
+        raise bad("'history_steps' / 'future_steps' out of range")
+    if manifest["features"] != list(FEATURES):
+        raise bad(f"features {manifest['features']}, this rmp stores {list(FEATURES)}")
+    unknown = sorted(set(manifest["arrays"]) - set(ARRAYS) - set(OPTIONAL_ARRAYS))
+    if unknown or not set(ARRAYS) <= set(manifest["arrays"]):
+        raise bad(f"'arrays' {manifest['arrays']}: unknown {unknown} or missing {sorted(set(ARRAYS) - set(manifest['arrays']))}")
+    total = 0
+    for i, shard in enumerate(manifest["shards"]):
+        if not isinstance(shard, dict) or set(shard) != {"name", "count"}:
+            raise bad(f"shard entry {i} is {shard!r}, expected {{'name', 'count'}}")
+        # a name is a folder inside the cache: nothing like '../../etc' is ever opened
+        if not isinstance(shard["name"], str) or not SHARD_NAME.fullmatch(shard["name"]):
+            raise bad(f"shard entry {i} has the name {shard['name']!r}, expected shard_NNNNN")
+        if not isinstance(shard["count"], int) or isinstance(shard["count"], bool) or shard["count"] < 0:
+            raise bad(f"shard entry {i} has the count {shard['count']!r}")
+        total += shard["count"]
+    if total != manifest["count"]:
+        raise bad(f"'count' {manifest['count']}, the shards hold {total}")
+
+
 class ScenarioCache:
     """Read-only, memory-mapped view of one cache folder. ``cache[i]`` -> dict of arrays."""
 
@@ -488,20 +624,17 @@ class ScenarioCache:
             raise CacheError(f"{self.path}: no {MANIFEST}; not a finished scenario cache{hint}")
         try:
             self.manifest = json.loads(manifest_path.read_text())
-        except json.JSONDecodeError as error:
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise CacheError(f"{manifest_path}: unreadable manifest: {error}") from error
-        version = self.manifest.get("format_version")
-        if version != FORMAT_VERSION:
-            raise CacheError(
-                f"{self.path}: cache format version {version}, this rmp reads version {FORMAT_VERSION}; convert the data again"
-            )
+        validate_manifest(self.manifest, manifest_path)
         self.history_steps: int = self.manifest["history_steps"]
         self.future_steps: int = self.manifest["future_steps"]
         self.time_step: float = self.manifest["time_step"]
         self.config = CacheConfig(**self.manifest["cache_config"])
         counts = [s["count"] for s in self.manifest["shards"]]
         self._shard_names = [s["name"] for s in self.manifest["shards"] if s["count"] > 0]
-        self._offsets = np.cumsum([0] + [c for c in counts if c > 0])
+        self._shard_counts = [c for c in counts if c > 0]
+        self._offsets = np.cumsum([0] + self._shard_counts)
         self.arrays: list[str] = list(self.manifest["arrays"])
         self._maps: dict[int, dict[str, np.ndarray]] = {}
 
@@ -520,13 +653,30 @@ class ScenarioCache:
         if arrays is None:  # opened lazily, so each loader worker maps its own files
             folder = self.path / self._shard_names[shard]
             arrays = {}
+            shapes = self.expected_shapes(self._shard_counts[shard])
             for name in self.arrays:
+                path = folder / f"{name}.npy"
                 try:
-                    arrays[name] = np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)
-                except (OSError, ValueError) as error:
-                    raise CacheError(f"{folder / (name + '.npy')}: cannot be read: {error}") from error
+                    arrays[name] = np.load(path, mmap_mode="r", allow_pickle=False)
+                except (OSError, ValueError, EOFError) as error:
+                    raise CacheError(f"{path}: cannot be read ({type(error).__name__}: {error or 'empty file'}); "
+                                     f"run `rmp data verify {self.path}` and convert the data again") from None
+                shape = arrays[name].shape
+                wanted = shapes[name]
+                if shape != wanted:
+                    raise CacheError(f"{path}: shape {shape}, the manifest implies {wanted}; the shard is damaged, "
+                                     "convert the data again")
             self._maps[shard] = arrays
         return arrays
+
+    def expected_shapes(self, count: int) -> dict[str, tuple[int, ...]]:
+        """Shape of each array of a shard of ``count`` rows, from the manifest's cache config."""
+        a, t, f = self.config.max_agents, self.num_steps, len(self.manifest["features"])
+        m, p = self.config.max_polylines, self.config.points_per_polyline
+        return {"states": (count, a, t, f), "valid": (count, a, t), "agent_type": (count, a), "track_ids": (count, a),
+                "scored": (count, a), "ego_index": (count,), "focal_index": (count,), "num_agents": (count,),
+                "map_points": (count, m, p, 2), "map_valid": (count, m, p), "map_type": (count, m), "frame": (count, 3),
+                "scenario_id": (count,), "visibility": (count, a, t), "occlusion_ego": (count,)}
 
     def locate(self, index: int) -> tuple[int, int]:
         if not -len(self) <= index < len(self):
@@ -597,3 +747,28 @@ def add_shard_array(cache: ScenarioCache, name: str, compute: Callable[[dict[str
     manifest = dict(cache.manifest)
     manifest["arrays"] = sorted(set(manifest["arrays"]) | {name})
     _write_json_atomic(cache.path / MANIFEST, manifest)
+
+
+# ----------------------------------------------------------------------------- `rmp data verify`
+
+
+def verify_add_arguments(parser) -> None:
+    parser.add_argument("path", type=Path, help="a cache folder, or a data root holding several")
+    parser.add_argument("--quick", action="store_true", help="sizes and shapes only, no checksums")
+
+
+def verify_run(args) -> int:
+    folders = [args.path] if (args.path / MANIFEST).exists() or (args.path / PLAN).exists() else sorted(
+        p.parent for p in args.path.glob(f"*/{MANIFEST}"))
+    if not folders:
+        raise FileNotFoundError(f"{args.path}: no cache here (no {MANIFEST}, nor in its sub-folders)")
+    damaged = 0
+    for folder in folders:
+        problems = verify_cache(folder, checksums=not args.quick)
+        damaged += bool(problems)
+        print(f"{folder}: " + ("ok" if not problems else f"{len(problems)} problems"))
+        for problem in problems:
+            print(f"  {problem}")
+    if damaged:
+        print("rerun the conversion with the same arguments: damaged shards are rebuilt")
+    return 1 if damaged else 0

@@ -51,7 +51,7 @@ def read_payload(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str
     except FileNotFoundError:
         raise
     except Exception as error:  # a corrupt file, a truncated one or one holding pickled code
-        raise CheckpointError(f"{path}: not a loadable checkpoint: {_reason(error)}") from None
+        raise CheckpointError(f"{path}: not a loadable rmp checkpoint: {_reason(error)}") from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{path}: not a checkpoint (holds a {type(payload).__name__}, not a dict)")
     return payload

@@ -168,9 +168,15 @@ def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
 
 
+# what may differ on --resume without being named: the budget (extending a run is what resuming is
+# for) and how the run is shown or fed, none of which changes what is trained
+RESUMABLE_KEYS = ("trainer.max_epochs", "trainer.max_time", "trainer.enable_progress_bar", "trainer.enable_model_summary",
+                  "trainer.log_every_n_steps", "data.workers")
+
+
 def check_resume_config(run_dir: Path, config: dict[str, Any], allow_change: list[str] = ()) -> None:
-    """Refuse to resume ``run_dir`` with a config other than its own, except for the keys allowed
-    (a key, or a group such as ``trainer``)."""
+    """Refuse to resume ``run_dir`` with a config other than its own, except for ``RESUMABLE_KEYS``
+    and the keys allowed (a key, or a group such as ``trainer``)."""
     path = run_dir / "config.yaml"
     if not path.exists():
         return
@@ -179,7 +185,7 @@ def check_resume_config(run_dir: Path, config: dict[str, Any], allow_change: lis
     except Exception as error:
         raise ValueError(f"{path}: unreadable run config ({type(error).__name__}: {error})") from None
     changed = config_changes(old, config)
-    allowed = tuple(allow_change)
+    allowed = tuple(allow_change) + RESUMABLE_KEYS
     refused = [k for k in changed if not any(k == a or k.startswith(a + ".") for a in allowed)]
     if refused:
         flat_old, flat_new = _flatten(old), _flatten(config)
