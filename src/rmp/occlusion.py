@@ -837,7 +837,7 @@ def label_cache(
     does not depend on ``workers``); scenarios without such a vehicle use the cache's ego.
     Open a fresh ``ScenarioCache`` afterwards: an existing one keeps its old memory maps.
     """
-    from rmp.data.cache import ScenarioCache, add_shard_array
+    from rmp.data.cache import ScenarioCache, replace_shard_arrays
 
     started = time.perf_counter()
     cache = ScenarioCache(cache_path)
@@ -885,15 +885,16 @@ def label_cache(
         egos.append(shard_ego)
         return shard_vis
 
+    # both arrays of a shard in one atomic step, with the parameters that made them (a killed
+    # re-labelling never leaves new visibility beside old egos)
+    record = {"ego": ego, "seed": seed, **dataclasses.asdict(config)}
     try:
-        add_shard_array(cache, "visibility", label_shard)
+        replace_shard_arrays(cache, lambda arrays: {"visibility": label_shard(arrays), "occlusion_ego": egos[-1]}, record)
     finally:
         if pool is not None:
             pool.shutdown()
         if bar is not None:
             bar.close()
-    shard_egos = iter(egos)
-    add_shard_array(ScenarioCache(cache_path), "occlusion_ego", lambda arrays: next(shard_egos))
     return OcclusionSummary(
         path=Path(cache_path),
         scenarios=offset,

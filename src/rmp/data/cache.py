@@ -356,6 +356,11 @@ def verify_cache(folder: str | os.PathLike, checksums: bool = True) -> list[str]
                 cache._shard(index)
             except CacheError as error:
                 problem = str(error)
+        if problem is None and "labels" in cache.manifest:
+            labels = _read_json(shard / "meta.json").get("labels")
+            if labels != cache.manifest["labels"]:
+                problem = (f"{shard / 'meta.json'}: labelled with {labels}, the manifest says {cache.manifest['labels']} "
+                           "(an interrupted re-labelling): run label-occlusion again")
         if problem:
             problems.append(problem)
     return problems
@@ -568,7 +573,7 @@ MANIFEST_KEYS = {  # key -> type; the optional ones are those older versions did
     "format_version": int, "source": str, "split": str, "time_step": (int, float), "history_steps": int,
     "future_steps": int, "cache_config": dict, "features": list, "count": int, "shards": list, "arrays": list,
 }
-OPTIONAL_MANIFEST_KEYS = {"extra": dict, "num_skipped": int, "skipped": list, "num_notes": int, "notes": list}
+OPTIONAL_MANIFEST_KEYS = {"extra": dict, "num_skipped": int, "skipped": list, "num_notes": int, "notes": list, "labels": dict}
 
 
 def validate_manifest(manifest: Any, path: Path) -> None:
@@ -637,6 +642,7 @@ class ScenarioCache:
         self._offsets = np.cumsum([0] + self._shard_counts)
         self.arrays: list[str] = list(self.manifest["arrays"])
         self._maps: dict[int, dict[str, np.ndarray]] = {}
+        recover_swaps(self.path)
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
@@ -730,25 +736,6 @@ class ScenarioCache:
         return state
 
 
-def add_shard_array(cache: ScenarioCache, name: str, compute: Callable[[dict[str, np.ndarray]], np.ndarray]) -> None:
-    """Add (or replace) one array in every shard, each file written atomically, then the manifest."""
-    for folder, arrays in zip(cache.shard_folders(), cache.shard_arrays()):
-        values = compute(arrays)
-        tmp = folder / f".{name}.npy.tmp-{os.getpid()}"
-        with open(tmp, "wb") as handle:
-            np.save(handle, values, allow_pickle=False)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, folder / f"{name}.npy")
-        meta_path = folder / "meta.json"
-        meta = json.loads(meta_path.read_text())
-        meta["arrays"] = sorted(set(meta["arrays"]) | {name})
-        _write_json_atomic(meta_path, meta)
-    manifest = dict(cache.manifest)
-    manifest["arrays"] = sorted(set(manifest["arrays"]) | {name})
-    _write_json_atomic(cache.path / MANIFEST, manifest)
-
-
 # ----------------------------------------------------------------------------- `rmp data verify`
 
 
@@ -772,3 +759,68 @@ def verify_run(args) -> int:
     if damaged:
         print("rerun the conversion with the same arguments: damaged shards are rebuilt")
     return 1 if damaged else 0
+
+
+# ----------------------------------------------------------------------------- replacing arrays of every shard
+
+
+def recover_swaps(folder: Path) -> None:
+    """Finish a shard swap a kill interrupted: a shard renamed aside but not yet replaced goes back."""
+    for old in folder.glob(".shard_*.old-*"):
+        final = folder / old.name[1:].split(".old-")[0]
+        try:
+            if final.exists():
+                shutil.rmtree(old)
+            else:
+                os.rename(old, final)
+        except OSError:  # a read-only cache: left for a run that can write
+            pass
+
+
+def replace_shard_arrays(
+    cache: ScenarioCache, compute: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]], record: dict[str, Any]
+) -> None:
+    """Add or replace several arrays of every shard, all of one shard in one atomic step.
+
+    Each shard is rebuilt beside itself (unchanged files hard-linked, new ones written, ``meta.json``
+    with new checksums and ``record``, e.g. the labelling parameters), then swapped in by two renames;
+    a kill leaves either the old or the new shard, never a mix (``recover_swaps`` undoes a half swap).
+    The manifest, written last, lists the arrays and ``record`` as ``labels``.
+    """
+    names: set[str] = set()
+    for folder, arrays in zip(cache.shard_folders(), cache.shard_arrays()):
+        values = compute(arrays)
+        names |= set(values)
+        tmp = folder.with_name(f".{folder.name}.swap-{os.getpid()}")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        for item in folder.iterdir():
+            if item.name == "meta.json" or item.name.endswith(".npy") and item.stem in values:
+                continue
+            try:
+                os.link(item, tmp / item.name)
+            except OSError:  # a filesystem without hard links
+                shutil.copy2(item, tmp / item.name)
+        for name, array in values.items():
+            with open(tmp / f"{name}.npy", "wb") as handle:
+                np.save(handle, np.ascontiguousarray(array), allow_pickle=False)
+                handle.flush()
+                os.fsync(handle.fileno())
+        meta = json.loads((folder / "meta.json").read_text())
+        meta["arrays"] = sorted(set(meta["arrays"]) | set(values))
+        files = meta.get("files")
+        if files is not None:
+            files.update({name: file_record(tmp / f"{name}.npy") for name in values})
+        meta["labels"] = record
+        _write_json_atomic(tmp / "meta.json", meta)
+        _fsync_dir(tmp)
+        aside = folder.with_name(f".{folder.name}.old-{os.getpid()}")
+        os.rename(folder, aside)
+        os.rename(tmp, folder)
+        _fsync_dir(folder.parent)
+        shutil.rmtree(aside)
+    manifest = dict(cache.manifest)
+    manifest["arrays"] = sorted(set(manifest["arrays"]) | names)
+    manifest["labels"] = record
+    _write_json_atomic(cache.path / MANIFEST, manifest)
