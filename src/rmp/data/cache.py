@@ -441,9 +441,53 @@ def write_cache(
     ``retry_skipped`` converts again every finished shard that skipped items (e.g. after the
     broken input files were fixed); other finished shards are kept.
     """
-    config = config or CacheConfig()
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if config is not None and (config.max_agents < 1 or config.max_polylines < 1):
+        raise ValueError(f"max_agents and max_polylines must be >= 1, got {config.max_agents}, {config.max_polylines}")
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
+    with _folder_lock(out):
+        return _write_cache(out, items, convert, source=source, split=split, time_step=time_step,
+                            history_steps=history_steps, future_steps=future_steps, config=config,
+                            items_per_shard=items_per_shard, workers=workers, extra=extra, progress=progress,
+                            strict=strict, retry_skipped=retry_skipped)
+
+
+LOCK = ".lock"
+
+
+class _folder_lock:
+    """An exclusive lock on a cache folder for one conversion (released when the process dies)."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / LOCK
+
+    def __enter__(self):
+        import fcntl
+
+        self.handle = open(self.path, "a+")
+        try:
+            fcntl.flock(self.handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.handle.seek(0)
+            holder = self.handle.read().strip() or "another process"
+            self.handle.close()
+            raise CacheError(f"{self.path.parent}: another conversion ({holder}) is writing into this folder; "
+                             "wait for it or choose another folder") from None
+        self.handle.seek(0)
+        self.handle.truncate()
+        self.handle.write(f"pid {os.getpid()}")
+        self.handle.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.handle.close()
+
+
+def _write_cache(out: Path, items, convert, *, source, split, time_step, history_steps, future_steps, config,
+                 items_per_shard, workers, extra, progress, strict, retry_skipped) -> CacheSummary:
+    config = config or CacheConfig()
     groups = [list(items[i : i + items_per_shard]) for i in range(0, len(items), items_per_shard)]
     plan = {
         "format_version": FORMAT_VERSION,
@@ -498,17 +542,33 @@ def write_cache(
                 _run_shard(str(out), i, groups[i], convert, config, num_steps)
                 bar.update(1)
         else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            pool = ProcessPoolExecutor(max_workers=workers)
+            try:
                 futures = [pool.submit(_run_shard, str(out), i, groups[i], convert, config, num_steps) for i in todo]
                 for future in as_completed(futures):
                     future.result()
                     bar.update(1)
+            except BaseException:  # Ctrl-C, SIGTERM or a failed shard: drop the queued work, stop the workers now
+                _stop_pool(pool)
+                raise
+            pool.shutdown()
     finally:
         bar.close()
     summary = finalize(out)
     if strict and summary.skipped:
         raise CacheError(f"{out}: {len(summary.skipped)} items skipped (strict): first: {summary.skipped[0]}")
     return dataclasses.replace(summary, resumed_shards=resumed, retried_shards=retried, repaired_shards=repaired)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and end the running workers (their shards are redone on resume:
+    a shard being written is only a temporary folder until it is renamed)."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.join(timeout=5)
 
 
 def finalize(folder: Path) -> CacheSummary:

@@ -892,6 +892,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Entry of ``rmp data sumo``: generate the benchmark and print a summary; 0 on success."""
     began = time.perf_counter()
+    if args.workers < 1 or args.max_agents < 1 or args.max_polylines < 1:
+        raise ValueError(f"--workers, --max-agents and --max-polylines must be >= 1, got {args.workers}, "
+                         f"{args.max_agents}, {args.max_polylines}")
     networks = NETWORKS
     if getattr(args, "networks", None):
         names = [name.strip() for name in args.networks.split(",") if name.strip()]
@@ -917,4 +920,8 @@ def run(args: argparse.Namespace) -> int:
         for skip in summary.skipped[:3]:
             print(f"  skipped {skip['item']}: {skip['reason'].splitlines()[0] if skip['reason'] else ''}")
     print(f"{total} windows in {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} windows/s)")
+    empty = [split for split, summary in summaries.items() if summary.count == 0]
+    if empty:
+        print(f"rmp: error: no windows in {empty}; see the skipped runs above", file=sys.stderr)
+        return 1
     return 0

@@ -278,6 +278,8 @@ def evaluate_checkpoint(
         raise ValueError(f"{checkpoint}: a pretraining checkpoint; evaluate a finetune or scratch run")
     config = module.config
     dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    if len(dataset) == 0:
+        raise ValueError(f"{dataset.cache.path}: the {split} split holds no scenarios; nothing to evaluate")
     if config["mask"]["task"] == "occlusion" and not dataset.cache.has("visibility"):
         raise ValueError(f"{dataset.cache.path}: no occlusion labels; run `rmp label-occlusion {dataset.cache.path}` first")
     module.eval()
@@ -405,6 +407,8 @@ def predict_run(args: argparse.Namespace) -> int:
     module = load_module(args.checkpoint)
     config = module.config
     dataset = ScenarioDataset(args.data / args.split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    if len(dataset) == 0:
+        raise ValueError(f"{dataset.cache.path}: the {args.split} split holds no scenarios; nothing to predict")
     module.eval()
     out = collect_predictions(module, dataset, args.batch_size)
     frames = out["frame"].numpy()
