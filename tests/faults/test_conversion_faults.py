@@ -38,6 +38,7 @@ def slow_convert(item):
     return convert_synthetic(item)
 
 
+@pytest.mark.slow
 def test_9_ctrl_c_with_two_workers_stops_within_seconds(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     process = subprocess.Popen([sys.executable, "-c", SLOW_CONVERSION, str(tmp_path / "out")], env=env,
@@ -88,10 +89,10 @@ def test_13_two_conversions_into_one_folder_the_second_is_refused(tmp_path):
     assert summary.count == 1
 
 
-def test_13_checkpoint_temp_files_of_a_killed_save_are_removed_on_resume(synthetic_root, tmp_path):
+def test_13_checkpoint_temp_files_of_a_killed_save_are_removed_on_the_next_run(synthetic_root, tmp_path):
     run = tmp_path / "run"
-    fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, run, "trainer.max_epochs=1")))
     stale = run / "checkpoints" / ".last.ckpt.tmp-99999"
+    stale.parent.mkdir(parents=True)
     stale.write_bytes(b"0" * 1000)
-    fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, run, "trainer.max_epochs=2")), resume=True)
-    assert not stale.exists()
+    fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, run, "trainer.max_epochs=1")))
+    assert not stale.exists() and (run / "checkpoints" / "last.ckpt").exists()

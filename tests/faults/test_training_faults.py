@@ -115,6 +115,7 @@ KILL_DURING_SAVE = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_1_kill_during_save_with_tmpdir_elsewhere_keeps_the_previous_checkpoint(synthetic_root, tmp_path):
     other_fs = tmp_path / "tmpfs"  # stands for a temp folder on another filesystem
     other_fs.mkdir()

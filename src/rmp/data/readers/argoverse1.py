@@ -30,7 +30,7 @@ from typing import Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import LANE, PolylineIndex, csv_line, take_limit
+from rmp.data.readers.base import LANE, PolylineIndex, csv_line, take_limit, unique_cells
 from rmp.scenario import (
     DEFAULT_SIZE,
     HEADING,
@@ -232,8 +232,10 @@ def read_sequence(
     n = len(track_ids)
     states = np.zeros((n, total, 7), dtype=np.float64)
     valid = np.zeros((n, total), dtype=bool)
-    states[codes, step, X] = table.xy[:, 0]
-    states[codes, step, Y] = table.xy[:, 1]
+    keep = unique_cells(codes, step, table.xy, str(path), track_ids, lambda row: f"line {csv_line(row)}")
+    codes, step, xy_rows = codes[keep], step[keep], table.xy[keep]
+    states[codes, step, X] = xy_rows[:, 0]
+    states[codes, step, Y] = xy_rows[:, 1]
     valid[codes, step] = True
 
     kinds = {name: k for k, name in enumerate(table.kinds)}

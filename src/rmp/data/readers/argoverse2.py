@@ -29,7 +29,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, resample_count, resample_many, take_limit
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, resample_count, resample_many, take_limit, unique_cells
 from rmp.scenario import DEFAULT_SIZE, HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario
 
 SOURCE = "argoverse2"
@@ -208,6 +208,8 @@ def read_scenario(
     n = len(track_ids)
     states = np.zeros((n, total, 7), dtype=np.float64)
     valid = np.zeros((n, total), dtype=bool)
+    keep = unique_cells(codes, step, values, str(path), track_ids, lambda row: f"row {row}")
+    codes, step, values = codes[keep], step[keep], values[keep]
     for feature, k in ((X, 0), (Y, 1), (HEADING, 2), (VX, 3), (VY, 4)):
         states[codes, step, feature] = values[:, k]
     valid[codes, step] = True

@@ -31,6 +31,28 @@ def require_finite(values: np.ndarray, path: str | os.PathLike, what: str, rows:
         raise ReaderError(f"{path}: {where}: {what} is NaN, empty or infinite ({int(bad.sum())} rows like it)")
 
 
+def unique_cells(agent: np.ndarray, step: np.ndarray, values: np.ndarray, where: str, track_ids: Sequence[Any],
+                 line: Any = csv_line) -> np.ndarray:
+    """Rows [R] that fill the (agent, step) grid once each: a row repeating another exactly is dropped
+    (some sources write rows twice); two rows of one cell that disagree are a ``ReaderError`` naming
+    both (the later row used to win silently: a jump of metres and an absurd derived speed).
+    ``values`` [R, K] are the row's numbers; ``line(row)`` names a row. Returns the rows to keep."""
+    agent, step = np.asarray(agent, np.int64), np.asarray(step, np.int64)
+    values = np.asarray(values, np.float64).reshape(len(agent), -1)
+    cell = agent * (int(step.max(initial=0)) + 1) + step
+    order = np.argsort(cell, kind="stable")
+    repeated = np.flatnonzero(cell[order][1:] == cell[order][:-1])
+    keep = np.ones(len(agent), bool)
+    for k in repeated:
+        first, later = order[k], order[k + 1]
+        if not np.array_equal(values[first], values[later], equal_nan=True):
+            raise ReaderError(f"{where}: {line(first)} and {line(later)}: two different rows for track "
+                              f"{str(track_ids[agent[first]])!r} at step {int(step[first])} ({values[first].tolist()} vs "
+                              f"{values[later].tolist()}); the source is inconsistent")
+        keep[later] = False
+    return keep
+
+
 def scatter_grid(
     agent: np.ndarray,
     step: np.ndarray,

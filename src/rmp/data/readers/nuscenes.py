@@ -50,7 +50,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, check_sizes, closed, take_limit
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, check_sizes, closed, take_limit, unique_cells
 from rmp.scenario import HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario, velocity_from_positions
 
 SOURCE = "nuscenes"
@@ -316,6 +316,13 @@ def build_scenario(
         raise ReaderError(f"{where}: no focal agent: the instance has no annotation in the sample")
     n, total = len(ids), HISTORY_STEPS + FUTURE_STEPS
     rows_a, cols_a, anns_a = np.asarray(rows), np.asarray(cols), np.asarray(anns)
+    numbers = np.concatenate([tables.translation[anns_a], tables.rotation[anns_a], tables.size[anns_a]], axis=1)
+    names = [None] * n
+    for inst, r in ids.items():
+        names[r] = inst
+    keep = unique_cells(rows_a, cols_a, numbers, f"{where} (sample_annotation.json)", names,
+                        lambda i: f"annotation #{int(anns_a[i])}")
+    rows_a, cols_a, anns_a = rows_a[keep], cols_a[keep], anns_a[keep]
     states = np.zeros((n, total, 7), dtype=np.float64)
     valid = np.zeros((n, total), dtype=bool)
     states[rows_a, cols_a, X] = tables.translation[anns_a, 0]
