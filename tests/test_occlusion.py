@@ -291,3 +291,29 @@ def test_command_line_hooks(tmp_path: Path) -> None:
     out = tmp_path / "figure.png"
     assert plot_module.run(parser.parse_args([str(folder), "--index", "0", "--step", "1", "--out", str(out)])) == 0
     assert out.exists()
+
+
+def test_observer_defaults_to_the_recording_vehicle_where_the_source_has_one(tmp_path: Path) -> None:
+    from rmp.occlusion import recording_observer
+
+    def cache(name: str, extra: dict) -> Path:
+        folder = tmp_path / name
+        write_cache(
+            folder, list(range(4)), convert_seed, source="synthetic", split="train", time_step=0.1, history_steps=3,
+            future_steps=2, config=CacheConfig(max_agents=16, max_polylines=4), progress=False, extra=extra,
+        )
+        return folder
+
+    recorded = cache("av", {"ego": "recording vehicle (the AV track)"})
+    drone = cache("drone", {"ego": "focal agent (drone data: no recording vehicle)"})
+    assert recording_observer(ScenarioCache(recorded).manifest) and not recording_observer(ScenarioCache(drone).manifest)
+    summary = label_cache(recorded, seed=5)
+    assert summary.observer == "recording" and "recording vehicle" in summary.explain()
+    labelled = ScenarioCache(recorded)
+    for index in range(len(labelled)):
+        row = labelled[index]
+        if np.asarray(row["valid"])[int(row["ego_index"])].all():
+            assert int(row["occlusion_ego"]) == int(row["ego_index"])
+    random = label_cache(drone, seed=5)
+    assert random.observer == "random" and "random vehicle" in random.explain()
+    assert label_cache(recorded, seed=5, observer="random").observer == "random"

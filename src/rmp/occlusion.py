@@ -768,9 +768,23 @@ class OcclusionSummary:
     visible: int
     occluded: int
     out_of_view: int
-    fallback_egos: int  # scenarios with no vehicle valid throughout: the cache's ego was used
+    # scenarios observed from another agent than asked: a random vehicle valid throughout where the
+    # recording ego is not, or the cache's ego where no vehicle is valid throughout
+    fallback_egos: int
     seconds: float
     method: str = "geometry"  # OcclusionConfig.method
+    observer: str = "recording"  # recording | random | given index
+
+    def explain(self) -> str:
+        """One line on whose view the labels take and what ``fallback_egos`` counts."""
+        if self.observer == "recording":
+            return (f"observed from the recording vehicle (the cache's ego); {self.fallback_egos} of {self.scenarios} "
+                    "scenarios where it is not valid over the whole window used a random vehicle valid throughout "
+                    "(or the ego itself when there is none)")
+        if self.observer == "random":
+            return (f"observed from a random vehicle valid over the whole window (the source has no recording vehicle); "
+                    f"{self.fallback_egos} of {self.scenarios} scenarios with no such vehicle used the cache's ego")
+        return "observed from the given agent index in every scenario"
 
     def as_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)
@@ -784,13 +798,30 @@ def scenario_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(index)])
 
 
+OBSERVERS = ("auto", "recording", "random")
+
+
+def recording_observer(manifest: dict[str, Any]) -> bool:
+    """Whether a cache's ego is the vehicle that recorded the scene (readers say so in the manifest's
+    ``extra.ego``; the SUMO benchmark's ego is a simulated recording vehicle)."""
+    if manifest.get("source") == "sumo":
+        return True
+    return str((manifest.get("extra") or {}).get("ego", "")).startswith("recording vehicle")
+
+
 def label_row(
-    row: dict[str, np.ndarray], index: int, ego: int | None, seed: int, config: OcclusionConfig
+    row: dict[str, np.ndarray], index: int, ego: int | None, seed: int, config: OcclusionConfig, recording: bool = False
 ) -> tuple[np.ndarray, int, bool]:
-    """Label one cache row (``ScenarioCache[index]``): (visibility [A, T] int8, ego, fell back)."""
+    """Label one cache row (``ScenarioCache[index]``): (visibility [A, T] int8, ego, fell back).
+
+    ``recording``: observe from the cache's ego (the recording vehicle) when it is valid over the
+    whole window; otherwise (and without ``recording``) from a random vehicle valid throughout."""
     valid = np.asarray(row["valid"], dtype=bool)
     agent_type = np.asarray(row["agent_type"])
-    if ego is None:
+    if ego is None and recording and valid[int(row["ego_index"])].all():
+        ego = int(row["ego_index"])
+        fell_back = False
+    elif ego is None:
         candidates = valid.all(axis=1) & (agent_type == int(AgentType.VEHICLE))
         fell_back = not candidates.any()
     else:
@@ -816,9 +847,9 @@ def _worker_init(cache_path: str) -> None:
 
 
 def _worker_label(
-    indices: Sequence[int], ego: int | None, seed: int, config: OcclusionConfig
+    indices: Sequence[int], ego: int | None, seed: int, config: OcclusionConfig, recording: bool = False
 ) -> list[tuple[np.ndarray, int, bool]]:
-    return [label_row(_WORKER_CACHE[i], i, ego, seed, config) for i in indices]
+    return [label_row(_WORKER_CACHE[i], i, ego, seed, config, recording) for i in indices]
 
 
 def label_cache(
@@ -828,13 +859,18 @@ def label_cache(
     config: OcclusionConfig = OcclusionConfig(),
     workers: int = 1,
     progress: bool = False,
+    observer: str = "auto",
 ) -> OcclusionSummary:
     """Label every scenario of a cache and store ``visibility`` (int8 [A, T]) and ``occlusion_ego``
     (int16) in each shard (new files written atomically; existing arrays are never changed in place).
 
-    ``ego``: one agent index for every scenario (0 is the cache's anchor), or ``None`` for a random
-    vehicle valid over the whole window, drawn from ``seed`` and the scenario's index (so the result
-    does not depend on ``workers``); scenarios without such a vehicle use the cache's ego.
+    ``ego``: one agent index for every scenario (0 is the cache's anchor), or ``None``: then
+    ``observer`` decides. ``"recording"`` (the default ``"auto"`` where the source has a recording
+    vehicle: Argoverse, ScenarioNet's sdc, SUMO) observes from the cache's ego; ``"random"`` (``"auto"``
+    elsewhere: INTERACTION, nuScenes) from a random vehicle valid over the whole window, drawn from
+    ``seed`` and the scenario's index (so the result does not depend on ``workers``). A scenario
+    whose recording ego is not valid throughout gets a random vehicle; one with no vehicle valid
+    throughout gets the cache's ego: both are counted in ``fallback_egos``.
     Open a fresh ``ScenarioCache`` afterwards: an existing one keeps its old memory maps.
     """
     from rmp.data.cache import ScenarioCache, replace_shard_arrays
@@ -843,6 +879,9 @@ def label_cache(
     cache = ScenarioCache(cache_path)
     if ego is not None and not 0 <= ego < cache.config.max_agents:
         raise ValueError(f"ego index {ego} out of range for a cache of {cache.config.max_agents} agents")
+    if observer not in OBSERVERS:
+        raise ValueError(f"observer must be one of {OBSERVERS}, got {observer!r}")
+    recording = observer == "recording" or (observer == "auto" and recording_observer(cache.manifest))
     counts = np.zeros(4, dtype=np.int64)  # occluded, visible, out of view, agent-steps
     egos: list[np.ndarray] = []
     fallbacks = 0
@@ -861,14 +900,14 @@ def label_cache(
         offset += count
         if pool is None:
             results: Iterator[tuple[np.ndarray, int, bool]] = (
-                label_row({name: arrays[name][i - indices[0]] for name in ("states", "valid", "agent_type", "ego_index")}, i, ego, seed, config)
+                label_row({name: arrays[name][i - indices[0]] for name in ("states", "valid", "agent_type", "ego_index")}, i, ego, seed, config, recording)
                 for i in indices
             )
         else:
             chunk = max(1, -(-count // (4 * workers)))
             parts = [indices[k : k + chunk] for k in range(0, count, chunk)]
             repeat = len(parts)
-            mapped = pool.map(_worker_label, parts, [ego] * repeat, [seed] * repeat, [config] * repeat)
+            mapped = pool.map(_worker_label, parts, [ego] * repeat, [seed] * repeat, [config] * repeat, [recording] * repeat)
             results = (item for part in mapped for item in part)
         shard_vis = np.full(arrays["valid"].shape, UNKNOWN, dtype=np.int8)
         shard_ego = np.zeros(count, dtype=np.int16)
@@ -887,7 +926,8 @@ def label_cache(
 
     # both arrays of a shard in one atomic step, with the parameters that made them (a killed
     # re-labelling never leaves new visibility beside old egos)
-    record = {"ego": ego, "seed": seed, **dataclasses.asdict(config)}
+    record = {"ego": ego, "observer": "given index" if ego is not None else ("recording" if recording else "random"), "seed": seed,
+              **dataclasses.asdict(config)}
     try:
         replace_shard_arrays(cache, lambda arrays: {"visibility": label_shard(arrays), "occlusion_ego": egos[-1]}, record)
     finally:
@@ -905,6 +945,7 @@ def label_cache(
         fallback_egos=fallbacks,
         seconds=time.perf_counter() - started,
         method=config.method,
+        observer="given index" if ego is not None else ("recording" if recording else "random"),
     )
 
 
@@ -932,7 +973,10 @@ def config_from_args(args: argparse.Namespace) -> OcclusionConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``rmp label-occlusion CACHE [--ego I] [--seed S] [--method geometry|grid] ...``."""
     parser.add_argument("cache", help="scenario cache folder (one split)")
-    parser.add_argument("--ego", type=int, default=None, help="agent index to use as ego in every scenario (default: a random vehicle valid throughout)")
+    parser.add_argument("--ego", type=int, default=None, help="agent index to use as ego in every scenario (overrides --observer)")
+    parser.add_argument("--observer", choices=OBSERVERS, default="auto",
+                        help="whose view: the recording vehicle (the cache's ego), a random vehicle valid throughout, or auto: "
+                             "recording where the source has one (Argoverse, ScenarioNet, SUMO), else random (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed for the random ego (default %(default)s)")
     parser.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
     add_config_arguments(parser)
@@ -940,7 +984,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``rmp label-occlusion``; prints the summary as JSON. Returns the exit status."""
-    summary = label_cache(args.cache, ego=args.ego, seed=args.seed, config=config_from_args(args), workers=args.workers, progress=True)
+    summary = label_cache(args.cache, ego=args.ego, seed=args.seed, config=config_from_args(args), workers=args.workers, progress=True,
+                          observer=args.observer)
     print(json.dumps(summary.as_dict(), indent=2))
+    print(summary.explain())
     return 0
 
