@@ -1,0 +1,60 @@
+# Study 5 (issue 16): ablations of the pretraining (paper Table 5), AutoBot-Ego on motion prediction.
+# Mask ratio 25 / 50 / 75 % x pointwise / patchwise / time-only profile; frozen vs tuned encoder;
+# fresh vs transferred decoder; pretraining loss on the hidden cells only vs on all cells.
+#   rmp experiment ablations [--report | --quick]
+study: ablations
+title: "Ablations of RMP pretraining on SUMO (AutoBot-Ego, motion prediction)"
+description: >
+  Each row changes one thing of the default recipe (75 % pointwise masks, loss on all cells,
+  fine-tuning from the whole pretrained model with the encoder trained), or the mask profile and
+  ratio together. The scratch baseline trains for RMP's pretraining + fine-tuning budget.
+data: data/sumo
+seeds: [0, 1, 2]
+budget:                          # steps of 32 scenarios; scratch: 400
+  unit: steps
+  pretrain: 200
+  finetune: 200
+  validate_every: 100
+models:
+  autobot_ego: {configs: [presets/cpu.yaml]}
+overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+defaults:
+  model: autobot_ego
+  init_decoder: true
+runs:
+  - init: scratch
+  - init: rmp
+    profile: [pointwise, patchwise, time]
+    ratio: [0.25, 0.5, 0.75]
+  - init: rmp
+    freeze_encoder: true
+  - init: rmp
+    init_decoder: false
+  - init: rmp
+    target_policy: hidden
+evaluate:
+  split: test
+  scored: model
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+  figure: bars
+  figure_metric: nuscenes/min_ade
+  references:
+    - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+    - label: "vs the default recipe (pointwise 75 %, loss on all cells, whole model transferred, encoder tuned)"
+      set: {init: rmp, profile: pointwise, ratio: 0.75, target_policy: all, init_decoder: true, freeze_encoder: false}
+estimate: >
+  39 runs, 30 pretrainings (10 recipes x 3 seeds): about 6 h; finish it over two sittings
+  (e.g. --only '*-seed0' '*-seed1', then the rest: done runs are skipped).
+  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
+  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
+  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
+  expect about half.
+quick:
+  seeds: [0]                     # one seed: 13 trainings even so
+  budget: {pretrain: 2, finetune: 2, validate_every: 2}
+  overrides: [data.workers=0, data.max_agents=6, data.max_polylines=16, data.batch_size=16, data.eval_batch_size=32,
+              trainer.limit_val_batches=1, trainer.log_every_n_steps=1, optim.warmup_steps=2]
+  models:
+    autobot_ego: {overrides: [model.hidden_dim=32, model.num_heads=4, model.feedforward_dim=64]}
+  keep: {ratio: [0.5, 0.75], profile: [pointwise, time]}

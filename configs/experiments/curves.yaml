@@ -1,0 +1,43 @@
+# Study 6 (issue 16): learning curves (paper Fig. 5). Validation minADE_6 against training
+# wall-clock, RMP with its pretraining time counted vs scratch for the same total budget.
+#   rmp experiment curves [--report | --quick]
+study: curves
+title: "Learning curves on SUMO (AutoBot-Ego): validation minADE against wall-clock, pretraining included"
+description: >
+  RMP's curve starts when its pretraining ends (its pretraining time is on the x axis); scratch
+  trains for the same total number of scenarios. Validation every 50 steps on 640 validation
+  scenarios; the table holds the test figures of the last states.
+data: data/sumo
+seeds: [0, 1, 2]
+budget:                          # steps of 32 scenarios; scratch: 1,200
+  unit: steps
+  pretrain: 600
+  finetune: 600
+  validate_every: 50
+models:
+  autobot_ego: {configs: [presets/cpu.yaml]}
+overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+defaults:
+  model: autobot_ego
+  init_decoder: true
+runs:
+  - init: [scratch, rmp]
+evaluate:
+  split: test
+  scored: model
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+  figure: curves
+estimate: >
+  6 runs, 3 pretrainings: about 2 h 45 min.
+  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
+  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
+  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
+  expect about half.
+quick:
+  seeds: [0, 1]
+  budget: {pretrain: 4, finetune: 4, validate_every: 2}
+  overrides: [data.workers=0, data.max_agents=6, data.max_polylines=16, data.batch_size=16, data.eval_batch_size=32,
+              trainer.limit_val_batches=1, trainer.log_every_n_steps=1, optim.warmup_steps=2]
+  models:
+    autobot_ego: {overrides: [model.hidden_dim=32, model.num_heads=4, model.feedforward_dim=64]}

@@ -1,0 +1,54 @@
+# Study 3 (issue 16): occlusion handling. Trained on full bird's-eye SUMO data, evaluated under the
+# occlusion mask (history cells the ego could not see are hidden) on the agents occluded at one or
+# more history steps: scratch vs RMP, each fine-tuned with occlusion masks or never shown one.
+# Needs labels first (exact line of sight, about 2 min for the whole benchmark):
+#   rmp label-occlusion data/sumo/train; rmp label-occlusion data/sumo/val; rmp label-occlusion data/sumo/test
+#   rmp experiment occlusion [--report | --quick]
+study: occlusion
+title: "Occlusion handling on SUMO (AutoBot-Joint): agents occluded in the history, scratch vs RMP"
+description: >
+  `occlusion` runs train under the occlusion mask (every future cell hidden, and every history cell
+  the ego could not see, from ray-traced labels); `motion` runs train on the full history and never
+  see an occlusion mask. All are evaluated under the occlusion mask on the test agents occluded at
+  one or more history steps. Constant velocity is scored on the same agents, from each agent's last
+  visible history cell.
+data: data/sumo
+seeds: [0, 1, 2]
+budget:                          # steps of 32 scenarios; scratch: 600
+  unit: steps
+  pretrain: 300
+  finetune: 300
+  validate_every: 100
+models:
+  autobot_joint: {configs: [presets/cpu.yaml]}
+overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+defaults:
+  model: autobot_joint
+  init_decoder: true
+runs:
+  - task: [occlusion, motion]
+    init: [scratch, rmp]
+evaluate:
+  split: test
+  task: occlusion
+  scored: occluded
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+  figure: bars
+  figure_metric: nuscenes/min_ade
+  references:
+    - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+    - {label: "vs the same recipe never shown an occlusion mask", set: {task: motion}}
+estimate: >
+  12 runs, 3 pretrainings: about 3 h 45 min, plus a few minutes of labelling.
+  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
+  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
+  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
+  expect about half.
+quick:
+  seeds: [0, 1]
+  budget: {pretrain: 2, finetune: 2, validate_every: 2}
+  overrides: [data.workers=0, data.max_agents=6, data.max_polylines=16, data.batch_size=16, data.eval_batch_size=32,
+              trainer.limit_val_batches=1, trainer.log_every_n_steps=1, optim.warmup_steps=2]
+  models:
+    autobot_joint: {overrides: [model.hidden_dim=32, model.num_heads=4, model.feedforward_dim=64]}

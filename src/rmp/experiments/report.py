@@ -1,0 +1,354 @@
+"""``rmp experiment NAME --report``: the result JSONs of a study as a Markdown table and a figure.
+
+Runs that differ only in their seed form one row: mean +- sample standard deviation (n - 1) over
+seeds, the number of runs, the compute of the row (steps x batch and wall-clock, per stage). A
+second table gives each row's relative change in % against its reference (by default the scratch
+baseline of the same model, task and data), with a verdict: ``better`` / ``worse`` when the two
+mean +- std ranges do not overlap, else ``within noise``. Every metric here is an error (lower is
+better), so a negative change is an improvement.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rmp.experiments.spec import INIT_LABELS, Study, group_label, group_name, reference_fields
+
+METRIC_LABELS = {
+    "min_ade": "minADE_{k}", "min_fde": "minFDE_{k}", "mr": "MR_{k}", "brier_min_fde": "brier-minFDE_{k}",
+    "joint_min_ade": "joint minADE_{k}", "joint_min_fde": "joint minFDE_{k}",
+}
+CONVENTION_LABELS = {"argoverse": "AV", "nuscenes": "nuSc"}
+INIT_COLOURS = {"rmp": "tab:blue", "scratch": "tab:orange", "scratch_ft": "tab:gray"}
+
+
+def load_results(folder: Path, study: str | None = None) -> list[dict[str, Any]]:
+    """Every ``*.json`` result in ``folder`` (of ``study`` if given), sorted by run name."""
+    results = []
+    for path in sorted(Path(folder).glob("*.json")):
+        payload = json.loads(path.read_text())
+        if study is None or payload.get("study") == study:
+            results.append(payload)
+    return results
+
+
+def metric_value(result: dict[str, Any], key: str) -> float | None:
+    """``CONVENTION/NAME`` of a result's headline metrics (None when that model has no such metric)."""
+    convention, _, name = key.partition("/")
+    value = result["metrics"].get(convention, {}).get(name)
+    return None if value is None else float(value)
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (n - 1; NaN for a single value)."""
+    array = np.asarray(values, dtype=np.float64)
+    return float(array.mean()), float(array.std(ddof=1)) if len(array) > 1 else math.nan
+
+
+def metric_label(key: str, k: int) -> str:
+    convention, _, name = key.partition("/")
+    label = METRIC_LABELS.get(name, name).format(k=k)
+    if name in ("min_ade", "joint_min_ade"):
+        label += f" ({CONVENTION_LABELS.get(convention, convention)})"
+    elif convention != "argoverse":
+        label += f" ({convention})"
+    return label
+
+
+def _format(mean: float, std: float, digits: int = 3) -> str:
+    if math.isnan(mean):
+        return "–"
+    return f"{mean:.{digits}f}" if math.isnan(std) else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _group_key(fields: dict[str, Any]) -> str:
+    return group_name(fields)
+
+
+class Row:
+    """The runs of one group (every seed) and their statistics."""
+
+    def __init__(self, results: list[dict[str, Any]]):
+        self.results = results
+        self.fields = dict(results[0]["fields"])
+        self.name = _group_key(self.fields)
+        self.label = group_label(self.fields)
+
+    def stats(self, key: str) -> tuple[float, float, int]:
+        values = [v for v in (metric_value(r, key) for r in self.results) if v is not None and math.isfinite(v)]
+        if not values:
+            return math.nan, math.nan, 0
+        mean, std = mean_std(values)
+        return mean, std, len(values)
+
+    def compute_text(self) -> tuple[str, str]:
+        """(steps x batch, wall-clock) of this row, the stages joined by ``+``."""
+        first = self.results[0]["compute"]
+        stages = list(first["stages"])
+        steps = " + ".join(str(first["stages"][s]["steps"]) for s in stages)
+        batch = first["stages"][stages[0]]["batch_size"]
+        samples = first["total_samples"]
+        matched = {"pretraining + fine-tuning": " (= RMP's total)", "fine-tuning only": " (= RMP's fine-tuning)"}.get(first.get("matched_to") or "", "")
+        minutes = [np.mean([r["compute"]["stages"][s]["seconds"] for r in self.results]) / 60 for s in stages]
+        wall = " + ".join(f"{m:.1f}" for m in minutes) + " min"
+        unit = first["unit"]
+        if unit == "steps":
+            return f"{steps} steps × {batch} = {samples:,} scenarios{matched}", wall
+        budget = " + ".join(f"{first['stages'][s]['budget']:g}" for s in stages)
+        return f"{budget} min budget{matched}; {steps} steps × {batch}", wall
+
+
+def build_rows(results: list[dict[str, Any]], study: Study | None = None) -> list[Row]:
+    """Results grouped by run group, in the study's order (then any other group, sorted)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for result in results:
+        groups.setdefault(_group_key(result["fields"]), []).append(result)
+    order = list(dict.fromkeys(r.group for r in study.runs)) if study else []
+    names = [n for n in order if n in groups] + sorted(n for n in groups if n not in order)
+    return [Row(sorted(groups[name], key=lambda r: r["seed"])) for name in names]
+
+
+def relative_change(row: Row, reference: Row, key: str) -> tuple[float, str]:
+    """(change of the mean in % of the reference's mean, verdict)."""
+    mean, std, _ = row.stats(key)
+    ref_mean, ref_std, _ = reference.stats(key)
+    if math.isnan(mean) or math.isnan(ref_mean) or ref_mean == 0:
+        return math.nan, ""
+    change = 100.0 * (mean - ref_mean) / abs(ref_mean)
+    spread = (0.0 if math.isnan(std) else std) + (0.0 if math.isnan(ref_std) else ref_std)
+    if math.isnan(std) or math.isnan(ref_std):
+        verdict = "one seed"
+    elif abs(mean - ref_mean) > spread:
+        verdict = "better" if mean < ref_mean else "worse"
+    else:
+        verdict = "within noise"
+    return change, verdict
+
+
+def _cv_rows(results: list[dict[str, Any]], metrics: list[str]) -> list[tuple[str, dict[str, float]]]:
+    rows: dict[str, tuple[str, dict[str, float]]] = {}
+    for result in results:
+        cv = result.get("constant_velocity") or {}
+        values = {}
+        for key in metrics:
+            convention, _, name = key.partition("/")
+            value = cv.get(convention, {}).get(name)
+            if value is not None:
+                values[key] = float(value)
+        agents = cv.get("agents", "?")
+        label = {"conditional": "constant velocity (K = 1), the same agents",
+                 "occluded": "constant velocity (K = 1), the same agents, from their last visible history cell"}.get(
+            agents, f"constant velocity (K = 1), {agents} agents")
+        signature = label + json.dumps(values, sort_keys=True)
+        rows.setdefault(signature, (label, values))
+    return list(rows.values())
+
+
+def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: str | None) -> str:
+    rows = build_rows(results, study)
+    metrics = list(study.report.metrics)
+    first = results[0]
+    stage = "finetune" if "finetune" in first["config"] else next(iter(first["config"]))
+    k = int(first["config"][stage]["model"]["num_modes"])
+    planned: dict[str, int] = {}
+    for run in study.runs:
+        planned[run.group] = planned.get(run.group, 0) + 1
+    evaluation = first["evaluation"]
+    lines = [f"# {study.title}", ""]
+    if study.quick or any(r.get("quick") for r in results):
+        lines += ["> **Quick mode**: tiny data, networks and budgets. These numbers only show that the pipeline runs.", ""]
+    if study.description:
+        lines += [study.description, ""]
+    lines += [
+        f"*Generated by `rmp experiment {study.name} --report` from {len(results)} result files "
+        f"(`results/{study.name}/*.json`) on {time.strftime('%Y-%m-%d')}; edit the study (`configs/experiments/{study.name}.yaml`), "
+        "not this page.*",
+        "",
+        f"- **Data**: `{first['data']['root']}` ({first['data']['train_windows']:,} training windows), evaluated on the "
+        f"`{evaluation['split']}` split ({evaluation['scenarios']:,} scenarios) under the `{evaluation['task']}` mask; "
+        f"scored agents: {_scored_text(evaluation)}.",
+        f"- **Budget**: {study.budget.describe()}; seeds {', '.join(map(str, study.seeds))}. "
+        "Compute is matched: the scratch baseline trains for RMP's pretraining + fine-tuning budget together "
+        "(steps × batch: the same number of training scenarios seen); a `scratch (fine-tuning budget only)` row, where present, "
+        "gets the fine-tuning budget alone. Wall-clock is each stage's mean over seeds on the machine that ran it.",
+        "- **Evaluated state**: the last checkpoint of each run (the end of its cosine schedule; nothing picked on validation).",
+        f"- **Metrics**: K = {k}; minADE (AV) is the ADE of the mode with the best endpoint (Argoverse), minADE (nuSc) the minimum "
+        "ADE over modes (nuScenes, the convention of the RMP paper); minFDE, MR (endpoint error > 2 m) and brier-minFDE in the "
+        "Argoverse convention. All in metres except MR; lower is better. ± is the sample standard deviation over seeds (n − 1).",
+        "",
+        "## Results",
+        "",
+        "| run | n | " + " | ".join(metric_label(m, k) for m in metrics) + " | compute | wall-clock |",
+        "| --- | --- | " + " | ".join("---" for _ in metrics) + " | --- | --- |",
+    ]
+    for row in rows:
+        cells = [_format(*row.stats(m)[:2]) for m in metrics]
+        steps, wall = row.compute_text()
+        count = f"{len(row.results)}/{planned.get(row.name, len(row.results))}"
+        lines.append(f"| {row.label} | {count} | " + " | ".join(cells) + f" | {steps} | {wall} |")
+    for label, values in _cv_rows(results, metrics):
+        lines.append(f"| {label} | – | " + " | ".join(f"{values[m]:.3f}" if m in values else "–" for m in metrics) + " | – | – |")
+    lines.append("")
+    by_name = {row.name: row for row in rows}
+    for ref_label, changes in study.report.references:
+        pairs = []
+        for row in rows:
+            if dict(changes).get("init") == "rmp" and row.fields["init"] != "rmp":
+                continue  # a pretrained reference is for the other pretrained rows
+            target = _group_key(reference_fields(row.fields, dict(changes)))
+            if target != row.name and target in by_name:
+                pairs.append((row, by_name[target]))
+        if not pairs:
+            continue
+        lines += [f"## Relative change {ref_label} (%)", "",
+                  "Change of the mean in % of the reference's mean (negative: lower error, better). *better* / *worse*: the two "
+                  "mean ± std ranges do not overlap; *within noise*: they do.", "",
+                  "| run | reference | " + " | ".join(metric_label(m, k) for m in metrics) + " |",
+                  "| --- | --- | " + " | ".join("---" for _ in metrics) + " |"]
+        for row, reference in pairs:
+            cells = []
+            for key in metrics:
+                change, verdict = relative_change(row, reference, key)
+                cells.append("–" if math.isnan(change) else f"{change:+.1f} % ({verdict})")
+            lines.append(f"| {row.label} | {reference.label} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if figure_name:
+        lines += ["## Figure", "", f"![{study.title}]({figure_name})", "", _figure_caption(study), ""]
+    missing = [run.name for run in study.runs if run.name not in {r["run"] for r in results}]
+    if missing:
+        lines += ["## Missing runs", "", f"{len(missing)} of {len(study.runs)} planned runs have no result yet "
+                  f"(`rmp experiment {study.name}` runs them): " + ", ".join(f"`{m}`" for m in missing[:40])
+                  + (" ..." if len(missing) > 40 else ""), ""]
+    if study.notes:
+        lines += ["## Notes", "", study.notes, ""]
+    return "\n".join(lines)
+
+
+def _scored_text(evaluation: dict[str, Any]) -> str:
+    return {
+        "conditional": "every agent with a future except the ego, in samples whose ego is not the focal agent (the conditional set, "
+                       "for the models trained without the ego's future too)",
+        "occluded": "the agents occluded (ray-traced, from the ego) at one or more history steps",
+    }.get(evaluation["scored"], f"{evaluation['agents']} (the model's own set)")
+
+
+def _figure_caption(study: Study) -> str:
+    spec = study.report
+    if spec.figure == "curves":
+        return ("Validation minADE (Argoverse convention, the validation batches of each run) against training wall-clock; "
+                "RMP's curve starts after its pretraining time. Seconds are estimated as step × the stage's mean seconds per step.")
+    what = f"{spec.figure_metric} (mean ± std over seeds)"
+    if spec.figure == "lines":
+        return f"{what} against {spec.figure_x}."
+    return f"{what}; dashed: constant velocity on the same agents."
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def plot_figure(study: Study, results: list[dict[str, Any]], out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    import rmp.plots.common  # noqa: F401  (selects the Agg backend)
+
+    spec = study.report
+    rows = build_rows(results, study)
+    first = results[0]
+    stage = "finetune" if "finetune" in first["config"] else next(iter(first["config"]))
+    k = int(first["config"][stage]["model"]["num_modes"])
+    if spec.figure == "curves":
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        labelled: set[str] = set()
+        for result in results:
+            points = result.get("curve", {}).get("points") or []
+            if not points:
+                continue
+            init = result["fields"]["init"]
+            series = f"{result['fields']['model']}, {INIT_LABELS[init]}"
+            seconds = [p[1] / 60 for p in points]
+            ax.plot(seconds, [p[2] for p in points], "o-", ms=2.5, lw=1.2, alpha=0.8, color=INIT_COLOURS.get(init),
+                    label=None if series in labelled else series)
+            labelled.add(series)
+            offset = result.get("curve", {}).get("offset_seconds", 0.0)
+            if offset:
+                ax.axvline(offset / 60, color=INIT_COLOURS.get(init), lw=0.6, ls=":", alpha=0.6)
+        ax.set_xlabel("training wall-clock, pretraining included (min)")
+        ax.set_ylabel(f"validation minADE_{k} (m, Argoverse convention)")
+        ax.legend(fontsize=8)
+    elif spec.figure == "lines":
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        series: dict[str, list[Row]] = {}
+        for row in rows:
+            f = row.fields
+            series.setdefault(f"{f['model']}, {f['task']}, {INIT_LABELS[f['init']]}", []).append(row)
+        for name, members in series.items():
+            members = sorted(members, key=lambda r: float(r.fields[spec.figure_x]))
+            xs = [100 * float(r.fields[spec.figure_x]) if spec.figure_x == "fraction" else float(r.fields[spec.figure_x]) for r in members]
+            stats = [r.stats(spec.figure_metric) for r in members]
+            ax.errorbar(xs, [s[0] for s in stats], yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker="o", capsize=3,
+                        label=name, color=INIT_COLOURS.get(members[0].fields["init"]))
+        if spec.figure_x == "fraction":
+            ax.set_xscale("log")
+            shares = sorted({100 * float(r.fields["fraction"]) for r in rows})
+            ax.set_xticks(shares, [f"{share:g}" for share in shares])
+            ax.minorticks_off()
+            ax.set_xlabel("share of the training windows for the task stage (%)")
+        else:
+            ax.set_xlabel(spec.figure_x)
+        ax.set_ylabel(f"{metric_label(spec.figure_metric, k)} (m)")
+        ax.legend(fontsize=8)
+    else:
+        fig, ax = plt.subplots(figsize=(8, 0.45 * len(rows) + 1.6))
+        stats = [row.stats(spec.figure_metric) for row in rows]
+        positions = np.arange(len(rows))[::-1]
+        ax.barh(positions, [s[0] for s in stats], xerr=[0 if math.isnan(s[1]) else s[1] for s in stats], capsize=3,
+                color=[INIT_COLOURS.get(r.fields["init"], "tab:gray") for r in rows])
+        ax.set_yticks(positions, [_short_label(r.fields) for r in rows], fontsize=8)
+        for label, values in _cv_rows(results, [spec.figure_metric]):
+            if spec.figure_metric in values:
+                ax.axvline(values[spec.figure_metric], color="k", ls="--", lw=1)
+        ax.set_xlabel(f"{metric_label(spec.figure_metric, k)} (m, mean ± std over seeds; dashed: constant velocity)")
+    ax.grid(alpha=0.3)
+    ax.set_title(study.title, fontsize=10, wrap=True)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+def _short_label(fields: dict[str, Any]) -> str:
+    parts = [fields["model"], fields["task"], fields["init"]]
+    if fields["init"] == "rmp":
+        parts.append(f"{fields['profile']} {round(100 * float(fields['ratio']))}%")
+        if fields["target_policy"] != "all":
+            parts.append(f"loss {fields['target_policy']}")
+        if not fields["init_decoder"]:
+            parts.append("fresh dec.")
+        if fields["freeze_encoder"]:
+            parts.append("frozen enc.")
+    if float(fields["fraction"]) != 1.0:
+        parts.append(f"{100 * float(fields['fraction']):g}% data")
+    return ", ".join(parts)
+
+
+def write_report(study: Study, results_dir: Path, report_dir: Path) -> tuple[Path, Path | None]:
+    """``REPORT_DIR/NAME.md`` and ``REPORT_DIR/NAME.png`` from the JSONs in ``results_dir``."""
+    results = load_results(results_dir, study.name)
+    if not results:
+        raise ValueError(f"{results_dir}: no result JSONs of study {study.name!r}; run `rmp experiment {study.name}` first")
+    quick = [r["run"] for r in results if r.get("quick")]
+    if quick and not study.quick:
+        raise ValueError(f"{results_dir}: holds quick-mode results ({quick[:3]}); quick results never go into a study's report")
+    report_dir.mkdir(parents=True, exist_ok=True)
+    figure = plot_figure(study, results, report_dir / f"{study.name}.png")
+    markdown = report_dir / f"{study.name}.md"
+    markdown.write_text(render_markdown(study, results, figure.name))
+    return markdown, figure
+

@@ -1,0 +1,576 @@
+"""``rmp experiment NAME``: run a study's missing runs, one small JSON result per run.
+
+For each run (see ``rmp.experiments.spec``) the runner trains its stages with the training API
+(``rmp.training.commands.fit``), evaluates the last state (the end of the cosine schedule; no
+checkpoint is picked on validation) on the study's split in both minADE conventions (Argoverse: the
+ADE of the mode with the best endpoint; nuScenes: the minimum ADE over modes, as the RMP paper),
+scores constant velocity on the same split and agents, reads the validation curve from the CSV logs
+and writes ``RESULTS/RUN.json`` atomically. A run whose JSON exists is skipped, so a study can be
+finished over several sittings; a stage that finished is reused from its run folder, one that was
+interrupted is resumed.
+
+Compute is matched: RMP's pretraining + fine-tuning budget (steps x batch, or minutes) is the
+scratch baseline's budget; ``scratch_ft`` runs get the fine-tuning budget only. Pretraining
+checkpoints are shared between the runs that need the same one, under ``RUNS/pretrain/KEY``.
+
+Layout: ``results/NAME/`` (committed), ``runs/experiments/NAME/`` (checkpoints, logs: not in git),
+``docs/results/NAME.md`` (``--report``). ``--quick`` runs the study at a tiny size into a temporary
+folder (or ``--out``), never into ``results/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+
+from rmp.experiments.spec import INIT_LABELS, Run, Study, list_studies, load_study
+
+log = logging.getLogger(__name__)
+
+CONVENTIONS = ("argoverse", "nuscenes")
+CURVE_METRIC = "val/min_ade"
+# config keys that change how a run is shown or fed, not what it trains: a finished stage is reused
+# when only these differ
+PRESENTATION_KEYS = ("trainer.enable_progress_bar", "trainer.enable_model_summary", "trainer.log_every_n_steps", "data.workers",
+                     "data.eval_batch_size")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where a study writes: result JSONs, run folders (checkpoints, logs), the report."""
+
+    results: Path
+    runs: Path
+    report: Path
+
+    @classmethod
+    def for_study(cls, study: Study, out: Path | None = None) -> "Layout":
+        if out is None and not study.quick:
+            return cls(Path("results") / study.name, Path("runs") / "experiments" / study.name, Path("docs") / "results")
+        if out is None:
+            out = Path(tempfile.mkdtemp(prefix=f"rmp-experiment-{study.name}-quick-"))
+        layout = cls(out / "results" / study.name, out / "runs" / study.name, out / "report")
+        if study.quick and _inside(layout.results, Path("results")):
+            raise ValueError(f"--quick results never go into results/ (got --out {out}); choose another folder")
+        return layout
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+# --------------------------------------------------------------------------- configs and budgets
+
+
+def _max_time(minutes: float) -> str:
+    seconds = max(int(round(minutes * 60)), 1)
+    return f"{seconds // 86400:02d}:{seconds % 86400 // 3600:02d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def validation_schedule(validate_every: int, epoch_batches: int) -> tuple[int, list[str]]:
+    """Trainer overrides that validate (and so save ``last.ckpt``) at every global multiple of
+    ``validate_every`` steps, whatever the epoch length; returns (batches per epoch, overrides).
+
+    Lightning counts ``val_check_interval`` within an epoch, so each epoch is cut to a multiple of
+    the interval (``limit_train_batches``; the shuffled order changes every epoch, so no window is
+    left out for good), or, when an epoch is shorter than the interval, to a divisor of it, with a
+    validation every so many epochs."""
+    if epoch_batches < 1:
+        raise ValueError("no full training batch: fewer training windows than data.batch_size")
+    if epoch_batches >= validate_every:
+        length = epoch_batches - epoch_batches % validate_every
+        overrides = [f"trainer.val_check_interval={validate_every}", "trainer.check_val_every_n_epoch=1"]
+    else:
+        length = max(d for d in range(1, epoch_batches + 1) if validate_every % d == 0)
+        overrides = ["trainer.val_check_interval=1.0", f"trainer.check_val_every_n_epoch={validate_every // length}"]
+    if length < epoch_batches:
+        overrides.append(f"trainer.limit_train_batches={length}")
+    return length, overrides
+
+
+def _budget_overrides(study: Study, amount: float) -> list[str]:
+    if study.budget.unit == "steps":
+        return [f"trainer.max_steps={int(amount)}", "trainer.max_epochs=-1", "trainer.max_time=null"]
+    return [f"trainer.max_time={_max_time(amount)}", "trainer.max_steps=-1", "trainer.max_epochs=-1"]
+
+
+def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: Path, *, pretrained: str | None = None,
+                 limit_train: int | None = None, amount: float | None = None, train_windows: int | None = None):
+    """The training config of one stage (``pretrain``, ``finetune`` or ``scratch``) of a run.
+
+    ``amount``: the stage's budget in the study's unit (default: the pretraining or fine-tuning budget);
+    ``train_windows``: the training windows of the data root (read from its cache if not given)."""
+    from rmp.training.config import load_config
+
+    settings = study.settings(run.model)
+    files = [f"sumo/{run.model}/{stage}.yaml", *settings.configs]
+    if amount is None:
+        amount = study.budget.pretrain if stage == "pretrain" else study.budget.finetune
+    overrides = [
+        # progress bars fill log files; the runner logs one line per stage instead
+        "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",
+        *study.overrides, *settings.overrides,
+        f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}", *_budget_overrides(study, amount),
+    ]
+    if stage == "pretrain":
+        overrides += [f"mask.profile={run.profile}", f"mask.ratio={run.ratio}", f"mask.target_policy={run.target_policy}"]
+    else:
+        overrides += [f"mask.task={run.task}", f"data.limit_train={limit_train if limit_train is not None else 'null'}"]
+    if stage == "finetune":
+        if pretrained is None:
+            raise ValueError(f"{run.name}: fine-tuning needs a pretraining checkpoint")
+        overrides += [f"finetune.pretrained={pretrained}", f"finetune.init_decoder={str(run.init_decoder).lower()}",
+                      f"finetune.freeze_encoder={str(run.freeze_encoder).lower()}"]
+    batch_size = int(load_config(files, overrides).data.batch_size)
+    windows = train_windows if train_windows is not None else _train_windows(Path(data_root))
+    if limit_train is not None and stage != "pretrain":
+        windows = min(windows, limit_train)
+    _, schedule = validation_schedule(study.budget.validate_every, windows // batch_size)
+    return load_config(files, overrides + schedule)
+
+
+def scratch_amount(study: Study, run: Run, batch_sizes: dict[str, int]) -> float:
+    """The scratch baseline's budget in the study's unit: RMP's pretraining + fine-tuning (``scratch``)
+    or fine-tuning alone (``scratch_ft``); a steps budget is matched in scenarios seen (steps x batch)."""
+    budget = study.budget
+    if budget.unit == "minutes":
+        return budget.scratch_total if run.init == "scratch" else budget.finetune
+    samples = budget.finetune * batch_sizes["finetune"]
+    if run.init == "scratch":
+        samples += budget.pretrain * batch_sizes["pretrain"]
+    steps = samples / batch_sizes["scratch"]
+    if steps != int(steps):
+        raise ValueError(f"{run.name}: {samples:g} scenarios are not a whole number of scratch batches of {batch_sizes['scratch']}")
+    return steps
+
+
+def _train_windows(data_root: Path) -> int:
+    from rmp.data.cache import ScenarioCache
+
+    return len(ScenarioCache(data_root / "train"))
+
+
+def limit_for(run: Run, train_windows: int, batch_size: int) -> int | None:
+    """``data.limit_train`` for a run's fraction of the training windows (None: all of them);
+    at least one batch, since training batches drop the last incomplete one."""
+    if run.fraction >= 1.0:
+        return None
+    return max(int(round(run.fraction * train_windows)), batch_size)
+
+
+def train_stage(config) -> dict[str, Any]:
+    """Train one stage, or reuse the run folder's finished training (resume an interrupted one).
+    A folder holding a run of another config is refused rather than mixed in."""
+    from rmp.training.commands import fit
+    from rmp.training.config import to_dict
+
+    run_dir = Path(config.run_dir)
+    wanted = to_dict(config)
+    saved = run_dir / "config.yaml"
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if saved.exists() and last.exists():
+        previous = OmegaConf.to_container(OmegaConf.load(saved), resolve=True)
+        changed = sorted(k for k in _changed_keys(previous, wanted) if k not in PRESENTATION_KEYS)
+        if changed:
+            raise ValueError(f"{run_dir}: holds a run of another config (differs in {changed[:6]}); "
+                             "delete that folder (and the result JSONs made from it) to retrain")
+    summary_file = run_dir / "train_summary.json"
+    if summary_file.exists() and last.exists():
+        summary = json.loads(summary_file.read_text())
+        summary["reused"] = True
+        return summary
+    resume = last.exists()
+    if resume:
+        log.info("resuming %s", run_dir)
+    summary = fit(config, resume=resume)
+    summary["reused"] = False
+    summary["resumed"] = resume
+    return summary
+
+
+def _changed_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = set(a) | set(b)
+        return [k for key in keys for k in _changed_keys(a.get(key), b.get(key), f"{prefix}{key}.")]
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+_SELECTIONS: dict[tuple, Any] = {}
+_CV_CACHE: dict[tuple, dict[str, float]] = {}
+
+
+def scored_selection(checkpoint: str, data_root: Path, split: str, scored: str, batch_size: int = 64):
+    """[B, N'] the agents of a split a study scores, from a checkpoint's predictions under that mask:
+    ``conditional``: the conditional set (the ego, and the samples whose ego is the focal agent, left
+    out), for models trained without the ego's future too; ``occluded``: the agents with a future
+    occluded at one or more history steps. The set depends on the data, the mask and the model's
+    agent rule only (not on its weights), so it is computed once per backbone and data."""
+    from rmp.data.loader import ScenarioDataset
+    from rmp.training.checkpoints import load_module
+    from rmp.training.commands import collect_predictions
+
+    task = "conditional" if scored == "conditional" else "occlusion"
+    module = load_module(checkpoint, {"mask": {"task": task}}).eval()
+    config = module.config
+    key = (str(Path(data_root).resolve()), split, scored, config["model"]["name"], config["eval"]["agents"],
+           config["data"]["max_agents"], config["data"]["max_polylines"], config["mask"]["hide_out_of_view"])
+    if key not in _SELECTIONS:
+        dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+        out = collect_predictions(module, dataset, batch_size)
+        _SELECTIONS[key] = out["agents"] if scored == "conditional" else out["occluded_in_history"] & out["has_future"]
+    return _SELECTIONS[key]
+
+
+def score_on(checkpoint: str, data_root: Path, split: str, convention: str, selection, batch_size: int = 64) -> dict[str, float]:
+    """The metrics of a checkpoint, under its own task mask, on a given agent selection [B, N']."""
+    from rmp.data.loader import ScenarioDataset
+    from rmp.training.checkpoints import load_module
+    from rmp.training.commands import collect_predictions
+    from rmp.training.modules import build_metrics
+
+    module = load_module(checkpoint, {"eval": {"convention": convention}}).eval()
+    config = module.config
+    dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    out = collect_predictions(module, dataset, batch_size)
+    chosen = selection & out["has_future"]
+    metrics = build_metrics(int(config["model"]["num_modes"]), convention, module.is_joint, float(config["eval"]["miss_threshold"]))
+    metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], chosen)
+    values = {name: float(value) for name, value in metrics.compute().items()}
+    values["num_agents"] = int(chosen.sum())
+    values["num_scenarios"] = int(chosen.any(dim=1).sum())
+    return values
+
+
+def constant_velocity_figures(config: dict[str, Any], data_root: Path, split: str, scored: str = "model", selection=None) -> dict[str, Any]:
+    """Constant velocity (K = 1) on the split and agents the model is scored on, both conventions.
+
+    For the model's own agent set: ``rmp.baselines.evaluate_constant_velocity``. On a ``selection``
+    (conditional or occluded agents): the same predictor on those rows; under occlusion each agent
+    keeps the velocity of its last *visible* history cell (the occlusion mask's shown cells)."""
+    from rmp.baselines import constant_velocity, evaluate_constant_velocity
+    from rmp.data.loader import ScenarioDataset, make_loader
+    from rmp.masking import occlusion_mask
+    from rmp.training.modules import build_metrics
+
+    joint = config["model"]["name"] == "autobot_joint"
+    agents = "focal" if config["model"]["name"] == "autobot_ego" else config["eval"]["agents"]
+    figures: dict[str, Any] = {"agents": agents if scored == "model" else scored}
+    miss = float(config["eval"]["miss_threshold"])
+    for convention in CONVENTIONS:
+        key = (str(Path(data_root).resolve()), split, agents, scored, convention, joint, config["data"]["max_agents"],
+               config["data"]["max_polylines"], None if selection is None else int(selection.sum()))
+        if key in _CV_CACHE:
+            figures[convention] = _CV_CACHE[key]
+            continue
+        dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+        metrics = build_metrics(1, convention, joint, miss)
+        if selection is None:
+            _CV_CACHE[key] = evaluate_constant_velocity(dataset, metrics, agents)
+            figures[convention] = _CV_CACHE[key]
+            continue
+        h, offset = dataset.history_steps, 0
+        for batch in make_loader(dataset, 128, shuffle=False):
+            size = batch["agent_states"].shape[0]
+            chosen = selection[offset : offset + size]  # [b, N']
+            offset += size
+            rows = chosen.shape[1]
+            truth, valid = batch["agent_states"][:, :rows, h:, :2], batch["agent_valid"][:, :rows, h:]
+            if scored == "occluded":
+                shown = occlusion_mask(batch["history_steps"], batch["visibility"], bool(config["mask"]["hide_out_of_view"]))
+                batch = {**batch, "agent_valid": batch["agent_valid"] & shown}
+            prediction = constant_velocity(batch, dataset.future_steps, dataset.time_step)[:, :, :rows]  # [b, 1, N', Tf, 2]
+            metrics.update(prediction, None, truth, valid, chosen)
+        values = {name: float(value) for name, value in metrics.compute().items()}
+        values["num_agents"] = int(selection.sum())
+        _CV_CACHE[key] = values
+        figures[convention] = values
+    return figures
+
+
+def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, config: dict[str, Any]) -> dict[str, Any]:
+    """Both conventions: the headline metrics (``metrics``: on the study's scored agents), every
+    other set the evaluation gave (``details``) and constant velocity on the same agents."""
+    from rmp.training.commands import evaluate_checkpoint
+
+    evaluation = study.evaluation
+    task = evaluation.task or run.task
+    selection = None
+    if evaluation.scored != "model":
+        selection = scored_selection(checkpoint, data_root, evaluation.split, evaluation.scored)
+    metrics: dict[str, dict[str, float]] = {}
+    details: dict[str, dict[str, Any]] = {}
+    for convention in CONVENTIONS:
+        result = evaluate_checkpoint(checkpoint, data_root, evaluation.split, task=task, convention=convention)
+        extra = {key: value for key, value in result.items() if key.startswith("metrics_")}
+        if evaluation.scored == "occluded":
+            headline = result["metrics_occluded_agents"]
+        elif evaluation.scored == "conditional" and run.task != "conditional":
+            headline = score_on(checkpoint, data_root, evaluation.split, convention, selection)
+        else:
+            headline = result["metrics"]
+        if headline is not result["metrics"]:
+            extra["metrics_model_agents"] = result["metrics"]
+        metrics[convention] = headline
+        details[convention] = extra
+    agents = result["agents"] if evaluation.scored == "model" else evaluation.scored
+    return {"metrics": metrics, "details": details,
+            "evaluation": {"split": evaluation.split, "task": task, "scored": evaluation.scored, "agents": agents,
+                           "scenarios": result["scenarios"], "checkpoint": "last"},
+            "constant_velocity": constant_velocity_figures(config, data_root, evaluation.split, evaluation.scored, selection)}
+
+
+def validation_curve(summary: dict[str, Any], offset_seconds: float = 0.0) -> dict[str, Any]:
+    """Validation minADE of a task stage from its CSV logs: ``[step, seconds, value]`` rows, the seconds
+    estimated as step x the stage's mean time per step, plus ``offset_seconds`` (the pretraining)."""
+    from rmp.plots.curves import read_metric
+
+    rows = read_metric(Path(summary["run_dir"]), CURVE_METRIC)
+    per_step = float(summary["train_seconds"]) / max(int(summary["steps"]), 1)
+    points = [[int(step), round(offset_seconds + per_step * int(step), 3), float(value)] for step, value in zip(rows["step"], rows["value"])]
+    return {"metric": CURVE_METRIC, "offset_seconds": offset_seconds, "points": points,
+            "seconds": "step x the stage's mean seconds per step (+ the pretraining's seconds for RMP)"}
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def _stage_compute(summary: dict[str, Any], config: dict[str, Any], budget: float) -> dict[str, Any]:
+    """Budget, steps done, scenarios seen and seconds of one stage; ``last_step``: the step of the
+    ``last.ckpt`` the next stage starts from or the evaluation reads (the steps done, as validation
+    falls on the final step)."""
+    from rmp.training.checkpoints import read_checkpoint
+
+    batch = int(config["data"]["batch_size"])
+    last_step = int(read_checkpoint(summary["last"]).get("global_step", -1))
+    if budget_unit(config) == "steps" and last_step != int(summary["steps"]):
+        log.warning("%s: last.ckpt holds step %d of %d", summary["run_dir"], last_step, summary["steps"])
+    return {"budget": budget, "steps": int(summary["steps"]), "last_step": last_step, "batch_size": batch,
+            "samples": int(summary["steps"]) * batch, "seconds": float(summary["train_seconds"]),
+            "resumed": bool(summary.get("resumed", False)), "reused": bool(summary.get("reused", False))}
+
+
+def budget_unit(config: dict[str, Any]) -> str:
+    return "minutes" if config["trainer"].get("max_time") else "steps"
+
+
+def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str, Any]:
+    """Train and evaluate one run; returns its result (not yet written)."""
+    from rmp.training.config import to_dict
+
+    started = time.perf_counter()
+    train_windows = _train_windows(data_root)
+    run_root = layout.runs / run.name
+    stages: dict[str, dict[str, Any]] = {}
+    configs: dict[str, dict[str, Any]] = {}
+    budget = study.budget
+    # batch sizes of the stages RMP would use, for a budget matched in scenarios seen
+    probe = run if run.pretrained else Run(**{**run.fields(), "init": "rmp", "profile": "pointwise", "ratio": 0.75,
+                                            "target_policy": "all", "init_decoder": True, "freeze_encoder": False})
+    batch_sizes = {stage: int(stage_config(study, probe, stage, data_root, run_root / stage, pretrained="-",
+                                           train_windows=train_windows).data.batch_size)
+                   for stage in ("pretrain", "finetune", "scratch")}
+    limit = limit_for(run, train_windows, batch_sizes["scratch" if not run.pretrained else "finetune"])
+    if run.pretrained:
+        pre_config = stage_config(study, run, "pretrain", data_root, layout.runs / "pretrain" / run.pretrain_key,
+                                  train_windows=train_windows)
+        log.info("%s: pretraining %s (%g %s)", run.name, run.pretrain_key, budget.pretrain, budget.unit)
+        pre = train_stage(pre_config)
+        stages["pretrain"] = _stage_compute(pre, to_dict(pre_config), budget.pretrain)
+        configs["pretrain"] = to_dict(pre_config)
+        task_config = stage_config(study, run, "finetune", data_root, run_root / "finetune", pretrained=pre["last"],
+                                   limit_train=limit, train_windows=train_windows)
+        log.info("%s: fine-tuning (%g %s)", run.name, budget.finetune, budget.unit)
+        task = train_stage(task_config)
+        stages["finetune"] = _stage_compute(task, to_dict(task_config), budget.finetune)
+        configs["finetune"] = to_dict(task_config)
+        matched = None
+    else:
+        amount = scratch_amount(study, run, batch_sizes)
+        task_config = stage_config(study, run, "scratch", data_root, run_root / "scratch", limit_train=limit, amount=amount,
+                                   train_windows=train_windows)
+        log.info("%s: training from scratch (%g %s)", run.name, amount, budget.unit)
+        task = train_stage(task_config)
+        stages["scratch"] = _stage_compute(task, to_dict(task_config), amount)
+        configs["scratch"] = to_dict(task_config)
+        matched = "pretraining + fine-tuning" if run.init == "scratch" else "fine-tuning only"
+    train_seconds = sum(stage["seconds"] for stage in stages.values())
+    compute = {"unit": budget.unit, "stages": stages, "total_budget": sum(s["budget"] for s in stages.values()),
+               "total_steps": sum(s["steps"] for s in stages.values()), "total_samples": sum(s["samples"] for s in stages.values()),
+               "total_seconds": train_seconds, "matched_to": matched,
+               "rule": "scratch = RMP's pretraining + fine-tuning budget (steps x batch, or minutes); "
+                       "scratch_ft = the fine-tuning budget only"}
+    log.info("%s: evaluating %s", run.name, task["last"])
+    evaluation = evaluate_run(study, run, task["last"], data_root, configs.get("finetune") or configs["scratch"])
+    pre_seconds = stages.get("pretrain", {}).get("seconds", 0.0)
+    result = {
+        "study": study.name, "run": run.name, "group": run.group, "label": INIT_LABELS[run.init], "fields": run.fields(), "seed": run.seed,
+        "quick": study.quick,
+        "data": {"root": str(data_root), "train_windows": train_windows, "task_train_windows": limit or train_windows},
+        **evaluation,
+        "steps": compute["total_steps"], "wall_seconds": train_seconds,
+        "compute": compute,
+        "curve": validation_curve(task, offset_seconds=pre_seconds),
+        "config": configs,
+        "code": _code_version(),
+        "seconds_with_evaluation": time.perf_counter() - started,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    return result
+
+
+def _code_version() -> dict[str, str]:
+    import torch
+
+    version = {"torch": torch.__version__}
+    try:
+        root = Path(__file__).resolve().parents[3]
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if commit.returncode == 0:
+            version["git"] = commit.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return version
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` as JSON atomically (a temporary file in the same folder, then a rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w") as file:
+            json.dump(payload, file, indent=1)
+            file.write("\n")
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; results are for everyone
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# --------------------------------------------------------------------------- data
+
+
+def label_splits(study: Study, runs: list[Run]) -> list[str]:
+    """Splits that need occlusion labels: those of every occlusion-trained run, and the evaluation
+    split under the occlusion mask."""
+    splits: list[str] = []
+    if any(r.task == "occlusion" for r in runs):
+        splits += ["train", "val"]
+    if study.evaluation.task == "occlusion" or any(r.task == "occlusion" for r in runs):
+        splits.append(study.evaluation.split)
+    return list(dict.fromkeys(splits))
+
+
+def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layout) -> Path:
+    """The data root of a run: ``--data``, else the study's (full size), else a tiny simulated SUMO
+    benchmark (quick). Quick runs label a copy for occlusion; full runs ask for ``rmp label-occlusion``."""
+    from rmp.data.cache import ScenarioCache
+
+    root = Path(data) if data is not None else (None if study.quick else study.data)
+    if root is None:
+        root = layout.runs.parent / "data"
+        if not (root / "test" / "manifest.json").exists():
+            from rmp.data.sumo import NETWORKS, generate_benchmark
+
+            log.info("simulating a tiny SUMO benchmark into %s", root)
+            generate_benchmark(root, train_windows=64, val_windows=32, test_windows=32, seed=0, workers=1, progress=False,
+                               networks=[spec for spec in NETWORKS if spec.name == "grid"])
+    for split in ("train", "val", study.evaluation.split):
+        if not (root / split / "manifest.json").exists():
+            hint = " (simulate the SUMO benchmark with `rmp data sumo data/sumo`)" if root == Path("data/sumo") else ""
+            raise ValueError(f"{root / split}: no cache there{hint}; pass --data ROOT with train/val/test caches")
+    missing = [split for split in label_splits(study, runs) if not ScenarioCache(root / split).has("visibility")]
+    if not missing:
+        return root
+    if not study.quick:
+        commands = "; ".join(f"rmp label-occlusion {root / split}" for split in missing)
+        raise ValueError(f"study {study.name} needs occlusion labels in {missing}: run {commands}")
+    from rmp.occlusion import label_cache
+
+    labelled = layout.runs.parent / "data-labelled"
+    for split in ("train", "val", study.evaluation.split):
+        if not (labelled / split / "manifest.json").exists():
+            shutil.rmtree(labelled / split, ignore_errors=True)
+            shutil.copytree(root / split, labelled / split)
+        if split in missing and not ScenarioCache(labelled / split).has("visibility"):
+            log.info("labelling occlusion in %s", labelled / split)
+            label_cache(labelled / split)
+    return labelled
+
+
+# --------------------------------------------------------------------------- the study
+
+
+def run_study(study: Study, data: Path | None = None, layout: Layout | None = None, only: list[str] | None = None) -> dict[str, Any]:
+    """Run every selected run whose result JSON is missing; returns counts and the layout."""
+    layout = layout or Layout.for_study(study)
+    runs = study.select(only)
+    todo = [r for r in runs if not (layout.results / f"{r.name}.json").exists()]
+    log.info("study %s: %d runs selected, %d done, %d to run (results in %s)", study.name, len(runs), len(runs) - len(todo), len(todo),
+             layout.results)
+    if not todo:
+        return {"ran": [], "skipped": [r.name for r in runs], "layout": layout}
+    root = prepare_data(study, todo, data, layout)
+    ran = []
+    for index, run in enumerate(todo, 1):
+        log.info("[%d/%d] %s", index, len(todo), run.name)
+        result = execute(study, run, root, layout)
+        write_json(layout.results / f"{run.name}.json", result)
+        ran.append(run.name)
+    return {"ran": ran, "skipped": [r.name for r in runs if r not in todo], "layout": layout}
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", help=f"a study of configs/experiments ({', '.join(list_studies())}) or a study YAML file")
+    parser.add_argument("--quick", action="store_true", help="tiny data, networks and budgets, into a temporary folder (never results/)")
+    parser.add_argument("--report", action="store_true", help="only turn the result JSONs into the report (table + figure)")
+    parser.add_argument("--data", type=Path, default=None, help="data root with train/val/test caches (default: the study's)")
+    parser.add_argument("--only", nargs="+", default=None, metavar="RUN", help="run names or groups, shell patterns allowed ('*-rmp-*')")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write results/, runs/ and report/ under this folder instead of results/NAME, runs/experiments/NAME, docs/results")
+    parser.add_argument("--list", action="store_true", help="list the study's runs and which are done")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rmp.experiments.report import write_report
+
+    study = load_study(args.name, quick=args.quick)
+    layout = Layout.for_study(study, args.out)
+    if args.list:
+        runs = study.select(args.only)
+        for item in runs:
+            done = (layout.results / f"{item.name}.json").exists()
+            print(f"{'done' if done else 'todo'}  {item.name}  (pretraining {item.pretrain_key or '-'})")
+        print(f"{sum((layout.results / f'{r.name}.json').exists() for r in runs)}/{len(runs)} done in {layout.results}; "
+              f"{study.budget.describe()}")
+        return 0
+    if not args.report:
+        outcome = run_study(study, args.data, layout, args.only)
+        print(f"study {study.name}: ran {len(outcome['ran'])}, skipped {len(outcome['skipped'])} (results exist) -> {layout.results}")
+        if not study.quick:
+            print(f"report: rmp experiment {args.name} --report")
+            return 0
+    markdown, figure = write_report(study, layout.results, layout.report)
+    print(f"wrote {markdown}" + (f" and {figure}" if figure else ""))
+    return 0

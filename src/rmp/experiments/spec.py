@@ -1,0 +1,389 @@
+"""Study specs: ``configs/experiments/NAME.yaml`` expanded into a list of runs.
+
+A study names its data, its seeds, a training budget per stage, per-backbone configs and a few grids
+of *axes*; every grid is expanded (Cartesian product) into runs, and every run is one row of
+results. The axes:
+
+==============  =====================================================================================
+axis            meaning
+==============  =====================================================================================
+model           backbone: ``configs/sumo/MODEL/{pretrain,finetune,scratch}.yaml``
+init            ``rmp`` (pretrain, then fine-tune), ``scratch`` (the pretraining + fine-tuning budget),
+                ``scratch_ft`` (the fine-tuning budget only: equal fine-tuning compute, labelled so)
+task            the training task mask: motion | conditional | occlusion
+seed            one seed for every stage of the run (the study's ``seeds`` unless a grid sets it)
+profile, ratio  the pretraining mask (pointwise | patchwise | time, share hidden)
+target_policy   the pretraining loss: on ``all`` cells or the ``hidden`` ones only
+init_decoder    fine-tuning starts from the pretrained decoder too (else a fresh task decoder)
+freeze_encoder  fine-tuning keeps the pretrained encoder fixed
+fraction        share of the training windows the task stage (fine-tuning or scratch) sees
+==============  =====================================================================================
+
+The pretraining axes (``profile`` ... ``freeze_encoder``) mean nothing for a scratch run and are
+``None`` there. Runs that need the same pretraining (model, profile, ratio, target policy, seed)
+share one checkpoint (``Run.pretrain_key``).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import itertools
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+
+from rmp.training.config import CONFIG_DIR
+
+STUDY_DIR = CONFIG_DIR / "experiments"
+INITS = ("rmp", "scratch", "scratch_ft")
+TASKS = ("motion", "conditional", "occlusion")
+PROFILES = ("pointwise", "patchwise", "time")
+PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
+AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction",)
+# what each evaluation scores: the model's own agent set, the conditional set (ego and samples
+# whose ego is the focal agent left out, for every run), or the agents occluded at a history step
+SCORED = ("model", "conditional", "occluded")
+UNITS = ("steps", "minutes")
+MODEL_LABELS = {"autobot_ego": "AutoBot-Ego", "autobot_joint": "AutoBot-Joint", "hivt64": "HiVT-64", "hivt128": "HiVT-128"}
+INIT_LABELS = {"rmp": "RMP + fine-tune", "scratch": "scratch (equal total budget)", "scratch_ft": "scratch (fine-tuning budget only)"}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One row of a study: a training recipe and a seed."""
+
+    model: str
+    init: str
+    task: str
+    seed: int
+    profile: str | None
+    ratio: float | None
+    target_policy: str | None
+    init_decoder: bool | None
+    freeze_encoder: bool | None
+    fraction: float
+
+    @property
+    def pretrained(self) -> bool:
+        return self.init == "rmp"
+
+    @property
+    def group(self) -> str:
+        """The run's name without its seed: runs of one group are averaged in the report."""
+        return group_name(self.fields(), _DEFAULT_FIELDS)
+
+    @property
+    def name(self) -> str:
+        return f"{self.group}-seed{self.seed}"
+
+    @property
+    def pretrain_key(self) -> str | None:
+        """Folder name of the pretraining this run starts from (shared by every run that needs it)."""
+        if not self.pretrained:
+            return None
+        return f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}-seed{self.seed}"
+
+    def fields(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# the values a run name leaves out (everything else is spelled out in the name)
+_DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
+                   "fraction": 1.0}
+
+
+def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELDS) -> str:
+    """``MODEL-TASK-INIT[-ablation...]`` from a run's fields (also read back from result JSONs)."""
+    parts = [fields["model"], fields["task"], fields["init"]]
+    if fields["init"] == "rmp":
+        if fields["profile"] != defaults["profile"] or fields["ratio"] != defaults["ratio"]:
+            parts.append(f"{fields['profile']}{round(100 * float(fields['ratio']))}")
+        if fields["target_policy"] != defaults["target_policy"]:
+            parts.append(f"loss_{fields['target_policy']}")
+        if fields["init_decoder"] != defaults["init_decoder"]:
+            parts.append("decoder_transferred" if fields["init_decoder"] else "decoder_fresh")
+        if fields["freeze_encoder"] != defaults["freeze_encoder"]:
+            parts.append("encoder_frozen" if fields["freeze_encoder"] else "encoder_tuned")
+    if float(fields["fraction"]) != defaults["fraction"]:
+        parts.append(f"data{_percent(fields['fraction'])}")
+    return "-".join(parts)
+
+
+def group_label(fields: dict[str, Any]) -> str:
+    """A row label for tables and figures, e.g. ``AutoBot-Ego, motion, RMP + fine-tune (patchwise 50 %)``."""
+    label = f"{MODEL_LABELS.get(fields['model'], fields['model'])}, {fields['task']}, {INIT_LABELS[fields['init']]}"
+    details = []
+    if fields["init"] == "rmp":
+        details.append(f"{fields['profile']} {_percent(fields['ratio'])} %")
+        details.append(f"loss on {fields['target_policy']} cells")
+        details.append("transferred decoder" if fields["init_decoder"] else "fresh decoder")
+        if fields["freeze_encoder"]:
+            details.append("frozen encoder")
+    if float(fields["fraction"]) != 1.0:
+        details.append(f"{_percent(fields['fraction'])} % of the training windows")
+    return label + (f" ({', '.join(details)})" if details else "")
+
+
+def _percent(value: float) -> str:
+    percent = 100 * float(value)
+    return f"{percent:g}"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Training budget per stage: ``steps`` (of ``data.batch_size`` scenarios) or ``minutes``.
+
+    RMP gets ``pretrain`` + ``finetune``; the scratch baseline the same total (``scratch_total``),
+    the ``scratch_ft`` variant ``finetune`` only. Validation runs every ``validate_every`` steps
+    (steps budgets must be multiples of it, so the last state is validated and saved)."""
+
+    unit: str
+    pretrain: float
+    finetune: float
+    validate_every: int
+
+    @property
+    def scratch_total(self) -> float:
+        return self.pretrain + self.finetune
+
+    def describe(self) -> str:
+        unit = "steps" if self.unit == "steps" else "min"
+        return (f"RMP: {self.pretrain:g} {unit} pretraining + {self.finetune:g} {unit} fine-tuning; scratch: "
+                f"{self.scratch_total:g} {unit} (the same total)")
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """Extra config files (merged after the stage's file) and ``key=value`` overrides for one backbone."""
+
+    configs: tuple[str, ...] = ()
+    overrides: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    split: str = "test"
+    task: str | None = None  # the evaluation mask; None: the run's training task
+    scored: str = "model"  # see SCORED
+
+
+@dataclass(frozen=True)
+class ReportSpec:
+    metrics: tuple[str, ...] = ("argoverse/min_ade", "nuscenes/min_ade", "argoverse/min_fde", "argoverse/mr", "argoverse/brier_min_fde")
+    # each reference: a label and the fields a row's reference differs in (Δ % tables)
+    references: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (("vs scratch (equal total budget)", (("init", "scratch"),)),)
+    figure: str = "bars"  # bars | lines (over ``figure_x``) | curves (validation minADE over wall-clock)
+    figure_metric: str = "argoverse/min_ade"
+    figure_x: str = "fraction"
+
+
+@dataclass
+class Study:
+    name: str
+    title: str
+    description: str
+    data: Path
+    seeds: tuple[int, ...]
+    budget: Budget
+    models: dict[str, ModelSettings]
+    overrides: tuple[str, ...]
+    evaluation: Evaluation
+    report: ReportSpec
+    runs: list[Run]
+    source: Path
+    quick: bool = False
+    notes: str = ""
+    estimate: str = ""
+
+    def select(self, patterns: list[str] | None) -> list[Run]:
+        """The runs whose name or group matches one of ``patterns`` (shell-style, e.g. ``'*-rmp-*'``)."""
+        if not patterns:
+            return list(self.runs)
+        chosen = [r for r in self.runs if any(fnmatch.fnmatchcase(r.name, p) or fnmatch.fnmatchcase(r.group, p) for p in patterns)]
+        if not chosen:
+            raise ValueError(f"--only {patterns} matches no run of study {self.name!r}; `rmp experiment {self.name} --list` lists them")
+        return chosen
+
+    def settings(self, model: str) -> ModelSettings:
+        return self.models.get(model, ModelSettings())
+
+
+def study_path(name: str | Path) -> Path:
+    """``configs/experiments/NAME.yaml`` for a study name, or the YAML file given as a path."""
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml"):
+        if not path.exists():
+            raise FileNotFoundError(f"study file {path} not found")
+        return path
+    candidate = STUDY_DIR / f"{name}.yaml"
+    if not candidate.exists():
+        known = sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
+        raise ValueError(f"unknown study {name!r}; known: {known} (or pass a YAML file)")
+    return candidate
+
+
+def list_studies() -> list[str]:
+    return sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
+
+
+_TOP_KEYS = {"study", "title", "description", "data", "seeds", "budget", "models", "overrides", "defaults", "runs", "evaluate",
+             "report", "quick", "notes", "estimate"}
+_QUICK_KEYS = {"seeds", "budget", "models", "overrides", "keep", "data"}
+
+
+def load_study(name: str | Path, quick: bool = False) -> Study:
+    """Read a study YAML; with ``quick`` its ``quick:`` section is merged in (tiny budgets and
+    networks, fewer seeds, ``keep``: the axis values kept)."""
+    path = study_path(name)
+    raw = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a study is a mapping")
+    unknown = set(raw) - _TOP_KEYS
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)}; known: {sorted(_TOP_KEYS)}")
+    quick_part = raw.get("quick") or {}
+    unknown = set(quick_part) - _QUICK_KEYS
+    if unknown:
+        raise ValueError(f"{path}: unknown keys in 'quick' {sorted(unknown)}; known: {sorted(_QUICK_KEYS)}")
+    keep: dict[str, list[Any]] = {}
+    if quick:
+        for key in ("seeds", "data"):
+            if key in quick_part:
+                raw[key] = quick_part[key]
+        raw["budget"] = {**raw.get("budget", {}), **quick_part.get("budget", {})}
+        raw["overrides"] = list(raw.get("overrides") or []) + list(quick_part.get("overrides") or [])
+        models = {m: dict(v or {}) for m, v in (raw.get("models") or {}).items()}
+        for model, extra in (quick_part.get("models") or {}).items():
+            entry = models.setdefault(model, {})
+            for key in ("configs", "overrides"):
+                entry[key] = list(entry.get(key) or []) + list((extra or {}).get(key) or [])
+        raw["models"] = models
+        keep = dict(quick_part.get("keep") or {})
+
+    study_name = str(raw.get("study") or path.stem)
+    budget = _budget(raw.get("budget"), path)
+    seeds = tuple(int(s) for s in raw.get("seeds") or [0])
+    defaults = {**_DEFAULT_FIELDS, "task": "motion", **(raw.get("defaults") or {})}
+    unknown = set(defaults) - set(AXES)
+    if unknown:
+        raise ValueError(f"{path}: unknown keys in 'defaults' {sorted(unknown)}; axes: {list(AXES)}")
+    runs = expand(raw.get("runs") or [], defaults, seeds, path)
+    for axis, values in keep.items():
+        if axis not in AXES:
+            raise ValueError(f"{path}: quick.keep names {axis!r}, not an axis; axes: {list(AXES)}")
+        runs = [r for r in runs if getattr(r, axis) is None or getattr(r, axis) in values]
+    if not runs:
+        raise ValueError(f"{path}: no runs")
+    models = {m: ModelSettings(tuple((v or {}).get("configs") or ()), tuple((v or {}).get("overrides") or ()))
+              for m, v in (raw.get("models") or {}).items()}
+    evaluation = Evaluation(**(raw.get("evaluate") or {}))
+    if evaluation.scored not in SCORED:
+        raise ValueError(f"{path}: evaluate.scored must be one of {SCORED}, got {evaluation.scored!r}")
+    if evaluation.scored == "occluded" and evaluation.task != "occlusion":
+        raise ValueError(f"{path}: evaluate.scored=occluded needs evaluate.task=occlusion")
+    return Study(
+        name=study_name, title=str(raw.get("title") or study_name), description=str(raw.get("description") or "").strip(),
+        data=Path(str(raw.get("data") or "data/sumo")), seeds=seeds, budget=budget, models=models,
+        overrides=tuple(raw.get("overrides") or ()), evaluation=evaluation, report=_report(raw.get("report") or {}, path),
+        runs=runs, source=path, quick=quick, notes=str(raw.get("notes") or "").strip(), estimate=str(raw.get("estimate") or "").strip(),
+    )
+
+
+def _budget(raw: dict[str, Any] | None, path: Path) -> Budget:
+    raw = dict(raw or {})
+    unknown = set(raw) - {"unit", "pretrain", "finetune", "validate_every"}
+    if unknown:
+        raise ValueError(f"{path}: unknown keys in 'budget' {sorted(unknown)}")
+    try:
+        budget = Budget(unit=str(raw.get("unit", "steps")), pretrain=float(raw["pretrain"]), finetune=float(raw["finetune"]),
+                        validate_every=int(raw.get("validate_every", 100)))
+    except KeyError as missing:
+        raise ValueError(f"{path}: budget needs {missing.args[0]!r}") from None
+    if budget.unit not in UNITS:
+        raise ValueError(f"{path}: budget.unit must be one of {UNITS}, got {budget.unit!r}")
+    if budget.pretrain <= 0 or budget.finetune <= 0 or budget.validate_every < 1:
+        raise ValueError(f"{path}: budgets must be positive, got {budget}")
+    if budget.unit == "steps":
+        for stage in ("pretrain", "finetune"):
+            value = getattr(budget, stage)
+            if value != int(value) or int(value) % budget.validate_every:
+                raise ValueError(f"{path}: budget.{stage}={value:g} steps is not a multiple of validate_every="
+                                 f"{budget.validate_every} (the last state would not be validated and saved)")
+    return budget
+
+
+def _report(raw: dict[str, Any], path: Path) -> ReportSpec:
+    values = dict(raw)
+    unknown = set(values) - {"metrics", "references", "figure", "figure_metric", "figure_x"}
+    if unknown:
+        raise ValueError(f"{path}: unknown keys in 'report' {sorted(unknown)}")
+    if "metrics" in values:
+        values["metrics"] = tuple(values["metrics"])
+    if "references" in values:
+        values["references"] = tuple((str(r["label"]), tuple((k, v) for k, v in r["set"].items())) for r in values["references"])
+    spec = ReportSpec(**values)
+    if spec.figure not in ("bars", "lines", "curves"):
+        raise ValueError(f"{path}: report.figure must be bars, lines or curves, got {spec.figure!r}")
+    return spec
+
+
+def expand(grids: list[dict[str, Any]], defaults: dict[str, Any], seeds: tuple[int, ...], path: Path | str = "study") -> list[Run]:
+    """Every grid's Cartesian product over its listed axes, filled from ``defaults`` and ``seeds``;
+    duplicates (the same run named by two grids) are kept once, in first-seen order."""
+    runs: list[Run] = []
+    seen: set[str] = set()
+    for index, grid in enumerate(grids):
+        unknown = set(grid) - set(AXES)
+        if unknown:
+            raise ValueError(f"{path}: runs[{index}] has unknown axes {sorted(unknown)}; axes: {list(AXES)}")
+        axes = {axis: grid.get(axis, defaults.get(axis)) for axis in AXES}
+        if axes["seed"] is None:
+            axes["seed"] = list(seeds)
+        for axis in ("model", "init"):
+            if axes[axis] is None:
+                raise ValueError(f"{path}: runs[{index}] sets no {axis!r} (and 'defaults' has none)")
+        lists = {axis: value if isinstance(value, list) else [value] for axis, value in axes.items()}
+        for values in itertools.product(*lists.values()):
+            run = make_run(dict(zip(lists, values)), f"{path}: runs[{index}]")
+            if run.name not in seen:
+                seen.add(run.name)
+                runs.append(run)
+    return runs
+
+
+def make_run(fields: dict[str, Any], where: str = "run") -> Run:
+    if fields["init"] not in INITS:
+        raise ValueError(f"{where}: init must be one of {INITS}, got {fields['init']!r}")
+    if fields["task"] not in TASKS:
+        raise ValueError(f"{where}: task must be one of {TASKS}, got {fields['task']!r}")
+    fraction = float(fields["fraction"])
+    if not 0 < fraction <= 1:
+        raise ValueError(f"{where}: fraction must be in (0, 1], got {fraction}")
+    values = dict(fields, seed=int(fields["seed"]), fraction=fraction)
+    if fields["init"] == "rmp":
+        if values["profile"] not in PROFILES:
+            raise ValueError(f"{where}: profile must be one of {PROFILES}, got {values['profile']!r}")
+        values["ratio"] = float(values["ratio"])
+        if not 0 < values["ratio"] < 1:
+            raise ValueError(f"{where}: ratio must be in (0, 1), got {values['ratio']}")
+        if values["target_policy"] not in ("all", "hidden"):
+            raise ValueError(f"{where}: target_policy must be all or hidden, got {values['target_policy']!r}")
+        values["init_decoder"] = bool(values["init_decoder"])
+        values["freeze_encoder"] = bool(values["freeze_encoder"])
+    else:
+        for axis in PRETRAIN_AXES:
+            values[axis] = None
+    return Run(**values)
+
+
+def reference_fields(fields: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    """The fields of a row's reference (e.g. its scratch baseline): ``changes`` applied, the pretraining
+    axes cleared when the reference is not pretrained."""
+    result = dict(fields, **changes)
+    if result["init"] != "rmp":
+        for axis in PRETRAIN_AXES:
+            result[axis] = None
+    return result
+

@@ -1,0 +1,91 @@
+"""``--report``: a table rebuilt from result JSONs written here, on known numbers."""
+
+import json
+import math
+
+import pytest
+
+from rmp.cli import main
+from rmp.experiments.report import mean_std
+from rmp.experiments.spec import load_study, make_run
+
+SPEC = """
+study: toy
+title: Toy study
+budget: {pretrain: 100, finetune: 50, validate_every: 50}
+seeds: [0, 1, 2]
+runs:
+  - {model: autobot_ego, init: [scratch, rmp]}
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade]
+"""
+
+
+def fake_result(init: str, seed: int, argoverse: float, nuscenes: float) -> dict:
+    fields = {"model": "autobot_ego", "init": init, "task": "motion", "seed": seed, "profile": "pointwise", "ratio": 0.75,
+              "target_policy": "all", "init_decoder": True, "freeze_encoder": False, "fraction": 1.0}
+    run = make_run(fields)
+    stages = {"pretrain": (100, 60.0), "finetune": (50, 30.0)} if init == "rmp" else {"scratch": (150, 80.0)}
+    return {
+        "study": "toy", "run": run.name, "group": run.group, "fields": run.fields(), "seed": seed, "quick": False,
+        "data": {"root": "data/sumo", "train_windows": 20000},
+        "evaluation": {"split": "test", "task": "motion", "scored": "model", "agents": "focal", "scenarios": 3000},
+        "metrics": {"argoverse": {"min_ade": argoverse}, "nuscenes": {"min_ade": nuscenes}},
+        "constant_velocity": {"agents": "focal", "argoverse": {"min_ade": 1.34}, "nuscenes": {"min_ade": 1.34}},
+        "compute": {"unit": "steps", "total_samples": 150 * 32, "matched_to": None if init == "rmp" else "pretraining + fine-tuning",
+                    "stages": {s: {"steps": n, "batch_size": 32, "seconds": t, "budget": n} for s, (n, t) in stages.items()}},
+        "config": {"finetune" if init == "rmp" else "scratch": {"model": {"num_modes": 6}}},
+        "curve": {"points": []},
+    }
+
+
+def test_mean_and_sample_std():
+    assert mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0)
+    mean, std = mean_std([5.0])
+    assert mean == 5.0 and math.isnan(std)
+
+
+def test_report_rebuilds_the_table_from_json(tmp_path, capsys):
+    spec = tmp_path / "toy.yaml"
+    spec.write_text(SPEC)
+    results = tmp_path / "results" / "toy"
+    results.mkdir(parents=True)
+    numbers = {"rmp": ([1.0, 2.0, 3.0], [0.9, 1.0, 1.1]), "scratch": ([2.0, 2.2, 2.4], [1.5, 1.6, 1.7])}
+    for init, (argoverse, nuscenes) in numbers.items():
+        for seed in (0, 1, 2):
+            if init == "rmp" and seed == 2:
+                continue  # one run missing: counted as 2/3 and listed
+            result = fake_result(init, seed, argoverse[seed], nuscenes[seed])
+            (results / f"{result['run']}.json").write_text(json.dumps(result))
+    assert main(["experiment", str(spec), "--report", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "report" / "toy.md").read_text()
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| AutoBot-Ego")}
+    scratch = next(v for k, v in rows.items() if "scratch" in k and "reference" not in v)
+    assert "| 3/3 | 2.200 ± 0.200 | 1.600 ± 0.100 |" in scratch
+    assert "150 steps × 32 = 4,800 scenarios (= RMP's total)" in scratch and "1.3 min" in scratch
+    table = text.split("## Relative change")[0]
+    rmp_row = next(line for line in table.splitlines() if line.startswith("| AutoBot-Ego, motion, RMP"))
+    # mean of 1 and 2, sample std 0.707; nuScenes 0.95 +- 0.071
+    assert "| 2/3 | 1.500 ± 0.707 | 0.950 ± 0.071 |" in rmp_row and "100 + 50 steps × 32" in rmp_row
+    change = text.split("## Relative change")[1]
+    # (1.5 - 2.2) / 2.2 = -31.8 %, ranges overlap; (0.95 - 1.6) / 1.6 = -40.6 %, they do not
+    assert "-31.8 % (within noise)" in change and "-40.6 % (better)" in change
+    assert "constant velocity (K = 1), focal agents" in text and "| 1.340 | 1.340 |" in text
+    assert "autobot_ego-motion-rmp-seed2" in text.split("## Missing runs")[1]
+    assert (tmp_path / "report" / "toy.png").stat().st_size > 5000
+
+
+def test_report_refuses_quick_results_and_an_empty_folder(tmp_path):
+    spec = tmp_path / "toy.yaml"
+    spec.write_text(SPEC)
+    study = load_study(spec)
+    from rmp.experiments.report import write_report
+
+    with pytest.raises(ValueError, match="no result JSONs"):
+        write_report(study, tmp_path / "none", tmp_path / "report")
+    folder = tmp_path / "results"
+    folder.mkdir()
+    result = fake_result("scratch", 0, 1.0, 1.0) | {"quick": True}
+    (folder / "a.json").write_text(json.dumps(result))
+    with pytest.raises(ValueError, match="quick"):
+        write_report(study, folder, tmp_path / "report")

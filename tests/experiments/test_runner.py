@@ -1,0 +1,102 @@
+"""``rmp experiment NAME --quick`` end to end on the synthetic root: results, seeds, compute, reruns."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rmp.cli import main
+from rmp.experiments import runner
+from rmp.experiments.runner import Layout, write_json
+from rmp.experiments.spec import load_study
+
+# two seeds of AutoBot-Ego, RMP and scratch: 2 pretrainings, 2 fine-tunings, 2 scratch runs
+ONLY = ["--only", "autobot_ego-motion-rmp-*", "autobot_ego-motion-scratch-*"]
+
+
+@pytest.fixture(scope="module")
+def quick_motion(synthetic_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    assert main(["experiment", "motion", "--quick", "--data", str(synthetic_root), "--out", str(out), *ONLY]) == 0
+    results = {path.stem: json.loads(path.read_text()) for path in (out / "results" / "motion").glob("*.json")}
+    return out, results
+
+
+def test_quick_study_runs_end_to_end(quick_motion):
+    out, results = quick_motion
+    assert sorted(results) == ["autobot_ego-motion-rmp-seed0", "autobot_ego-motion-rmp-seed1",
+                               "autobot_ego-motion-scratch-seed0", "autobot_ego-motion-scratch-seed1"]
+    for result in results.values():
+        assert result["quick"] is True
+        for convention in ("argoverse", "nuscenes"):
+            metrics = result["metrics"][convention]
+            assert metrics["num_agents"] > 0 and 0 < metrics["min_ade"] < 100
+            assert result["constant_velocity"][convention]["num_agents"] == metrics["num_agents"]
+        # the nuScenes minADE takes the best mode per agent, never worse than the Argoverse one
+        assert result["metrics"]["nuscenes"]["min_ade"] <= result["metrics"]["argoverse"]["min_ade"] + 1e-6
+        assert result["curve"]["points"] and result["wall_seconds"] > 0 and result["code"]["torch"]
+    report = (out / "report" / "motion.md").read_text()
+    assert "Quick mode" in report and "AutoBot-Ego, motion, RMP + fine-tune" in report
+    assert (out / "report" / "motion.png").exists()
+    # shared pretraining checkpoints: one per seed, under the study's run folder
+    assert sorted(p.name for p in (out / "runs" / "motion" / "pretrain").iterdir()) == [
+        "autobot_ego-pointwise-r75-all-seed0", "autobot_ego-pointwise-r75-all-seed1"]
+    assert not list((out / "results" / "motion").glob(".*tmp"))
+
+
+def test_results_of_different_seeds_differ(quick_motion):
+    _, results = quick_motion
+    for init in ("rmp", "scratch"):
+        a, b = (results[f"autobot_ego-motion-{init}-seed{seed}"]["metrics"]["argoverse"] for seed in (0, 1))
+        assert a["min_ade"] != b["min_ade"] and a["min_fde"] != b["min_fde"]
+
+
+def test_scratch_gets_the_pretraining_plus_finetuning_budget(quick_motion):
+    _, results = quick_motion
+    study = load_study("motion", quick=True)
+    for seed in (0, 1):
+        rmp = results[f"autobot_ego-motion-rmp-seed{seed}"]["compute"]
+        scratch = results[f"autobot_ego-motion-scratch-seed{seed}"]["compute"]
+        assert rmp["stages"]["pretrain"]["steps"] == study.budget.pretrain
+        assert rmp["stages"]["finetune"]["steps"] == study.budget.finetune
+        assert scratch["stages"]["scratch"]["steps"] == rmp["stages"]["pretrain"]["steps"] + rmp["stages"]["finetune"]["steps"]
+        assert scratch["total_samples"] == rmp["total_samples"] and scratch["matched_to"] == "pretraining + fine-tuning"
+        # fine-tuning starts from, and the evaluation reads, the state of the final step
+        for stage in (*rmp["stages"].values(), *scratch["stages"].values()):
+            assert stage["last_step"] == stage["steps"] == stage["budget"]
+
+
+def test_a_rerun_skips_runs_whose_json_exists(quick_motion, synthetic_root, monkeypatch, capsys):
+    out, _ = quick_motion
+    folder = out / "results" / "motion"
+    before = {path.name: path.stat().st_mtime_ns for path in folder.glob("*.json")}
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(runner, "execute", refuse)
+    assert main(["experiment", "motion", "--quick", "--data", str(synthetic_root), "--out", str(out), *ONLY]) == 0
+    assert "ran 0, skipped 4" in capsys.readouterr().out
+    assert {path.name: path.stat().st_mtime_ns for path in folder.glob("*.json")} == before
+    assert main(["experiment", "motion", "--quick", "--out", str(out), "--list", *ONLY]) == 0
+    assert capsys.readouterr().out.count("done  autobot_ego") == 4
+
+
+def test_quick_results_never_go_into_results(tmp_path):
+    with pytest.raises(ValueError, match="never go into results"):
+        Layout.for_study(load_study("motion", quick=True), Path("results") / "motion-quick")
+    full = Layout.for_study(load_study("motion"))
+    assert full.results == Path("results/motion") and full.runs == Path("runs/experiments/motion")
+
+
+def test_json_is_written_atomically(tmp_path, monkeypatch):
+    path = tmp_path / "run.json"
+    write_json(path, {"a": 1})
+    assert json.loads(path.read_text()) == {"a": 1}
+
+    class Unserialisable:
+        pass
+
+    with pytest.raises(TypeError):
+        write_json(path, {"a": Unserialisable()})
+    assert json.loads(path.read_text()) == {"a": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]
