@@ -10,10 +10,10 @@ description: >
   ratio together. The scratch baseline trains for RMP's pretraining + fine-tuning budget.
 data: data/sumo
 seeds: [0, 1, 2]
-budget:                          # steps of 32 scenarios; scratch: 400
+budget:                          # steps of 32 scenarios; scratch: 600
   unit: steps
-  pretrain: 200
-  finetune: 200
+  pretrain: 300
+  finetune: 300
   validate_every: 100
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
@@ -44,12 +44,12 @@ report:
     - label: "vs the default recipe (pointwise 75 %, loss on all cells, whole model transferred, encoder tuned)"
       set: {init: rmp, profile: pointwise, ratio: 0.75, target_policy: all, init_decoder: true, freeze_encoder: false}
 estimate: >
-  39 runs, 30 pretrainings (10 recipes x 3 seeds): about 6 h; finish it over two sittings
-  (e.g. --only '*-seed0' '*-seed1', then the rest: done runs are skipped).
-  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
-  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
-  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
-  expect about half.
+  39 runs, 30 pretrainings (10 recipes x 3 seeds): about 3 h 15 min; it can be finished over
+  sittings (e.g. --only '*-seed0'): done runs are skipped.
+  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
+  0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
+  0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
+  cores run other jobs expect up to twice as long.
 quick:
   seeds: [0]                     # one seed: 13 trainings even so
   budget: {pretrain: 2, finetune: 2, validate_every: 2}

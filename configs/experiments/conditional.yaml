@@ -11,10 +11,10 @@ description: >
   conditioning. One pretraining per seed serves both tasks.
 data: data/sumo
 seeds: [0, 1, 2]
-budget:                          # steps of 32 scenarios; scratch: 600
+budget:                          # steps of 32 scenarios; scratch: 800
   unit: steps
-  pretrain: 300
-  finetune: 300
+  pretrain: 400
+  finetune: 400
   validate_every: 100
 models:
   autobot_joint: {configs: [presets/cpu.yaml]}
@@ -36,11 +36,11 @@ report:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
     - {label: "vs the same model without the ego's future", set: {task: motion}}
 estimate: >
-  12 runs, 3 pretrainings: about 3 h 45 min.
-  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
-  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
-  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
-  expect about half.
+  12 runs, 3 pretrainings: about 2 h 30 min.
+  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
+  0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
+  0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
+  cores run other jobs expect up to twice as long.
 quick:
   seeds: [0, 1]
   budget: {pretrain: 2, finetune: 2, validate_every: 2}

@@ -5,14 +5,15 @@ study: curves
 title: "Learning curves on SUMO (AutoBot-Ego): validation minADE against wall-clock, pretraining included"
 description: >
   RMP's curve starts when its pretraining ends (its pretraining time is on the x axis); scratch
-  trains for the same total number of scenarios. Validation every 50 steps on 640 validation
-  scenarios; the table holds the test figures of the last states.
+  trains for the same total number of scenarios (`scratch`), or for RMP's measured wall-clock
+  (`scratch_time`: an AutoBot-Ego pretraining step costs about five task steps). Validation every 50
+  steps on 640 validation scenarios; the table holds the test figures of the last states.
 data: data/sumo
 seeds: [0, 1, 2]
-budget:                          # steps of 32 scenarios; scratch: 1,200
+budget:                          # steps of 32 scenarios; scratch: 1,600
   unit: steps
-  pretrain: 600
-  finetune: 600
+  pretrain: 800
+  finetune: 800
   validate_every: 50
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
@@ -21,7 +22,7 @@ defaults:
   model: autobot_ego
   init_decoder: true
 runs:
-  - init: [scratch, rmp]
+  - init: [scratch, rmp, scratch_time]   # scratch_time: RMP's measured wall-clock (the x axis)
 evaluate:
   split: test
   scored: model
@@ -29,11 +30,11 @@ report:
   metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
   figure: curves
 estimate: >
-  6 runs, 3 pretrainings: about 2 h 45 min.
-  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
-  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
-  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
-  expect about half.
+  9 runs, 3 pretrainings: about 2 h 15 min.
+  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
+  0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
+  0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
+  cores run other jobs expect up to twice as long.
 quick:
   seeds: [0, 1]
   budget: {pretrain: 4, finetune: 4, validate_every: 2}

@@ -13,10 +13,10 @@ description: >
   grid network, 10 % two networks, 25 % five; small shares are less varied as well as smaller.
 data: data/sumo
 seeds: [0, 1, 2]
-budget:                          # steps of 32 scenarios; scratch: 600
+budget:                          # steps of 32 scenarios; scratch: 1,200
   unit: steps
-  pretrain: 300
-  finetune: 300
+  pretrain: 600
+  finetune: 600
   validate_every: 100
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
@@ -36,11 +36,11 @@ report:
   figure_x: fraction
   figure_metric: nuscenes/min_ade
 estimate: >
-  24 runs, 3 pretrainings: about 4 h.
-  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
-  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
-  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
-  expect about half.
+  24 runs, 3 pretrainings: about 2 h.
+  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
+  0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
+  0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
+  cores run other jobs expect up to twice as long.
 quick:
   seeds: [0, 1]
   budget: {pretrain: 2, finetune: 2, validate_every: 2}

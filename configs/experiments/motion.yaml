@@ -11,12 +11,11 @@ description: >
   same total number of training scenarios.
 data: data/sumo                # rmp data sumo data/sumo  (20,000 / 3,000 / 3,000 windows)
 seeds: [0, 1, 2]
-# Steps of data.batch_size (32) scenarios. Scratch: pretrain + finetune = 500 steps.
-budget:
+budget:                          # steps of data.batch_size (32) scenarios; scratch: 800 steps
   unit: steps
-  pretrain: 250
-  finetune: 250
-  validate_every: 125
+  pretrain: 400
+  finetune: 400
+  validate_every: 100
 # CPU scale on 2 cores: the CPU preset for AutoBots; HiVT-64 at its own size on the preset's scene
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
@@ -32,8 +31,8 @@ defaults:
 runs:
   - model: [autobot_ego, autobot_joint, hivt64]
     init: [scratch, rmp]
-  - model: autobot_ego             # the labelled equal-fine-tuning-budget column, one backbone
-    init: scratch_ft
+  - model: autobot_ego             # AutoBot-Ego's pretraining step costs 5 task steps: equal wall-clock too,
+    init: [scratch_time, scratch_ft] # and the labelled equal-fine-tuning-budget row
 evaluate:
   split: test
   scored: model
@@ -43,14 +42,15 @@ report:
   figure_metric: nuscenes/min_ade
   references:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+    - {label: "vs scratch (equal wall-clock)", set: {init: scratch_time}}
     - {label: "vs scratch (fine-tuning budget only)", set: {init: scratch_ft}}
 estimate: >
-  21 runs, 9 pretrainings: about 5 h 15 min (per seed 27 min AutoBot-Ego, 36 min AutoBot-Joint,
-  42 min HiVT-64); over sittings per backbone with --only 'hivt64-*' etc.
-  Planning figures (batch 32, CPU preset, 2 cores shared with other jobs): a task step takes about
-  1.0 s (AutoBot-Ego), 1.85 s (AutoBot-Joint), 2.2 s (HiVT-64); a pretraining step 1.7 s, 1.9 s, 2.2 s;
-  plus validation and two evaluation passes of the 3,000 test scenarios per run. On an idle machine
-  expect about half.
+  24 runs, 9 pretrainings: about 3 h 30 min (per seed 22 min AutoBot-Ego, 28 min AutoBot-Joint,
+  21 min HiVT-64); it can be finished per backbone, e.g. --only 'hivt64-*'.
+  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
+  0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
+  0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
+  cores run other jobs expect up to twice as long.
 quick:
   seeds: [0, 1]
   budget: {pretrain: 2, finetune: 2, validate_every: 2}

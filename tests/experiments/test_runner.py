@@ -10,8 +10,9 @@ from rmp.experiments import runner
 from rmp.experiments.runner import Layout, write_json
 from rmp.experiments.spec import load_study
 
-# two seeds of AutoBot-Ego, RMP and scratch: 2 pretrainings, 2 fine-tunings, 2 scratch runs
-ONLY = ["--only", "autobot_ego-motion-rmp-*", "autobot_ego-motion-scratch-*"]
+# two seeds of AutoBot-Ego, RMP, scratch and scratch for RMP's wall-clock: 2 pretrainings, 2 fine-tunings, 4 scratch runs
+ONLY = ["--only", "autobot_ego-motion-rmp-*", "autobot_ego-motion-scratch-*", "autobot_ego-motion-scratch_time-*"]
+RUNS = sorted(f"autobot_ego-motion-{init}-seed{seed}" for init in ("rmp", "scratch", "scratch_time") for seed in (0, 1))
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,7 @@ def quick_motion(synthetic_root, tmp_path_factory):
 
 def test_quick_study_runs_end_to_end(quick_motion):
     out, results = quick_motion
-    assert sorted(results) == ["autobot_ego-motion-rmp-seed0", "autobot_ego-motion-rmp-seed1",
-                               "autobot_ego-motion-scratch-seed0", "autobot_ego-motion-scratch-seed1"]
+    assert sorted(results) == RUNS
     for result in results.values():
         assert result["quick"] is True
         for convention in ("argoverse", "nuscenes"):
@@ -64,6 +64,11 @@ def test_scratch_gets_the_pretraining_plus_finetuning_budget(quick_motion):
         # fine-tuning starts from, and the evaluation reads, the state of the final step
         for stage in (*rmp["stages"].values(), *scratch["stages"].values()):
             assert stage["last_step"] == stage["steps"] == stage["budget"]
+        # equal wall-clock: the measured seconds of the same seed's RMP run, at least one validation
+        timed = results[f"autobot_ego-motion-scratch_time-seed{seed}"]["compute"]
+        assert timed["unit"] == "minutes" and timed["matched_to"].endswith(f"(autobot_ego-motion-rmp-seed{seed})")
+        assert abs(timed["stages"]["scratch"]["budget"] * 60 - rmp["total_seconds"]) < 1e-6
+        assert timed["stages"]["scratch"]["steps"] >= study.budget.validate_every
 
 
 def test_a_rerun_skips_runs_whose_json_exists(quick_motion, synthetic_root, monkeypatch, capsys):
@@ -76,10 +81,10 @@ def test_a_rerun_skips_runs_whose_json_exists(quick_motion, synthetic_root, monk
 
     monkeypatch.setattr(runner, "execute", refuse)
     assert main(["experiment", "motion", "--quick", "--data", str(synthetic_root), "--out", str(out), *ONLY]) == 0
-    assert "ran 0, skipped 4" in capsys.readouterr().out
+    assert "ran 0, skipped 6" in capsys.readouterr().out
     assert {path.name: path.stat().st_mtime_ns for path in folder.glob("*.json")} == before
     assert main(["experiment", "motion", "--quick", "--out", str(out), "--list", *ONLY]) == 0
-    assert capsys.readouterr().out.count("done  autobot_ego") == 4
+    assert capsys.readouterr().out.count("done  autobot_ego") == 6
 
 
 def test_quick_results_never_go_into_results(tmp_path):

@@ -25,7 +25,7 @@ METRIC_LABELS = {
     "joint_min_ade": "joint minADE_{k}", "joint_min_fde": "joint minFDE_{k}",
 }
 CONVENTION_LABELS = {"argoverse": "AV", "nuscenes": "nuSc"}
-INIT_COLOURS = {"rmp": "tab:blue", "scratch": "tab:orange", "scratch_ft": "tab:gray"}
+INIT_COLOURS = {"rmp": "tab:blue", "scratch": "tab:orange", "scratch_time": "tab:red", "scratch_ft": "tab:gray"}
 
 
 def load_results(folder: Path, study: str | None = None) -> list[dict[str, Any]]:
@@ -95,13 +95,16 @@ class Row:
         batch = first["stages"][stages[0]]["batch_size"]
         samples = first["total_samples"]
         matched = {"pretraining + fine-tuning": " (= RMP's total)", "fine-tuning only": " (= RMP's fine-tuning)"}.get(first.get("matched_to") or "", "")
+        if (first.get("matched_to") or "").startswith("wall-clock"):
+            matched = " (= RMP's wall-clock)"
         minutes = [np.mean([r["compute"]["stages"][s]["seconds"] for r in self.results]) / 60 for s in stages]
         wall = " + ".join(f"{m:.1f}" for m in minutes) + " min"
         unit = first["unit"]
         if unit == "steps":
             return f"{steps} steps × {batch} = {samples:,} scenarios{matched}", wall
-        budget = " + ".join(f"{first['stages'][s]['budget']:g}" for s in stages)
-        return f"{budget} min budget{matched}; {steps} steps × {batch}", wall
+        budget = " + ".join(f"{np.mean([r['compute']['stages'][s]['budget'] for r in self.results]):.1f}" for s in stages)
+        steps = " + ".join(f"{np.mean([r['compute']['stages'][s]['steps'] for r in self.results]):.0f}" for s in stages)
+        return f"{budget} min{matched}; {steps} steps × {batch} (mean)", wall
 
 
 def build_rows(results: list[dict[str, Any]], study: Study | None = None) -> list[Row]:
@@ -175,8 +178,10 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         f"scored agents: {_scored_text(evaluation)}.",
         f"- **Budget**: {study.budget.describe()}; seeds {', '.join(map(str, study.seeds))}. "
         "Compute is matched: the scratch baseline trains for RMP's pretraining + fine-tuning budget together "
-        "(steps × batch: the same number of training scenarios seen); a `scratch (fine-tuning budget only)` row, where present, "
-        "gets the fine-tuning budget alone. Wall-clock is each stage's mean over seeds on the machine that ran it.",
+        "(steps × batch: the same number of training scenarios seen); a `scratch (equal wall-clock)` row, where present, trains "
+        "for the measured pretraining + fine-tuning time of the RMP run of the same seed (a pretraining step costs more than a "
+        "task step), and a `scratch (fine-tuning budget only)` row for the fine-tuning budget alone. Wall-clock is each stage's "
+        "mean over seeds on the machine that ran it.",
         "- **Evaluated state**: the last checkpoint of each run (the end of its cosine schedule; nothing picked on validation).",
         f"- **Metrics**: K = {k}; minADE (AV) is the ADE of the mode with the best endpoint (Argoverse), minADE (nuSc) the minimum "
         "ADE over modes (nuScenes, the convention of the RMP paper); minFDE, MR (endpoint error > 2 m) and brier-minFDE in the "

@@ -10,7 +10,8 @@ finished over several sittings; a stage that finished is reused from its run fol
 interrupted is resumed.
 
 Compute is matched: RMP's pretraining + fine-tuning budget (steps x batch, or minutes) is the
-scratch baseline's budget; ``scratch_ft`` runs get the fine-tuning budget only. Pretraining
+scratch baseline's budget; ``scratch_time`` runs get the measured wall-clock of the same-seed RMP
+run (pretraining steps cost more than task steps), ``scratch_ft`` runs the fine-tuning budget only. Pretraining
 checkpoints are shared between the runs that need the same one, under ``RUNS/pretrain/KEY``.
 
 Layout: ``results/NAME/`` (committed), ``runs/experiments/NAME/`` (checkpoints, logs: not in git),
@@ -103,18 +104,22 @@ def validation_schedule(validate_every: int, epoch_batches: int) -> tuple[int, l
     return length, overrides
 
 
-def _budget_overrides(study: Study, amount: float) -> list[str]:
-    if study.budget.unit == "steps":
+def _budget_overrides(unit: str, amount: float, validate_every: int) -> list[str]:
+    if unit == "steps":
         return [f"trainer.max_steps={int(amount)}", "trainer.max_epochs=-1", "trainer.max_time=null"]
-    return [f"trainer.max_time={_max_time(amount)}", "trainer.max_steps=-1", "trainer.max_epochs=-1"]
+    # at least one validation, so a short (or slowed-down) run still leaves a checkpoint
+    return [f"trainer.max_time={_max_time(amount)}", "trainer.max_steps=-1", "trainer.max_epochs=-1",
+            f"trainer.min_steps={validate_every}"]
 
 
 def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: Path, *, pretrained: str | None = None,
-                 limit_train: int | None = None, amount: float | None = None, train_windows: int | None = None):
+                 limit_train: int | None = None, amount: float | None = None, train_windows: int | None = None,
+                 unit: str | None = None):
     """The training config of one stage (``pretrain``, ``finetune`` or ``scratch``) of a run.
 
     ``amount``: the stage's budget in the study's unit (default: the pretraining or fine-tuning budget);
-    ``train_windows``: the training windows of the data root (read from its cache if not given)."""
+    ``train_windows``: the training windows of the data root (read from its cache if not given);
+    ``unit``: ``steps`` or ``minutes`` (default: the study's)."""
     from rmp.training.config import load_config
 
     settings = study.settings(run.model)
@@ -125,7 +130,7 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
         # progress bars fill log files; the runner logs one line per stage instead
         "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",
         *study.overrides, *settings.overrides,
-        f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}", *_budget_overrides(study, amount),
+        f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}", *_budget_overrides(unit or study.budget.unit, amount, study.budget.validate_every),
     ]
     if stage == "pretrain":
         overrides += [f"mask.profile={run.profile}", f"mask.ratio={run.ratio}", f"mask.target_policy={run.target_policy}"]
@@ -403,20 +408,24 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
         configs["finetune"] = to_dict(task_config)
         matched = None
     else:
-        amount = scratch_amount(study, run, batch_sizes)
+        unit = budget.unit
+        if run.init == "scratch_time":
+            unit, amount, matched = "minutes", *_wall_clock_budget(study, run, layout)
+        else:
+            amount = scratch_amount(study, run, batch_sizes)
+            matched = "pretraining + fine-tuning" if run.init == "scratch" else "fine-tuning only"
         task_config = stage_config(study, run, "scratch", data_root, run_root / "scratch", limit_train=limit, amount=amount,
-                                   train_windows=train_windows)
-        log.info("%s: training from scratch (%g %s)", run.name, amount, budget.unit)
+                                   train_windows=train_windows, unit=unit)
+        log.info("%s: training from scratch (%g %s)", run.name, amount, unit)
         task = train_stage(task_config)
         stages["scratch"] = _stage_compute(task, to_dict(task_config), amount)
         configs["scratch"] = to_dict(task_config)
-        matched = "pretraining + fine-tuning" if run.init == "scratch" else "fine-tuning only"
     train_seconds = sum(stage["seconds"] for stage in stages.values())
-    compute = {"unit": budget.unit, "stages": stages, "total_budget": sum(s["budget"] for s in stages.values()),
+    compute = {"unit": unit if not run.pretrained else budget.unit, "stages": stages, "total_budget": sum(s["budget"] for s in stages.values()),
                "total_steps": sum(s["steps"] for s in stages.values()), "total_samples": sum(s["samples"] for s in stages.values()),
                "total_seconds": train_seconds, "matched_to": matched,
-               "rule": "scratch = RMP's pretraining + fine-tuning budget (steps x batch, or minutes); "
-                       "scratch_ft = the fine-tuning budget only"}
+               "rule": "scratch = RMP's pretraining + fine-tuning budget (steps x batch, or minutes); scratch_time = the "
+                       "measured wall-clock of the same-seed RMP run; scratch_ft = the fine-tuning budget only"}
     log.info("%s: evaluating %s", run.name, task["last"])
     evaluation = evaluate_run(study, run, task["last"], data_root, configs.get("finetune") or configs["scratch"])
     pre_seconds = stages.get("pretrain", {}).get("seconds", 0.0)
@@ -434,6 +443,17 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     return result
+
+
+def _wall_clock_budget(study: Study, run: Run, layout: Layout) -> tuple[float, str]:
+    """(minutes, what they match) for a ``scratch_time`` run: the training seconds of its RMP pair."""
+    pair = study.wall_clock_pair(run)
+    path = layout.results / f"{pair.name}.json"
+    if not path.exists():
+        raise ValueError(f"{run.name}: trains for the wall-clock of {pair.name}, which has no result yet; run it first "
+                         f"(rmp experiment {study.name} --only {pair.name})")
+    seconds = float(json.loads(path.read_text())["compute"]["total_seconds"])
+    return seconds / 60.0, f"wall-clock of pretraining + fine-tuning ({pair.name})"
 
 
 def _code_version() -> dict[str, str]:
@@ -524,6 +544,8 @@ def run_study(study: Study, data: Path | None = None, layout: Layout | None = No
     layout = layout or Layout.for_study(study)
     runs = study.select(only)
     todo = [r for r in runs if not (layout.results / f"{r.name}.json").exists()]
+    # a scratch_time run's budget is the measured time of its RMP pair: those run first
+    todo.sort(key=lambda r: r.init == "scratch_time")
     log.info("study %s: %d runs selected, %d done, %d to run (results in %s)", study.name, len(runs), len(runs) - len(todo), len(todo),
              layout.results)
     if not todo:

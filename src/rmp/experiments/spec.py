@@ -8,8 +8,10 @@ results. The axes:
 axis            meaning
 ==============  =====================================================================================
 model           backbone: ``configs/sumo/MODEL/{pretrain,finetune,scratch}.yaml``
-init            ``rmp`` (pretrain, then fine-tune), ``scratch`` (the pretraining + fine-tuning budget),
-                ``scratch_ft`` (the fine-tuning budget only: equal fine-tuning compute, labelled so)
+init            ``rmp`` (pretrain, then fine-tune), ``scratch`` (the pretraining + fine-tuning budget in
+                steps x batch), ``scratch_time`` (the measured wall-clock of the same-seed RMP run:
+                pretraining steps cost more than task steps), ``scratch_ft`` (the fine-tuning budget
+                only: equal fine-tuning compute, labelled so)
 task            the training task mask: motion | conditional | occlusion
 seed            one seed for every stage of the run (the study's ``seeds`` unless a grid sets it)
 profile, ratio  the pretraining mask (pointwise | patchwise | time, share hidden)
@@ -37,7 +39,7 @@ from omegaconf import OmegaConf
 from rmp.training.config import CONFIG_DIR
 
 STUDY_DIR = CONFIG_DIR / "experiments"
-INITS = ("rmp", "scratch", "scratch_ft")
+INITS = ("rmp", "scratch", "scratch_time", "scratch_ft")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
@@ -47,7 +49,8 @@ AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction",)
 SCORED = ("model", "conditional", "occluded")
 UNITS = ("steps", "minutes")
 MODEL_LABELS = {"autobot_ego": "AutoBot-Ego", "autobot_joint": "AutoBot-Joint", "hivt64": "HiVT-64", "hivt128": "HiVT-128"}
-INIT_LABELS = {"rmp": "RMP + fine-tune", "scratch": "scratch (equal total budget)", "scratch_ft": "scratch (fine-tuning budget only)"}
+INIT_LABELS = {"rmp": "RMP + fine-tune", "scratch": "scratch (equal total budget)", "scratch_time": "scratch (equal wall-clock)",
+               "scratch_ft": "scratch (fine-tuning budget only)"}
 
 
 @dataclass(frozen=True)
@@ -193,6 +196,7 @@ class Study:
     report: ReportSpec
     runs: list[Run]
     source: Path
+    defaults: dict[str, Any]
     quick: bool = False
     notes: str = ""
     estimate: str = ""
@@ -208,6 +212,15 @@ class Study:
 
     def settings(self, model: str) -> ModelSettings:
         return self.models.get(model, ModelSettings())
+
+    def wall_clock_pair(self, run: Run) -> Run:
+        """The RMP run (the study's default pretraining recipe, same model, task, data and seed) whose
+        measured wall-clock a ``scratch_time`` run gets."""
+        recipe = {axis: self.defaults[axis] for axis in PRETRAIN_AXES}
+        pair = make_run({**run.fields(), **recipe, "init": "rmp"})
+        if pair not in self.runs:
+            raise ValueError(f"{self.source}: {run.name} needs the RMP run {pair.name} in the study (its wall-clock is the budget)")
+        return pair
 
 
 def study_path(name: str | Path) -> Path:
@@ -283,12 +296,16 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
         raise ValueError(f"{path}: evaluate.scored must be one of {SCORED}, got {evaluation.scored!r}")
     if evaluation.scored == "occluded" and evaluation.task != "occlusion":
         raise ValueError(f"{path}: evaluate.scored=occluded needs evaluate.task=occlusion")
-    return Study(
+    study = Study(
         name=study_name, title=str(raw.get("title") or study_name), description=str(raw.get("description") or "").strip(),
         data=Path(str(raw.get("data") or "data/sumo")), seeds=seeds, budget=budget, models=models,
         overrides=tuple(raw.get("overrides") or ()), evaluation=evaluation, report=_report(raw.get("report") or {}, path),
-        runs=runs, source=path, quick=quick, notes=str(raw.get("notes") or "").strip(), estimate=str(raw.get("estimate") or "").strip(),
+        runs=runs, source=path, defaults=defaults, quick=quick, notes=str(raw.get("notes") or "").strip(), estimate=str(raw.get("estimate") or "").strip(),
     )
+    for run in runs:
+        if run.init == "scratch_time":
+            study.wall_clock_pair(run)
+    return study
 
 
 def _budget(raw: dict[str, Any] | None, path: Path) -> Budget:
