@@ -94,8 +94,9 @@ class Row:
         steps = " + ".join(str(first["stages"][s]["steps"]) for s in stages)
         batch = first["stages"][stages[0]]["batch_size"]
         samples = first["total_samples"]
-        matched = {"pretraining + fine-tuning": " (= RMP's total)", "fine-tuning only": " (= RMP's fine-tuning)"}.get(first.get("matched_to") or "", "")
-        if (first.get("matched_to") or "").startswith("wall-clock"):
+        rule = first.get("matched_to") or ""
+        matched = {"pretraining + fine-tuning": " (= RMP's total)", "fine-tuning only": " (= RMP's fine-tuning)"}.get(rule, "")
+        if rule.startswith("wall-clock"):
             matched = " (= RMP's wall-clock)"
         minutes = [np.mean([r["compute"]["stages"][s]["seconds"] for r in self.results]) / 60 for s in stages]
         wall = " + ".join(f"{m:.1f}" for m in minutes) + " min"
@@ -198,7 +199,8 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         count = f"{len(row.results)}/{planned.get(row.name, len(row.results))}"
         lines.append(f"| {row.label} | {count} | " + " | ".join(cells) + f" | {steps} | {wall} |")
     for label, values in _cv_rows(results, metrics):
-        lines.append(f"| {label} | – | " + " | ".join(f"{values[m]:.3f}" if m in values else "–" for m in metrics) + " | – | – |")
+        cells = [f"{values[m]:.3f}" if m in values else "–" for m in metrics]
+        lines.append(f"| {label} | – | " + " | ".join(cells) + " | – | – |")
     lines.append("")
     by_name = {row.name: row for row in rows}
     for ref_label, changes in study.report.references:
@@ -294,7 +296,8 @@ def plot_figure(study: Study, results: list[dict[str, Any]], out: Path) -> Path:
             series.setdefault(f"{f['model']}, {f['task']}, {INIT_LABELS[f['init']]}", []).append(row)
         for name, members in series.items():
             members = sorted(members, key=lambda r: float(r.fields[spec.figure_x]))
-            xs = [100 * float(r.fields[spec.figure_x]) if spec.figure_x == "fraction" else float(r.fields[spec.figure_x]) for r in members]
+            scale = 100.0 if spec.figure_x == "fraction" else 1.0
+            xs = [scale * float(r.fields[spec.figure_x]) for r in members]
             stats = [r.stats(spec.figure_metric) for r in members]
             ax.errorbar(xs, [s[0] for s in stats], yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker="o", capsize=3,
                         label=name, color=INIT_COLOURS.get(members[0].fields["init"]))

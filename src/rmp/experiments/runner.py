@@ -130,7 +130,8 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
         # progress bars fill log files; the runner logs one line per stage instead
         "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",
         *study.overrides, *settings.overrides,
-        f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}", *_budget_overrides(unit or study.budget.unit, amount, study.budget.validate_every),
+        f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}",
+        *_budget_overrides(unit or study.budget.unit, amount, study.budget.validate_every),
     ]
     if stage == "pretrain":
         overrides += [f"mask.profile={run.profile}", f"mask.ratio={run.ratio}", f"mask.target_policy={run.target_policy}"]
@@ -264,7 +265,8 @@ def score_on(checkpoint: str, data_root: Path, split: str, convention: str, sele
     return values
 
 
-def constant_velocity_figures(config: dict[str, Any], data_root: Path, split: str, scored: str = "model", selection=None) -> dict[str, Any]:
+def constant_velocity_figures(config: dict[str, Any], data_root: Path, split: str, scored: str = "model",
+                              selection=None) -> dict[str, Any]:
     """Constant velocity (K = 1) on the split and agents the model is scored on, both conventions.
 
     For the model's own agent set: ``rmp.baselines.evaluate_constant_velocity``. On a ``selection``
@@ -349,7 +351,8 @@ def validation_curve(summary: dict[str, Any], offset_seconds: float = 0.0) -> di
 
     rows = read_metric(Path(summary["run_dir"]), CURVE_METRIC)
     per_step = float(summary["train_seconds"]) / max(int(summary["steps"]), 1)
-    points = [[int(step), round(offset_seconds + per_step * int(step), 3), float(value)] for step, value in zip(rows["step"], rows["value"])]
+    points = [[int(step), round(offset_seconds + per_step * int(step), 3), float(value)]
+              for step, value in zip(rows["step"], rows["value"])]
     return {"metric": CURVE_METRIC, "offset_seconds": offset_seconds, "points": points,
             "seconds": "step x the stage's mean seconds per step (+ the pretraining's seconds for RMP)"}
 
@@ -421,7 +424,8 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
         stages["scratch"] = _stage_compute(task, to_dict(task_config), amount)
         configs["scratch"] = to_dict(task_config)
     train_seconds = sum(stage["seconds"] for stage in stages.values())
-    compute = {"unit": unit if not run.pretrained else budget.unit, "stages": stages, "total_budget": sum(s["budget"] for s in stages.values()),
+    compute = {"unit": unit if not run.pretrained else budget.unit, "stages": stages,
+               "total_budget": sum(s["budget"] for s in stages.values()),
                "total_steps": sum(s["steps"] for s in stages.values()), "total_samples": sum(s["samples"] for s in stages.values()),
                "total_seconds": train_seconds, "matched_to": matched,
                "rule": "scratch = RMP's pretraining + fine-tuning budget (steps x batch, or minutes); scratch_time = the "
@@ -430,7 +434,8 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
     evaluation = evaluate_run(study, run, task["last"], data_root, configs.get("finetune") or configs["scratch"])
     pre_seconds = stages.get("pretrain", {}).get("seconds", 0.0)
     result = {
-        "study": study.name, "run": run.name, "group": run.group, "label": INIT_LABELS[run.init], "fields": run.fields(), "seed": run.seed,
+        "study": study.name, "run": run.name, "group": run.group, "label": INIT_LABELS[run.init], "fields": run.fields(),
+        "seed": run.seed,
         "quick": study.quick,
         "data": {"root": str(data_root), "train_windows": train_windows, "task_train_windows": limit or train_windows},
         **evaluation,
@@ -565,12 +570,15 @@ def run_study(study: Study, data: Path | None = None, layout: Layout | None = No
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", help=f"a study of configs/experiments ({', '.join(list_studies())}) or a study YAML file")
-    parser.add_argument("--quick", action="store_true", help="tiny data, networks and budgets, into a temporary folder (never results/)")
+    parser.add_argument("--quick", action="store_true",
+                        help="tiny data, networks and budgets, into a temporary folder (never results/)")
     parser.add_argument("--report", action="store_true", help="only turn the result JSONs into the report (table + figure)")
     parser.add_argument("--data", type=Path, default=None, help="data root with train/val/test caches (default: the study's)")
-    parser.add_argument("--only", nargs="+", default=None, metavar="RUN", help="run names or groups, shell patterns allowed ('*-rmp-*')")
+    parser.add_argument("--only", nargs="+", default=None, metavar="RUN",
+                        help="run names or groups, shell patterns allowed ('*-rmp-*')")
     parser.add_argument("--out", type=Path, default=None,
-                        help="write results/, runs/ and report/ under this folder instead of results/NAME, runs/experiments/NAME, docs/results")
+                        help="write results/, runs/ and report/ under this folder "
+                             "(instead of results/NAME, runs/experiments/NAME, docs/results)")
     parser.add_argument("--list", action="store_true", help="list the study's runs and which are done")
 
 

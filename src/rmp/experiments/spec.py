@@ -174,7 +174,8 @@ class Evaluation:
 
 @dataclass(frozen=True)
 class ReportSpec:
-    metrics: tuple[str, ...] = ("argoverse/min_ade", "nuscenes/min_ade", "argoverse/min_fde", "argoverse/mr", "argoverse/brier_min_fde")
+    metrics: tuple[str, ...] = ("argoverse/min_ade", "nuscenes/min_ade", "argoverse/min_fde", "argoverse/mr",
+                                "argoverse/brier_min_fde")
     # each reference: a label and the fields a row's reference differs in (Δ % tables)
     references: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (("vs scratch (equal total budget)", (("init", "scratch"),)),)
     figure: str = "bars"  # bars | lines (over ``figure_x``) | curves (validation minADE over wall-clock)
@@ -207,7 +208,8 @@ class Study:
             return list(self.runs)
         chosen = [r for r in self.runs if any(fnmatch.fnmatchcase(r.name, p) or fnmatch.fnmatchcase(r.group, p) for p in patterns)]
         if not chosen:
-            raise ValueError(f"--only {patterns} matches no run of study {self.name!r}; `rmp experiment {self.name} --list` lists them")
+            raise ValueError(f"--only {patterns} matches no run of study {self.name!r}; "
+                             f"`rmp experiment {self.name} --list` lists them")
         return chosen
 
     def settings(self, model: str) -> ModelSettings:
@@ -300,7 +302,8 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
         name=study_name, title=str(raw.get("title") or study_name), description=str(raw.get("description") or "").strip(),
         data=Path(str(raw.get("data") or "data/sumo")), seeds=seeds, budget=budget, models=models,
         overrides=tuple(raw.get("overrides") or ()), evaluation=evaluation, report=_report(raw.get("report") or {}, path),
-        runs=runs, source=path, defaults=defaults, quick=quick, notes=str(raw.get("notes") or "").strip(), estimate=str(raw.get("estimate") or "").strip(),
+        runs=runs, source=path, defaults=defaults, quick=quick, notes=str(raw.get("notes") or "").strip(),
+        estimate=str(raw.get("estimate") or "").strip(),
     )
     for run in runs:
         if run.init == "scratch_time":
