@@ -12,6 +12,7 @@ import torch
 from rmp.data.synthetic import random_scenario
 from rmp.losses import create_loss
 from rmp.losses.laplace import HiVTLoss
+from rmp.masking import anchor_positions
 from rmp.models import create_model, list_models
 from rmp.models.hivt import HiVT, agent_frames
 from rmp.scenario import HEADING, VX, VY, X, Y, normalize
@@ -114,16 +115,20 @@ def test_output_contract_and_decoded_steps(inputs: str) -> None:
 
 
 def test_untrained_model_predicts_the_anchor() -> None:
-    model = HiVT(**TINY).eval()
     batch = make_batch(2, 4, 5, 6, inputs="motion")
-    output = model(batch)
     has_frame = batch["shown"].any(-1)  # [B, N]
     anchor = batch["agent_states"][:, :, 4, :2]  # the last history step (every real agent has it here)
     shown_at_last = batch["shown"][:, :, 4]
+    # anchor="last": every step at the frame origin, as the original HiVT
+    output = HiVT(**TINY, anchor="last").eval()(batch)
     torch.testing.assert_close(output["anchor"][shown_at_last], anchor[shown_at_last])
     expected = output["anchor"][:, None, :, None].expand_as(output["loc"])
     assert torch.equal(output["loc"], expected)
     assert torch.equal(output["anchor"][~has_frame], torch.zeros_like(output["anchor"][~has_frame]))
+    # the default: the constant-velocity anchor of each cell from shown cells (rmp.masking.anchor_positions)
+    output = HiVT(**TINY).eval()(batch)
+    extrapolated, _, _ = anchor_positions(batch["input_states"][..., :2], batch["shown"] & batch["agent_mask"][..., None], output["steps"])
+    torch.testing.assert_close(output["loc"], extrapolated[:, None].expand_as(output["loc"]))
 
 
 def test_anchor_rule() -> None:

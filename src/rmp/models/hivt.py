@@ -48,7 +48,7 @@ from torch import nn
 
 from rmp.models.layers.attention import attend
 from rmp.models.layers.edge_attention import EdgeAttentionBlock
-from rmp.masking import shown_motion
+from rmp.masking import anchor_positions, shown_motion
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, WIDTH, X, Y, AgentType, PolylineType
 
 # displacement per step (2), its flag, cos / sin heading, length, width
@@ -432,7 +432,10 @@ class HiVT(nn.Module):
     all T); ``agents`` None (the backbone's own set) or ``"all"`` are the same here: HiVT decodes
     every row. Returns, for K modes and all N agents:
 
-    * ``loc``    [B, K, N, T', 2]  Laplace locations, scene-frame metres (anchor + offset)
+    * ``loc``    [B, K, N, T', 2]  Laplace locations, scene-frame metres: anchor + offset, the anchor
+                                   ``anchor="extrapolated"`` (default) the per-cell constant-velocity
+                                   anchor of ``rmp.masking.anchor_positions``, ``"last"`` the agent's
+                                   frame origin (its last shown history cell), as the original HiVT
     * ``scale``  [B, K, N, T', 2]  Laplace scales b (metres, > 0) along each agent's own axes
                                    (along and left of ``anchor_heading``), not the scene's
     * ``mode_logits`` [B, N, K]    per-agent (marginal) unnormalised mode log-probabilities
@@ -461,8 +464,12 @@ class HiVT(nn.Module):
         position_scale: float = 10.0,
         size_scale: float = 5.0,
         min_scale: float = 1e-3,
+        anchor: str = "extrapolated",
     ):
         super().__init__()
+        if anchor not in ("extrapolated", "last"):
+            raise ValueError(f"anchor must be 'extrapolated' (rmp.masking.anchor_positions) or 'last' (the frame origin), got {anchor!r}")
+        self.anchor = anchor
         self.num_modes = num_modes
         self.max_steps = max_steps
         self.local_encoder = LocalEncoder(
@@ -493,7 +500,12 @@ class HiVT(nn.Module):
         modes = self.global_interactor(local, frames)  # [B, N, K, D]
         decoded = self.decoder(local, modes, steps)
         cos, sin = frames.cos[:, :, None, None], frames.sin[:, :, None, None]  # [B, N, 1, 1]
-        loc = frames.origin[:, :, None, None] + from_frame(decoded["offset"], cos, sin)  # [B, N, K, T', 2]
+        if self.anchor == "extrapolated":  # per cell: the nearest shown cell moved on by its shown motion
+            base, _, _ = anchor_positions(input_states[..., :2], shown, steps)  # [B, N, T', 2]
+            base = base[:, :, None]  # [B, N, 1, T', 2]
+        else:  # the agent's frame origin (its last shown history cell)
+            base = frames.origin[:, :, None, None]
+        loc = base + from_frame(decoded["offset"], cos, sin)  # [B, N, K, T', 2]
         return {
             "loc": loc.permute(0, 2, 1, 3, 4),  # [B, K, N, T', 2]
             "scale": decoded["scale"].permute(0, 2, 1, 3, 4),  # [B, K, N, T', 2]
