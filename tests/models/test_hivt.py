@@ -320,9 +320,10 @@ def test_encoder_weights_transfer_by_prefix() -> None:
     assert not torch.equal(fresh.decoder.loc_readout.weight, pretrained.decoder.loc_readout.weight)
 
 
-def test_tiny_batch_overfits() -> None:
+@pytest.mark.parametrize("anchor", ["last", "extrapolated"])
+def test_tiny_batch_overfits(anchor: str) -> None:
     torch.manual_seed(0)
-    model = HiVT(**{**TINY, "num_modes": 6})
+    model = HiVT(**{**TINY, "num_modes": 6}, anchor=anchor)
     batch = make_batch(2, 4, 5, 6, inputs="motion")
     steps = torch.arange(5, 11)
     target = batch["agent_states"][:, :, 5:, :2]
@@ -337,7 +338,10 @@ def test_tiny_batch_overfits() -> None:
         optimizer.step()
     with torch.no_grad():
         final = loss_fn(model.eval()(batch, steps=steps), target, target_mask)["ade"].item()
-    assert final < 0.1 * first and final < 0.3, (first, final)
+    if anchor == "last":  # from the frame origin: metres to learn
+        assert final < 0.1 * first and final < 0.3, (first, final)
+    else:  # the constant-velocity anchor starts within centimetres of these constant-turn tracks
+        assert final < 0.3 * first and final < 0.02, (first, final)
 
 
 def test_bad_inputs_raise_clear_errors() -> None:
