@@ -20,32 +20,15 @@ import multiprocessing as mp
 import os
 import resource
 import statistics
-import time
-from contextlib import nullcontext
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
-from autobot_speed import decoded_steps, make_batch  # the same synthetic scenes and masks
+from autobot_speed import _autocast, _timed, decoded_steps, make_batch  # the same scenes, masks and timing
 from rmp.losses import create_loss
 from rmp.models import create_model
 
 THREADS = 2
-
-
-def _timed(step: Callable[[], Any], warmup: int, repeats: int) -> list[float]:
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return times
-
-
-def _autocast(dtype: str):
-    return torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else nullcontext()
 
 
 def run_config(config: dict[str, Any]) -> dict[str, Any]:

@@ -25,8 +25,7 @@ import torch
 
 from rmp.baselines import evaluate_constant_velocity
 from rmp.data.loader import ScenarioDataset
-from rmp.training.checkpoints import load_module
-from rmp.training.commands import collect_predictions, evaluate_checkpoint, fit, format_table
+from rmp.training.commands import evaluate_checkpoint, fit, format_table
 from rmp.training.config import load_config, to_dict
 from rmp.training.modules import build_metrics
 
@@ -38,13 +37,9 @@ def minutes_to_max_time(minutes: float) -> str:
     return f"00:{seconds // 3600:02d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
-def horizon_errors(checkpoint: str, data: Path, split: str = "test") -> dict[str, float]:
-    """Best mode (by endpoint error) per scored agent: its error at chosen future steps, and its probability."""
-    module = load_module(checkpoint)
-    module.eval()
-    config = module.config
-    dataset = ScenarioDataset(data / split, config["data"]["max_agents"], config["data"]["max_polylines"])
-    out = collect_predictions(module, dataset, batch_size=64)
+def horizon_errors(out: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Best mode (by endpoint error) per scored agent: its error at chosen future steps, and its
+    probability. ``out``: the predictions ``evaluate_checkpoint`` collected."""
     prediction, truth, valid = out["prediction"], out["truth"], out["valid"]  # [B, K, N, T, 2], [B, N, T, 2], [B, N, T]
     probabilities = out["probabilities"]
     if probabilities.ndim == 2:
@@ -91,14 +86,15 @@ def main() -> None:
     config = load_config(files, overrides)
     summary = fit(config)
     # the last state: a time-budgeted cosine run ends at its lowest learning rate
-    results = evaluate_checkpoint(summary["last"], args.data, "test")
+    predictions: dict[str, torch.Tensor] = {}
+    results = evaluate_checkpoint(summary["last"], args.data, "test", predictions=predictions)
     config_dict = to_dict(config)
     dataset = ScenarioDataset(args.data / "test", config_dict["data"]["max_agents"], config_dict["data"]["max_polylines"])
     joint = bool(results["model"].endswith("joint"))
     cv_metrics = build_metrics(1, "argoverse", joint, 2.0)
     cv = evaluate_constant_velocity(dataset, cv_metrics, "focal" if not joint else config_dict["eval"]["agents"])
     model = results["metrics"]
-    horizon = horizon_errors(summary["last"], args.data)
+    horizon = horizon_errors(predictions)
     prefix = "joint_" if joint else ""
     ratios = {
         "min_fde_over_cv": model[f"{prefix}min_fde"] / cv[f"{prefix}min_fde"],

@@ -375,8 +375,11 @@ def shown_motion(positions: torch.Tensor, shown: torch.Tensor) -> tuple[torch.Te
 
 
 def anchor_positions(
-    positions: torch.Tensor, shown: torch.Tensor, steps: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
+    positions: torch.Tensor,
+    shown: torch.Tensor,
+    steps: torch.Tensor | None = None,
+    displacement: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where each agent would be at each step if it kept moving as its shown cells say.
 
     The anchor of step t is x_s + d_s (t - s): s is the agent's nearest shown step at or before t
@@ -388,10 +391,12 @@ def anchor_positions(
     ``positions`` [B, N, T, 2], ``shown`` [B, N, T], ``steps`` [T'] int64 (None: all T). Returns
     ``anchor`` [B, N, T', 2], ``has_anchor`` [B, N] (the agent has a shown cell; else the anchor is
     zero) and ``ahead`` [B, N, T'] (|t - s| in steps: 0 on a shown cell, the horizon of an
-    extrapolation elsewhere).
+    extrapolation elsewhere). ``displacement``: ``shown_motion(positions, shown)[0]`` when the caller
+    has it already.
     """
     num_steps = shown.shape[-1]
-    displacement, _ = shown_motion(positions, shown)
+    if displacement is None:
+        displacement, _ = shown_motion(positions, shown)
     before, after = last_shown_index(shown), next_shown_index(shown)
     source = torch.where(before >= 0, before, after)  # [B, N, T]
     has_anchor = shown.any(dim=-1)  # [B, N]

@@ -39,6 +39,7 @@ from rmp.models.layers import (
     SinusoidalEncoding,
 )
 from rmp.masking import anchor_positions, shown_motion
+from rmp.models.steps import check_steps
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, WIDTH, X, Y, AgentType, PolylineType
 
 # x, y, cos heading, sin heading, displacement per step (dx, dy), displacement known, length, width, shown
@@ -455,11 +456,11 @@ class AutoBot(nn.Module):
             raise ValueError(f"agents must be None (the backbone's own set) or 'all', got {agents!r}")
         input_states, shown, agent_mask, agent_type = _check_inputs(batch)
         num_steps = input_states.shape[2]
-        steps = _check_steps(steps, num_steps, input_states.device)  # [T']
+        steps = check_steps(steps, num_steps, input_states.device)  # [T']
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
         positions = input_states[..., [X, Y]]
         displacement, known = shown_motion(positions, shown)  # [B, N, T, 2], [B, N, T]
-        anchor, _, ahead = anchor_positions(positions, shown, steps)  # [B, N, T', 2], [B, N], [B, N, T']
+        anchor, _, ahead = anchor_positions(positions, shown, steps, displacement)  # [B, N, T', 2], [B, N], [B, N, T']
         encoded = self.encoded_steps(shown)  # [T_c] or None (all)
         if encoded is not None:
             input_states, shown = input_states[:, :, encoded], shown[:, :, encoded]  # [B, N, T_c, ...]
@@ -503,6 +504,8 @@ class AutoBot(nn.Module):
 class AutoBotJoint(AutoBot):
     """AutoBot-Joint: decodes every agent with scene-level modes."""
 
+    fixed_options = ("joint",)
+
     def __init__(self, **config):
         super().__init__(joint=True, **config)
 
@@ -510,20 +513,10 @@ class AutoBotJoint(AutoBot):
 class AutoBotEgo(AutoBot):
     """AutoBot-Ego: decodes the focal agent (row 0) only; social attention in the encoder only."""
 
+    fixed_options = ("joint",)
+
     def __init__(self, **config):
         super().__init__(joint=False, **config)
-
-
-def _check_steps(steps: torch.Tensor | None, num_steps: int, device: torch.device) -> torch.Tensor:
-    """The step indices to decode as int64 [T'] on ``device``; None gives 0 .. T - 1."""
-    if steps is None:
-        return torch.arange(num_steps, device=device)
-    steps = torch.as_tensor(steps, device=device)
-    if steps.ndim != 1 or steps.numel() == 0 or steps.is_floating_point() or steps.dtype == torch.bool:
-        raise ValueError(f"steps must be a non-empty 1-D integer tensor of step indices, got {steps.dtype} {tuple(steps.shape)}")
-    if int(steps.min()) < 0 or int(steps.max()) >= num_steps:
-        raise ValueError(f"steps must lie in [0, {num_steps}), got {steps.min().item()}..{steps.max().item()}")
-    return steps.long()
 
 
 def _check_inputs(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -49,6 +49,7 @@ from torch import nn
 from rmp.models.layers.attention import attend
 from rmp.models.layers.edge_attention import EdgeAttentionBlock
 from rmp.masking import anchor_positions, shown_motion
+from rmp.models.steps import check_steps
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, WIDTH, X, Y, AgentType, PolylineType
 
 # displacement per step (2), its flag, cos / sin heading, length, width
@@ -489,7 +490,7 @@ class HiVT(nn.Module):
         if agents not in (None, "all"):
             raise ValueError(f"agents must be None (the backbone's own set) or 'all', got {agents!r}")
         input_states, shown, agent_mask, agent_type, history_steps = _check_batch(batch, self.max_steps)
-        steps = _check_steps(steps, input_states.shape[2], input_states.device)  # [T']
+        steps = check_steps(steps, input_states.shape[2], input_states.device)  # [T']
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
         # the one place the states are read: hidden cells become zeros, whatever they held
         input_states = torch.where(shown[..., None], input_states, input_states.new_zeros(()))
@@ -518,18 +519,6 @@ class HiVT(nn.Module):
 
 HiVT64 = partial(HiVT, embed_dim=64)
 HiVT128 = partial(HiVT, embed_dim=128)
-
-
-def _check_steps(steps: torch.Tensor | None, num_steps: int, device: torch.device) -> torch.Tensor:
-    """The step indices to decode as int64 [T'] on ``device``; None gives 0 .. T - 1."""
-    if steps is None:
-        return torch.arange(num_steps, device=device)
-    steps = torch.as_tensor(steps, device=device)
-    if steps.ndim != 1 or steps.numel() == 0 or steps.is_floating_point() or steps.dtype == torch.bool:
-        raise ValueError(f"steps must be a non-empty 1-D integer tensor of step indices, got {steps.dtype} {tuple(steps.shape)}")
-    if int(steps.min()) < 0 or int(steps.max()) >= num_steps:
-        raise ValueError(f"steps must lie in [0, {num_steps}), got {steps.min().item()}..{steps.max().item()}")
-    return steps.long()
 
 
 _REQUIRED = ("input_states", "shown", "agent_mask", "agent_type", "history_steps", "map_points", "map_valid", "map_type")

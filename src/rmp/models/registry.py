@@ -46,8 +46,8 @@ def model_options(name: str) -> set[str]:
         options |= {key for key, p in parameters.items() if key != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
         if not any(p.kind == p.VAR_KEYWORD for p in parameters.values()):
             break
-    # AutoBotJoint / AutoBotEgo fix ``joint`` themselves
-    return options - fixed - ({"joint"} if name.startswith("autobot") else set())
+    # a subclass may fix some of its parent's arguments (AutoBotJoint / AutoBotEgo fix ``joint``)
+    return options - fixed - set(getattr(builder, "fixed_options", ()))
 
 
 def list_models() -> list[str]:

@@ -262,10 +262,12 @@ def evaluate_checkpoint(
     agents: str | None = None,
     batch_size: int = 64,
     workers: int = 0,
+    predictions: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, Any]:
     """Metrics of a task checkpoint on one split. ``task`` may switch the evaluation mask
     (e.g. ``occlusion``: history cells the ego could not see are hidden; metrics also on the
-    agents occluded at one or more history steps)."""
+    agents occluded at one or more history steps). ``predictions``: an empty dict receives the
+    tensors of ``collect_predictions``, for a caller that analyses them further."""
     overrides: dict[str, Any] = {}
     if task:
         overrides.setdefault("mask", {})["task"] = task
@@ -284,6 +286,8 @@ def evaluate_checkpoint(
         raise ValueError(f"{dataset.cache.path}: no occlusion labels; run `rmp label-occlusion {dataset.cache.path}` first")
     module.eval()
     out = collect_predictions(module, dataset, batch_size, workers)
+    if predictions is not None:
+        predictions.update(out)
     k = int(config["model"]["num_modes"])
     results: dict[str, Any] = {
         "checkpoint": str(checkpoint), "split": split, "task": config["mask"]["task"], "convention": config["eval"]["convention"],

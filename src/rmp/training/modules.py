@@ -55,7 +55,8 @@ class _Stage(L.LightningModule):
         self.masker = Masker(_mask_config(config["mask"]), seed=int(config["seed"]), time_step=time_step)
         loss_cfg = dict(config["loss"])
         self.criterion = create_loss(loss_cfg.pop("name", "autobot"), **loss_cfg)
-        self._fit_start: float | None = None
+        self._fit_start = 0.0
+        self._budget: tuple[float | None, float | None] | None = None  # (total steps, seconds), set on_train_start
 
     # ------------------------------------------------------------------ steps
     def decode_steps(self) -> torch.Tensor | None:
@@ -128,20 +129,14 @@ class _Stage(L.LightningModule):
     def budget_progress(self) -> float:
         """How far training is through its budget, in [0, 1]: the larger of the share of steps done
         (``trainer.max_steps`` or the epochs' batches) and of the wall-clock budget used
-        (``trainer.max_time``), so a schedule fits a time-limited run as well as a step-limited one."""
-        trainer = self._trainer
-        if trainer is None:
+        (``trainer.max_time``), so a schedule fits a time-limited run as well as a step-limited one.
+        The budget is read once, when training starts (``on_train_start``)."""
+        if self._budget is None:
             return 0.0
-        progress = 0.0
-        total = trainer.estimated_stepping_batches
-        if total and math.isfinite(total):
-            progress = trainer.global_step / max(float(total), 1.0)
-        limit = self.config["trainer"].get("max_time")
-        if limit:
-            seconds = _seconds(limit)
-            if self._fit_start is None:
-                self._fit_start = time.monotonic()
-            progress = max(progress, (time.monotonic() - self._fit_start) / max(seconds, 1.0))
+        total_steps, seconds = self._budget
+        progress = self.global_step / total_steps if total_steps else 0.0
+        if seconds:
+            progress = max(progress, (time.monotonic() - self._fit_start) / seconds)
         return min(progress, 1.0)
 
     def _cosine_factor(self, step: int) -> float:
@@ -154,6 +149,9 @@ class _Stage(L.LightningModule):
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * self.budget_progress()))
 
     def on_train_start(self) -> None:
+        total = float(self.trainer.estimated_stepping_batches)  # recomputed by Lightning on each access
+        limit = self.config["trainer"].get("max_time")
+        self._budget = (max(total, 1.0) if math.isfinite(total) else None, max(_seconds(limit), 1.0) if limit else None)
         self._fit_start = time.monotonic()
 
 
