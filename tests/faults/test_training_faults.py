@@ -57,7 +57,7 @@ def all_finite(path) -> bool:
 def test_3_reader_values_beyond_bounds_or_nan_are_rejected_with_a_reason():
     scenario = random_scenario(0)
     scenario.states[2, 5, 0] = 1e30
-    with pytest.raises(ScenarioError, match=r"position .* beyond 1e\+07"):
+    with pytest.raises(ScenarioError, match=r"position .* is out of the physical bound \|position\| <= 1e\+07 m"):
         check_values(scenario)
     scenario = random_scenario(0)
     scenario.states[1, 3, 3] = np.nan
@@ -65,10 +65,16 @@ def test_3_reader_values_beyond_bounds_or_nan_are_rejected_with_a_reason():
     with pytest.raises(ScenarioError, match="speed .* is NaN"):
         check_values(scenario)
     scenario = random_scenario(0)
-    scenario.states[1, 3, 0] = 1e300  # float32: infinite; named so, not "NaN"
+    scenario.states[1, 3, 0] = 1e300  # float32 overflows to infinity: never called NaN, the bound is named
     scenario.valid[1, 3] = True
-    with pytest.raises(ScenarioError, match="is infinite"):
+    with pytest.raises(ScenarioError, match=r"above 3.4e\+38 in the source .* out of the physical bound") as error:
         check_values(scenario)
+    assert "NaN" not in str(error.value)
+    scenario.states = scenario.states.astype(np.float64)  # a reader that kept float64: finite, out of bound
+    scenario.states[1, 3, 0] = 1e300
+    with pytest.raises(ScenarioError, match=r"position \[1e\+300, .*\] is out of the physical bound") as error:
+        check_values(scenario)
+    assert "NaN" not in str(error.value) and "infinite" not in str(error.value)
 
 
 def test_3_loader_refuses_a_nan_cell_naming_the_file(synthetic_root, tmp_path):

@@ -7,6 +7,8 @@ Layout of one cache folder (one split)::
     shard_00000/         one folder per shard, renamed into place only when complete
         states.npy  valid.npy  agent_type.npy  ...   (see ``ARRAYS``)
         meta.json    count and the items skipped in this shard, with reasons
+    .lock                the running conversion's pid; the kernel frees the lock however it ends
+    .work/               scratch of the running conversion (SUMO's simulation files); the next run empties it
 
 Conversion runs work units (files, simulation runs...) on several processes; each shard is
 written into a temporary folder and renamed into place, so a killed writer never leaves a shard
@@ -16,6 +18,7 @@ that reads as valid, and a rerun converts only the missing shards. Reading memor
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
 import os
@@ -158,38 +161,63 @@ BOUNDS = {
     "size": 100.0,  # metres, length and width
     "heading": 1.0e3,  # radians (headings need not be wrapped, but not absurd)
 }
+BOUND_UNITS = {"position": "m", "speed": "m/s", "size": "m", "heading": "rad"}
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def bound_text(what: str) -> str:
+    """The physical bound of ``what`` (a ``BOUNDS`` key) in words: ``|position| <= 1e+07 m``."""
+    return f"|{what}| <= {BOUNDS[what]:g} {BOUND_UNITS[what]}"
+
+
+def _problem(what: str, value: float, float32: bool) -> str:
+    """Why one value is refused: NaN, infinite, or finite but out of the physical bound."""
+    if np.isnan(value):
+        return "is NaN"
+    if np.isinf(value) and float32:  # a finite source value above 3.4e38 (say 1e300) overflows float32
+        return (f"is infinite or was above {FLOAT32_MAX:.3g} in the source (too large for float32); "
+                f"out of the physical bound {bound_text(what)}")
+    if np.isinf(value):
+        return "is infinite"
+    return f"is out of the physical bound {bound_text(what)}"
 
 
 def check_values(scenario: Scenario) -> None:
-    """Raise ``ScenarioError`` naming the first agent / polyline whose valid cells are non-finite or
-    beyond ``BOUNDS`` (every reader's scenarios pass through here before they are stored)."""
+    """Raise ``ScenarioError`` naming the first agent / polyline whose valid cells are NaN, infinite or
+    out of the physical ``BOUNDS`` (every reader's scenarios pass through here before they are stored)."""
     valid = np.asarray(scenario.valid, bool)
+    if np.shape(scenario.states)[:2] != valid.shape:
+        return  # a shape error: ``Scenario.validate`` names it
+    float32 = np.asarray(scenario.states).dtype == np.float32
     states = np.asarray(scenario.states, np.float64)
     checks = (("position", [X, Y]), ("speed", [VX, VY]), ("size", [LENGTH, WIDTH]), ("heading", [HEADING]))
     for what, columns in checks:
         values = states[..., columns]
-        for problem, bad in (("NaN", np.isnan(values)), ("infinite", np.isinf(values)),
-                             (f"beyond {BOUNDS[what]:g}", np.abs(np.nan_to_num(values, posinf=0, neginf=0)) > BOUNDS[what])):
-            bad = bad.any(axis=-1) & valid
-            if bad.any():
-                agent, step = (int(i[0]) for i in np.nonzero(bad))
-                example = states[agent, step, columns].tolist()
-                raise ScenarioError(f"scenario {scenario.scenario_id!r}: agent {scenario.track_ids[agent]!r} step {step}: "
-                                    f"{what} {example} is {problem} ({int(bad.sum())} cells like it)")
+        bad = ~(np.abs(values) <= BOUNDS[what])  # NaN compares False: caught as well
+        cells = bad.any(axis=-1) & valid
+        if cells.any():
+            agent, step = (int(i[0]) for i in np.nonzero(cells))
+            example = states[agent, step, columns]
+            first = float(example[np.flatnonzero(bad[agent, step])[0]])
+            raise ScenarioError(f"scenario {str(scenario.scenario_id)!r}: agent {str(scenario.track_ids[agent])!r} step {step}: "
+                                f"{what} {example.tolist()} {_problem(what, first, float32)} ({int(cells.sum())} cells like it)")
     points = np.asarray(scenario.map_points, np.float64)
-    if points.size:
-        point_valid = np.asarray(scenario.map_valid, bool)
-        bad = (~np.isfinite(points) | (np.abs(np.nan_to_num(points)) > BOUNDS["position"])).any(axis=-1) & point_valid
-        if bad.any():
-            line = int(np.nonzero(bad)[0][0])
-            raise ScenarioError(f"scenario {scenario.scenario_id!r}: map polyline {line}: a point is NaN, infinite or beyond "
-                                f"{BOUNDS['position']:g} m ({int(bad.sum())} points like it)")
+    if points.size and np.shape(scenario.map_valid) == points.shape[:2]:
+        bad = ~(np.abs(points) <= BOUNDS["position"])
+        lines = bad.any(axis=-1) & np.asarray(scenario.map_valid, bool)
+        if lines.any():
+            line, point = (int(i[0]) for i in np.nonzero(lines))
+            first = float(points[line, point][np.flatnonzero(bad[line, point])[0]])
+            float32 = np.asarray(scenario.map_points).dtype == np.float32
+            raise ScenarioError(f"scenario {str(scenario.scenario_id)!r}: map polyline {line} point {point}: "
+                                f"{points[line, point].tolist()} {_problem('position', first, float32)} "
+                                f"({int(lines.sum())} points like it)")
 
 
 def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str, np.ndarray]:
     """One scenario -> the fixed-shape arrays of one cache row, in the scene frame."""
+    check_values(scenario)  # first: it says *which* value is wrong and why, ``validate`` only "NaN or infinite"
     scenario.validate()
-    check_values(scenario)
     if scenario.num_steps != num_steps:
         raise ScenarioError(f"scenario {scenario.scenario_id!r} has {scenario.num_steps} steps, cache expects {num_steps}")
     scene = normalize(scenario, config.anchor)
@@ -240,13 +268,29 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
 # ----------------------------------------------------------------------------- writing
 
 
+def _write_error(path: Path, error: OSError) -> CacheError:
+    """A failed write in words, naming the file: numpy reports a full disk as "197120 requested and
+    30688 written", which says neither what was written nor why it stopped."""
+    short = error.errno is None and "requested and" in str(error) and "written" in str(error)
+    if error.errno in (errno.ENOSPC, errno.EDQUOT) or short:
+        why = "no space left on device" if error.errno != errno.EDQUOT else "disk quota exceeded"
+        detail = f"short write: {error}" if short else (error.strerror or str(error))
+        return CacheError(f"{why} while writing {path}: {detail}; nothing of it was kept: free space and rerun "
+                          "(finished shards are kept)")
+    return CacheError(f"{path}: cannot be written: {error}")
+
+
 def _write_json_atomic(path: Path, payload: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as handle:
-        json.dump(payload, handle, indent=2, sort_keys=True, default=str)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as handle:
+            json.dump(payload, handle, indent=2, sort_keys=True, default=str)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise _write_error(path, error) from error
 
 
 def _fsync_dir(path: Path) -> None:
@@ -264,27 +308,36 @@ def shard_name(index: int) -> str:
 def write_shard(
     folder: Path, index: int, rows: list[dict[str, np.ndarray]], skipped: list[Skip], notes: Sequence[str] = ()
 ) -> int:
-    """Write one shard atomically: a temporary folder, fsynced, then renamed into place."""
+    """Write one shard atomically: a temporary folder, fsynced, then renamed into place. A failed write
+    (a full disk) removes the temporary folder and raises ``CacheError`` naming the file."""
     final = folder / shard_name(index)
     tmp = folder / f".{shard_name(index)}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     names = list(ARRAYS) + [name for name in OPTIONAL_ARRAYS if rows and name in rows[0]]
-    for name in names:
-        if rows:
-            array = np.stack([row[name] for row in rows])
-        else:
-            array = np.zeros((0,), np.float32)
-        with open(tmp / f"{name}.npy", "wb") as handle:
-            np.save(handle, array, allow_pickle=False)
-            handle.flush()
-            os.fsync(handle.fileno())
-    meta = {"count": len(rows), "skipped": [dataclasses.asdict(s) for s in skipped], "arrays": names,
-            "num_notes": len(notes), "notes": list(notes[:MAX_NOTES]), "files": {n: file_record(tmp / f"{n}.npy") for n in names}}
-    _write_json_atomic(tmp / "meta.json", meta)
-    _fsync_dir(tmp)
-    os.rename(tmp, final)
+    try:
+        for name in names:
+            if rows:
+                array = np.stack([row[name] for row in rows])
+            else:
+                array = np.zeros((0,), np.float32)
+            try:
+                with open(tmp / f"{name}.npy", "wb") as handle:
+                    np.save(handle, array, allow_pickle=False)
+                    handle.flush()
+                    os.fsync(handle.fileno())
+            except OSError as error:
+                raise _write_error(final / f"{name}.npy", error) from error
+        meta = {"count": len(rows), "skipped": [dataclasses.asdict(s) for s in skipped], "arrays": names,
+                "num_notes": len(notes), "notes": list(notes[:MAX_NOTES]),
+                "files": {n: file_record(tmp / f"{n}.npy") for n in names}}
+        _write_json_atomic(tmp / "meta.json", meta)
+        _fsync_dir(tmp)
+        os.rename(tmp, final)
+    except BaseException:  # no partial shard: the next run converts this one again
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     _fsync_dir(folder)
     return len(rows)
 
@@ -448,33 +501,59 @@ def write_cache(
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     with _folder_lock(out):
-        return _write_cache(out, items, convert, source=source, split=split, time_step=time_step,
-                            history_steps=history_steps, future_steps=future_steps, config=config,
-                            items_per_shard=items_per_shard, workers=workers, extra=extra, progress=progress,
-                            strict=strict, retry_skipped=retry_skipped)
+        shutil.rmtree(work_folder(out), ignore_errors=True)  # what a killed run left
+        try:
+            return _write_cache(out, items, convert, source=source, split=split, time_step=time_step,
+                                history_steps=history_steps, future_steps=future_steps, config=config,
+                                items_per_shard=items_per_shard, workers=workers, extra=extra, progress=progress,
+                                strict=strict, retry_skipped=retry_skipped)
+        finally:
+            shutil.rmtree(work_folder(out), ignore_errors=True)
 
 
 LOCK = ".lock"
+WORK = ".work"
+
+
+def work_folder(folder: str | os.PathLike) -> Path:
+    """Scratch space for the convert functions of a conversion into ``folder`` (SUMO's simulation
+    files): emptied when a conversion starts, under the folder lock (so never under a running one),
+    and removed when it ends. A SIGKILL runs no cleanup; its leftovers go with the next run."""
+    return Path(folder) / WORK
 
 
 class _folder_lock:
-    """An exclusive lock on a cache folder for one conversion (released when the process dies)."""
+    """An exclusive lock on a cache folder for one conversion: ``.lock`` holds the owner's pid. The
+    kernel releases it when the owner dies, however it dies, so a stale lock is simply taken over;
+    a lock held by a live conversion is a ``CacheError`` naming its pid."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, wait: float = 5.0):
         self.path = folder / LOCK
+        self.wait = wait  # seconds: the workers of a killed owner take about one to end themselves
 
     def __enter__(self):
         import fcntl
+        import time
 
         self.handle = open(self.path, "a+")
-        try:
-            fcntl.flock(self.handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self.handle.seek(0)
-            holder = self.handle.read().strip() or "another process"
-            self.handle.close()
-            raise CacheError(f"{self.path.parent}: another conversion ({holder}) is writing into this folder; "
-                             "wait for it or choose another folder") from None
+        deadline = time.monotonic() + self.wait
+        while True:
+            try:
+                fcntl.flock(self.handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                self.handle.seek(0)
+                holder = self.handle.read().strip()
+                owner = int(holder.split()[-1]) if holder.startswith("pid ") and holder.split()[-1].isdigit() else None
+                if owner is not None and not _alive(owner) and time.monotonic() < deadline:
+                    time.sleep(0.2)  # the owner is dead: its orphaned workers are ending
+                    continue
+                self.handle.close()
+                if owner is not None and not _alive(owner):
+                    raise CacheError(f"{self.path.parent}: the conversion that held this folder ({holder}) has ended, "
+                                     "but processes it started still hold its lock; end them, then rerun") from None
+                raise CacheError(f"{self.path.parent}: another conversion ({holder or 'another process'}) is writing into "
+                                 "this folder; wait for it or choose another folder") from None
         self.handle.seek(0)
         self.handle.truncate()
         self.handle.write(f"pid {os.getpid()}")
@@ -483,6 +562,16 @@ class _folder_lock:
 
     def __exit__(self, *exc) -> None:
         self.handle.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
 
 
 def _write_cache(out: Path, items, convert, *, source, split, time_step, history_steps, future_steps, config,
@@ -542,7 +631,7 @@ def _write_cache(out: Path, items, convert, *, source, split, time_step, history
                 _run_shard(str(out), i, groups[i], convert, config, num_steps)
                 bar.update(1)
         else:
-            pool = ProcessPoolExecutor(max_workers=workers)
+            pool = ProcessPoolExecutor(max_workers=workers, initializer=_watch_parent, initargs=(os.getpid(),))
             try:
                 futures = [pool.submit(_run_shard, str(out), i, groups[i], convert, config, num_steps) for i in todo]
                 for future in as_completed(futures):
@@ -558,6 +647,20 @@ def _write_cache(out: Path, items, convert, *, source, split, time_step, history
     if strict and summary.skipped:
         raise CacheError(f"{out}: {len(summary.skipped)} items skipped (strict): first: {summary.skipped[0]}")
     return dataclasses.replace(summary, resumed_shards=resumed, retried_shards=retried, repaired_shards=repaired)
+
+
+def _watch_parent(parent: int) -> None:
+    """Pool initializer: a worker ends itself once the conversion that started it is gone. After a
+    SIGKILL of the conversion its workers would otherwise wait forever, holding the folder lock."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="rmp-watch-parent", daemon=True).start()
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
@@ -797,6 +900,20 @@ class ScenarioCache:
 
 
 # ----------------------------------------------------------------------------- `rmp data verify`
+
+
+def count_argument(text: str) -> int:
+    """``argparse`` type of the counts a conversion needs at least one of (``--workers``,
+    ``--max-agents``, ``--max-polylines``): ``-3`` is refused while the arguments are parsed."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def verify_add_arguments(parser) -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import gzip
 import math
 import os
@@ -34,7 +35,7 @@ from typing import IO, Iterator, Sequence
 
 import numpy as np
 
-from rmp.data.cache import CacheConfig, CacheSummary, Skip, write_cache
+from rmp.data.cache import CacheConfig, CacheSummary, Skip, count_argument, work_folder, write_cache
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType, PolylineType, Scenario
 
 SOURCE = "sumo"
@@ -701,13 +702,16 @@ class Simulation:
     road: RoadMap
 
 
-def simulate(run: SimulationRun, workdir: Path | None = None) -> Simulation:
+def simulate(run: SimulationRun, workdir: Path | None = None, scratch: str | os.PathLike | None = None) -> Simulation:
     """Build the network, draw demand, run SUMO and read the tracks of ``run``.
 
-    Temporary files go to ``workdir`` or to a temporary folder that is removed afterwards.
+    Temporary files go to ``workdir``, else to a temporary folder made in ``scratch`` (default: the
+    system's temporary folder) and removed afterwards.
     """
     if workdir is None:
-        with tempfile.TemporaryDirectory(prefix="rmp-sumo-") as folder:
+        if scratch is not None:
+            Path(scratch).mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="rmp-sumo-", dir=scratch) as folder:
             return simulate(run, Path(folder))
     network = build_network(run.network, run.seed, workdir)
     road = read_network(network, run.network.name)
@@ -804,10 +808,12 @@ def cut_windows(simulation: Simulation) -> Iterator[Scenario | Skip]:
         yield make_window(simulation, int(start), int(ego), rng)
 
 
-def simulate_windows(run: SimulationRun) -> Iterator[Scenario | Skip]:
-    """Work-item converter for ``write_cache``: one run -> its windows; a failed run -> one Skip."""
+def simulate_windows(run: SimulationRun, scratch: str | None = None) -> Iterator[Scenario | Skip]:
+    """Work-item converter for ``write_cache``: one run -> its windows; a failed run -> one Skip.
+    Simulation files go to a temporary folder in ``scratch`` (``generate_benchmark``: the cache's
+    work folder, which the next conversion empties if a SIGKILL left anything there)."""
     try:
-        simulation = simulate(run)
+        simulation = simulate(run, scratch=scratch)
     except (SumoError, NetworkError) as error:
         yield Skip(run.name, f"{type(error).__name__}: {error}")
         return
@@ -856,7 +862,7 @@ def generate_benchmark(
         summary = write_cache(
             out / split,
             runs,
-            simulate_windows,
+            functools.partial(simulate_windows, scratch=str(work_folder(out / split))),
             source=SOURCE,
             split=split,
             time_step=TIME_STEP,
@@ -881,9 +887,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-windows", type=int, default=DEFAULT_VAL_WINDOWS, help="validation windows (default %(default)s)")
     parser.add_argument("--test-windows", type=int, default=DEFAULT_TEST_WINDOWS, help="test windows (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; the same seed gives the same data")
-    parser.add_argument("--workers", type=int, default=2, help="simulations run in parallel")
-    parser.add_argument("--max-agents", type=int, default=DEFAULT_MAX_AGENTS, help="agents stored per window, nearest first")
-    parser.add_argument("--max-polylines", type=int, default=DEFAULT_MAX_POLYLINES, help="map polylines stored per window, nearest first")
+    parser.add_argument("--workers", type=count_argument, default=2, help="simulations run in parallel")
+    parser.add_argument("--max-agents", type=count_argument, default=DEFAULT_MAX_AGENTS,
+                        help="agents stored per window, nearest first")
+    parser.add_argument("--max-polylines", type=count_argument, default=DEFAULT_MAX_POLYLINES,
+                        help="map polylines stored per window, nearest first")
     parser.add_argument("--networks", default=None,
                         help="comma-separated subset of the networks (default: all of " + ", ".join(spec.name for spec in NETWORKS) + ")")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -892,9 +900,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Entry of ``rmp data sumo``: generate the benchmark and print a summary; 0 on success."""
     began = time.perf_counter()
-    if args.workers < 1 or args.max_agents < 1 or args.max_polylines < 1:
-        raise ValueError(f"--workers, --max-agents and --max-polylines must be >= 1, got {args.workers}, "
-                         f"{args.max_agents}, {args.max_polylines}")
     networks = NETWORKS
     if getattr(args, "networks", None):
         names = [name.strip() for name in args.networks.split(",") if name.strip()]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import inspect
 import os
 from pathlib import Path
 from types import ModuleType
@@ -80,7 +81,13 @@ def plan_dataset(
     folder = Path(in_dir)
     if not folder.is_dir():
         raise ReaderError(f"{folder}: input folder does not exist")
-    return get_reader(source).plan(folder, split, limit=limit, **options)
+    reader = get_reader(source)
+    unknown = sorted(set(options) - set(inspect.signature(reader.plan).parameters))
+    if unknown:  # a reader's ``**_`` would swallow it: the user would believe it applied
+        takers = [name for name in available_readers() if unknown[0] in inspect.signature(get_reader(name).plan).parameters]
+        raise ValueError(f"{source} does not take {'--' + unknown[0].replace('_', '-')} (option {unknown[0]!r}); "
+                         f"it applies to {', '.join(takers) or 'no reader'}")
+    return reader.plan(folder, split, limit=limit, **options)
 
 
 def convert_dataset(
@@ -136,7 +143,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("in_dir", metavar="IN", help="the dataset's root folder (as downloaded)")
     parser.add_argument("out_dir", metavar="OUT", help="cache folder to write (one split)")
     parser.add_argument("--split", default="train", help="split to convert (train, val, test, ...; per source)")
-    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    from rmp.data.cache import count_argument
+
+    parser.add_argument("--workers", type=count_argument, default=1, help="processes (default 1)")
     parser.add_argument("--strict", action="store_true", help="exit non-zero if any item was skipped")
     parser.add_argument("--limit", type=int, default=None, help="convert only the first N items")
     parser.add_argument("--map-dir", default=None, help="Argoverse 1: folder of the vector maps (default IN/map_files)")
@@ -181,8 +190,9 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     """Run ``rmp data convert``; print counts and skipped items. Returns the exit status.
 
-    0: done (skips allowed unless ``--strict``); 1: items skipped under ``--strict``; 2: the input
-    could not be planned (missing folder, unknown split...).
+    0: done (skips allowed unless ``--strict``); 1: no scenario at all (every item skipped: the
+    message names the input folder and the commonest reason), or items skipped under ``--strict``;
+    2: the input could not be planned (missing folder, unknown split, an option the source does not take...).
     """
     import sys
 
@@ -211,10 +221,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"  ... and {len(summary.skipped) - 50} more (see {Path(args.out_dir) / 'manifest.json'})")
     if summary.skipped and summary.resumed_shards and not getattr(args, "retry_skipped", False):
         print("  (skips of resumed shards are kept; add --retry-skipped to convert those items again)")
+    if summary.count == 0:
+        print(f"rmp data convert: no scenarios from {args.in_dir} ({args.source}, split {args.split}): "
+              f"{_why_nothing(summary.skipped)}", file=sys.stderr)
+        return 1
     if args.strict and summary.skipped:
         print(f"strict: {len(summary.skipped)} items skipped", file=sys.stderr)
         return 1
     return 0
+
+
+def _why_nothing(skipped: list[dict[str, str]]) -> str:
+    """Why a conversion made nothing, in one line: the commonest reason of its skipped items."""
+    if not skipped:
+        return "the split lists no work items"
+    reasons: dict[str, int] = {}
+    for skip in skipped:
+        first = skip["reason"].splitlines()[0] if skip["reason"] else "(no reason given)"
+        reasons[first] = reasons.get(first, 0) + 1
+    reason, count = max(reasons.items(), key=lambda pair: pair[1])
+    others = {1: "", 2: "; 1 other reason listed above"}.get(len(reasons), f"; {len(reasons) - 1} other reasons listed above")
+    return f"all {len(skipped)} items skipped, {count} of them because: {reason}{others}"
 
 
 __all__ = [

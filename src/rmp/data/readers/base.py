@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -19,6 +19,37 @@ MAX_POINTS_PER_POLYLINE = 128
 def csv_line(row: int) -> int:
     """1-based line number in a CSV file with one header line of the data row ``row`` (0-based)."""
     return int(row) + 2
+
+
+def first_bad_csv_line(path: str | os.PathLike, num_columns: int,
+                       number_columns: dict[int, Callable[[str], Any]] | None = None) -> str | None:
+    """Slow path for error messages, when the CSV parser failed without saying where (pyarrow does
+    not report the row of a conversion error): ``"line N: why"`` for the first data line that is not
+    UTF-8 text, does not split into ``num_columns`` fields, or holds a value that
+    ``number_columns[column]`` (0-based column -> ``float`` or ``int``) does not parse; else ``None``."""
+    try:
+        with open(path, "rb") as handle:
+            for number, raw in enumerate(handle, start=1):
+                try:
+                    text = raw.decode("utf-8")
+                except UnicodeDecodeError as error:
+                    byte = raw[error.start : error.start + 1]
+                    return f"line {number}: not UTF-8 text (byte {byte!r} at character {error.start + 1})"
+                if number == 1 or not text.strip():
+                    continue
+                fields = text.rstrip("\r\n").split(",")
+                if len(fields) != num_columns:
+                    return f"line {number}: {len(fields)} fields, expected {num_columns}: {text[:80]!r}"
+                for column, parse in (number_columns or {}).items():
+                    value = fields[column].strip()
+                    try:
+                        if value:
+                            parse(value)
+                    except ValueError:
+                        return f"line {number}: field {column + 1} is {value[:40]!r}, not a number"
+    except OSError:
+        return None
+    return None
 
 
 def require_finite(values: np.ndarray, path: str | os.PathLike, what: str, rows: np.ndarray | None = None) -> None:

@@ -23,6 +23,10 @@ lights and stop lines are dropped. Each ``type=lanelet`` relation adds a centrel
 right ways, the right one reversed if it runs the other way, resampled to the same number of
 points along arc length and averaged. A scenario keeps the polylines within ``map_radius``
 (default 100 m) of the focal agent's current position.
+
+Bad input: a bad row (an empty or NaN field, a value out of the physical bounds of
+``rmp.data.cache.BOUNDS``, an unknown agent type, a frame outside 1..40) skips its case only, named
+with the line; a file that cannot be parsed, has no data rows or is a folder is one skipped item.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from rmp.data.readers.base import (
     PolylineIndex,
     check_sizes,
     csv_line,
+    first_bad_csv_line,
     heading_from_velocity,
     resample_count,
     take_limit,
@@ -200,8 +205,17 @@ def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
     return lines, types
 
 
+def _stamp(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(mtime ns, size) of a file, part of the per-process cache keys: an edited file is read again."""
+    try:
+        status = os.stat(path)
+    except OSError:
+        return None
+    return status.st_mtime_ns, status.st_size
+
+
 @functools.lru_cache(maxsize=16)
-def _map_index(path: str) -> PolylineIndex:  # once per map and process
+def _map_index(path: str, stamp: tuple[int, int] | None = None) -> PolylineIndex:  # once per map and process
     lines, types = read_map(path)
     return PolylineIndex(lines, types)
 
@@ -218,7 +232,11 @@ def find_map(root: str | os.PathLike, scenario: str) -> Path:
 
 @dataclasses.dataclass
 class CaseTable:
-    """One track file, sorted by case: row arrays plus each case's row range (``cases``: case id -> (start, stop))."""
+    """One track file, sorted by case: row arrays plus each case's row range (``cases``: case id -> (start, stop)).
+
+    ``faults``: case id -> why that case cannot be read (its first bad row: NaN, empty field, value
+    out of the physical bounds...); ``build_case`` raises it, the file's other cases are unaffected.
+    """
 
     path: Path
     test: bool
@@ -229,6 +247,12 @@ class CaseTable:
     values: np.ndarray  # [R, 7] x, y, vx, vy, psi_rad, length, width
     predict: np.ndarray  # [R] bool (test: track_to_predict)
     source_row: np.ndarray  # [R] row in the file (0-based data row)
+    faults: dict[int, str] = dataclasses.field(default_factory=dict)
+
+
+VALUE_COLUMNS = ("x", "y", "vx", "vy", "psi_rad", "length", "width")
+# the physical bound (rmp.data.cache.BOUNDS) each value column is checked against
+VALUE_BOUNDS = ("position", "position", "speed", "speed", "heading", "size", "size")
 
 
 def _scenario_name(path: Path) -> str:
@@ -239,12 +263,36 @@ def _scenario_name(path: Path) -> str:
     return stem
 
 
+def _mark(faults: dict[int, tuple[int, str]], path: Path, case: np.ndarray, bad: np.ndarray, why) -> None:
+    """Record in ``faults`` (case -> (row, message)) the first row of each case flagged in ``bad`` [R];
+    ``why(row)`` says what is wrong with that row."""
+    rows = np.flatnonzero(bad)
+    if not len(rows):
+        return
+    cases, first, counts = np.unique(case[rows], return_index=True, return_counts=True)
+    for number, k, count in zip(cases.tolist(), first.tolist(), counts.tolist()):
+        row = int(rows[k])
+        if number not in faults or row < faults[number][0]:
+            rows_like = f"{count} rows of case {number} like it" if count > 1 else f"the only such row of case {number}"
+            faults[number] = (row, f"{path}: line {csv_line(row)}: {why(row)} ({rows_like}); "
+                                   f"case {number} skipped, the file's other cases are kept")
+
+
 def read_table(path: str | os.PathLike) -> CaseTable:
-    """Parse one INTERACTION track CSV (checked: header, types, NaNs) into a ``CaseTable``."""
+    """Parse one INTERACTION track CSV (checked: header, types, NaNs, physical bounds) into a ``CaseTable``.
+
+    A bad row costs its case only (``CaseTable.faults``); what cannot be given to one case (a
+    malformed CSV, an empty or fractional ``case_id``, no data rows) is a ``ReaderError`` for the file.
+    """
     import pyarrow as pa
+    import pyarrow.compute as pc
     import pyarrow.csv as pacsv
 
+    from rmp.data.cache import BOUNDS, bound_text
+
     path = Path(path)
+    if path.is_dir():
+        raise ReaderError(f"{path}: a folder, not a track file")
     try:
         with open(path, "rb") as handle:
             header = tuple(h.strip() for h in handle.readline().decode("utf-8").strip().split(","))
@@ -256,8 +304,10 @@ def read_table(path: str | os.PathLike) -> CaseTable:
         raise ReaderError(f"{path}: line 1: header {','.join(header)[:160]!r}, expected {','.join(COLUMNS)!r}"
                           f" (test files add {','.join(TEST_COLUMNS)})")
     test = "track_to_predict" in header
-    floats = {name: pa.float64() for name in ("case_id", "x", "y", "vx", "vy", "psi_rad", "length", "width")}
-    ints = {name: pa.int64() for name in ("track_id", "frame_id", "timestamp_ms") + tuple(h for h in header if h in TEST_COLUMNS)}
+    float_names = ("case_id",) + VALUE_COLUMNS
+    int_names = ("track_id", "frame_id", "timestamp_ms") + tuple(h for h in header if h in TEST_COLUMNS)
+    floats = {name: pa.float64() for name in float_names}
+    ints = {name: pa.int64() for name in int_names}
     try:
         table = pacsv.read_csv(
             path,
@@ -265,51 +315,68 @@ def read_table(path: str | os.PathLike) -> CaseTable:
             convert_options=pacsv.ConvertOptions(column_types={**floats, **ints, "agent_type": pa.string()}),
         )
     except (pa.ArrowInvalid, UnicodeDecodeError) as error:
-        raise ReaderError(f"{path}: malformed CSV: {str(error).splitlines()[0][:300]}") from error
+        numbers = {header.index(n): float for n in float_names} | {header.index(n): int for n in int_names}
+        where = first_bad_csv_line(path, len(header), numbers)
+        raise ReaderError(f"{path}: {where or 'malformed CSV'}: {str(error).splitlines()[0][:300]}") from error
     if table.num_rows == 0:
-        raise ReaderError(f"{path}: no data rows")
-    for name in ("track_id", "frame_id", "agent_type") + tuple(h for h in header if h in TEST_COLUMNS):
-        column = table.column(name)
-        if column.null_count:
-            row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
-            raise ReaderError(f"{path}: line {csv_line(row)}: empty {name} (truncated file?)")
+        raise ReaderError(f"{path}: no data rows (a header only)")
     case = table.column("case_id").to_numpy(zero_copy_only=False)
-    values = np.stack([table.column(n).to_numpy(zero_copy_only=False) for n in ("x", "y", "vx", "vy", "psi_rad", "length", "width")], axis=1)
-    kinds = table.column("agent_type").combine_chunks().dictionary_encode()
-    names = kinds.dictionary.to_pylist()
-    lookup = {"car": 0, "pedestrian/bicycle": 1}
-    for name in names:
-        if name not in lookup:
-            row = int(np.flatnonzero(np.asarray(kinds.indices.to_numpy(zero_copy_only=False)) == names.index(name))[0])
-            raise ReaderError(f"{path}: line {csv_line(row)}: agent_type {name!r}, expected 'car' or 'pedestrian/bicycle'")
-    kind = np.array([lookup[n] for n in names], dtype=np.int8)[kinds.indices.to_numpy(zero_copy_only=False)]
-    needed = np.isfinite(case) & np.isfinite(values[:, :4]).all(axis=1)
-    needed &= (kind != 0) | np.isfinite(values[:, 4:]).all(axis=1)  # cars must have psi, length, width
-    if not needed.all():
-        row = int(np.flatnonzero(~needed)[0])
-        raise ReaderError(f"{path}: line {csv_line(row)}: NaN or missing case_id/x/y/vx/vy (or a car's psi_rad/length/width)"
-                          f" ({int((~needed).sum())} rows; truncated file?)")
+    if not np.isfinite(case).all():  # the row belongs to no case: no case of the file can be trusted
+        bad = np.flatnonzero(~np.isfinite(case))
+        raise ReaderError(f"{path}: line {csv_line(bad[0])}: case_id is empty or NaN, so the row belongs to no case "
+                          f"({len(bad)} rows like it; truncated file?)")
     if (case != np.round(case)).any():
         row = int(np.flatnonzero(case != np.round(case))[0])
         raise ReaderError(f"{path}: line {csv_line(row)}: case_id {case[row]} is not a whole number")
     case = case.astype(np.int64)
-    track = table.column("track_id").to_numpy().astype(np.int64)
-    frame = table.column("frame_id").to_numpy().astype(np.int64)
+    faults: dict[int, tuple[int, str]] = {}
+
+    def integers(name: str) -> np.ndarray:
+        column = table.column(name)
+        _mark(faults, path, case, column.is_null().to_numpy(zero_copy_only=False), lambda row: f"empty {name} (truncated file?)")
+        return pc.fill_null(column, 0).to_numpy().astype(np.int64)
+
+    track, frame = integers("track_id"), integers("frame_id")
+    predict = integers("track_to_predict").astype(bool) if test else np.zeros(len(case), bool)
+    if test:
+        integers("interesting_agent")
+    kinds = table.column("agent_type").combine_chunks().dictionary_encode()
+    names = kinds.dictionary.to_pylist()
+    indices = pc.fill_null(kinds.indices, -1).to_numpy()
+    lookup = {"car": 0, "pedestrian/bicycle": 1}
+    codes = np.array([lookup.get(name, -1) for name in names] + [-1], dtype=np.int8)  # index -1: empty
+    kind = codes[indices]
+    _mark(faults, path, case, indices < 0, lambda row: "empty agent_type (truncated file?)")
+    _mark(faults, path, case, (indices >= 0) & (kind < 0),
+          lambda row: f"agent_type {names[indices[row]]!r}, expected 'car' or 'pedestrian/bicycle'")
+    values = np.stack([table.column(n).to_numpy(zero_copy_only=False) for n in VALUE_COLUMNS], axis=1)
+    needed = np.ones(values.shape, bool)
+    needed[kind == 1, 4:] = False  # pedestrians / bicycles have no psi_rad, length, width; cars must
+    missing = needed & ~np.isfinite(values)
+    _mark(faults, path, case, missing.any(axis=1),
+          lambda row: f"{VALUE_COLUMNS[int(np.argmax(missing[row]))]}{' of a car' if kind[row] == 0 else ''} "
+                      "is NaN or empty (truncated file?)")
+    bound = np.array([BOUNDS[b] for b in VALUE_BOUNDS])
+    absurd = needed & np.isfinite(values) & (np.abs(values) > bound)  # finite, say 1e300: not called NaN
+
+    def out_of_bound(row: int) -> str:
+        column = int(np.argmax(absurd[row]))
+        return f"{VALUE_COLUMNS[column]} {values[row, column]:g} is out of the physical bound {bound_text(VALUE_BOUNDS[column])}"
+
+    _mark(faults, path, case, absurd.any(axis=1), out_of_bound)
     frames = HISTORY_FRAMES if test else FRAMES
-    if frame.min() < 1 or frame.max() > frames:
-        row = int(np.flatnonzero((frame < 1) | (frame > frames))[0])
-        raise ReaderError(f"{path}: line {csv_line(row)}: frame_id {frame[row]} outside 1..{frames}")
-    predict = table.column("track_to_predict").to_numpy().astype(bool) if test else np.zeros(len(case), bool)
+    _mark(faults, path, case, (frame < 1) | (frame > frames), lambda row: f"frame_id {frame[row]} outside 1..{frames}")
     order = np.lexsort((frame, track, case))
     case, track, frame, kind, values, predict = case[order], track[order], frame[order], kind[order], values[order], predict[order]
     ids, starts = np.unique(case, return_index=True)
     stops = np.append(starts[1:], len(case))
     cases = {int(c): (int(a), int(b)) for c, a, b in zip(ids, starts, stops)}
-    return CaseTable(path, test, cases, track, frame, kind, values, predict, order)
+    return CaseTable(path, test, cases, track, frame, kind, values, predict, order,
+                     {number: message for number, (_, message) in sorted(faults.items())})
 
 
 @functools.lru_cache(maxsize=2)
-def _cached_table(path: str) -> CaseTable:  # consecutive items of a shard share one file
+def _cached_table(path: str, stamp: tuple[int, int] | None = None) -> CaseTable:  # a shard's items share one file
     return read_table(path)
 
 
@@ -321,7 +388,7 @@ def case_ids(path: str | os.PathLike) -> list[int]:
     try:
         table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(include_columns=["case_id"],
                                                                           column_types={"case_id": pa.float64()}))
-    except (pa.ArrowInvalid, KeyError, UnicodeDecodeError) as error:
+    except (pa.ArrowInvalid, KeyError, UnicodeDecodeError, OSError) as error:
         raise ReaderError(f"{path}: cannot read the case_id column: {str(error).splitlines()[0][:200]}") from error
     values = table.column("case_id").to_numpy(zero_copy_only=False)
     values = values[np.isfinite(values)]
@@ -341,6 +408,8 @@ def build_case(
     path = table.path
     if case not in table.cases:
         raise ReaderError(f"{path}: no case_id {case}")
+    if case in table.faults:
+        raise ReaderError(table.faults[case])
     start, stop = table.cases[case]
     time_step, history, future = horizons(sample_rate_hz)
     track, frame = table.track[start:stop], table.frame[start:stop]
@@ -438,7 +507,7 @@ def read_cases(
     index = None
     if with_map:
         map_file = Path(map_path) if map_path is not None else find_map(path.parent.parent, _scenario_name(path))
-        index = _map_index(str(map_file))
+        index = _map_index(str(map_file), _stamp(map_file))
     for case in table.cases:
         yield build_case(table, case, index, sample_rate_hz=sample_rate_hz, map_radius=map_radius)
 
@@ -463,8 +532,8 @@ class CaseItem:
 
 def convert_item(item: CaseItem) -> Iterator[Scenario]:
     """``write_cache`` convert function: one case -> one scenario (the file is parsed once per process)."""
-    table = _cached_table(item.path)
-    index = _map_index(item.map_path)
+    table = _cached_table(item.path, _stamp(item.path))
+    index = _map_index(item.map_path, _stamp(item.map_path))
     yield build_case(table, item.case_id, index, sample_rate_hz=item.sample_rate_hz, map_radius=item.map_radius, split=item.split)
 
 
@@ -489,9 +558,12 @@ def plan(
     for path in files:
         map_path = find_map(in_dir, _scenario_name(path))
         try:
-            cases = case_ids(path)
+            cases = case_ids(path) if path.is_file() else []
         except ReaderError:
-            cases = [-1]  # listed so that the conversion reports this file's error as a skipped item
+            cases = []
+        # a file without a readable case (a folder, a header only, garbage) is listed all the same, so
+        # that the conversion reports it as a skipped item with the reason instead of losing it
+        cases = cases or [-1]
         for case in cases:
             items.append(CaseItem(str(path), case, str(map_path), split, float(sample_rate_hz), map_radius))
             if limit is not None and len(items) >= limit:
