@@ -14,6 +14,13 @@ is its own. The inputs (``--inputs``):
     python benchmarks/autobot_speed.py --model autobot_ego --dtypes fp32 --repeats 10
     python benchmarks/autobot_speed.py --num-heads 4          # same parameters, head dim 32
     python benchmarks/autobot_speed.py --tuned-malloc        # glibc keeps freed memory (fewer page faults)
+    python benchmarks/autobot_speed.py --preset cpu          # the CPU-scale preset the demo trains (configs/presets/cpu.yaml)
+    python benchmarks/autobot_speed.py --modes infer --load 2 --threads 1   # latency with 2 busy competitors
+    python benchmarks/autobot_speed.py --json new.json --compare results/speed/autobot_joint_before.json
+
+``--load N`` starts N busy competitor processes (each spins one core in pure Python) for the whole
+run, as a planner stack shares the CPU; ``--compare`` prints each figure's ratio to the same
+configuration in an earlier ``--json`` file.
 
 FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, plus a formula for the
 CPU flash-attention kernel, which the counter does not know); they are the FLOPs *executed*, so the
@@ -42,7 +49,7 @@ from rmp.masking import apply_mask, loss_target, motion_mask
 from rmp.models import create_model
 from rmp.scenario import normalize
 
-THREADS = 2
+THREADS = 2  # default; --threads
 TARGET_LATENCY_MS = 25.0
 OFFICIAL_LATENCY_MS = 75.0  # the official AutoBots implementation on this machine, for comparison
 TARGET_SCENES_PER_S = 4.5
@@ -113,7 +120,7 @@ def _autocast(dtype: str):
 
 def run_config(config: dict[str, Any]) -> dict[str, Any]:
     """One (mode, dtype) measurement; meant to run in its own process."""
-    torch.set_num_threads(THREADS)
+    torch.set_num_threads(config.get("threads", THREADS))
     torch.manual_seed(0)
     _register_cpu_attention_flops()
     model = create_model(config["model"], **config["model_config"])
@@ -175,8 +182,8 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def matmul_peak(dtype: str, size: int = 2048, repeats: int = 10) -> float:
-    torch.set_num_threads(THREADS)
+def matmul_peak(dtype: str, size: int = 2048, repeats: int = 10, threads: int = THREADS) -> float:
+    torch.set_num_threads(threads)
     kind = torch.bfloat16 if dtype == "bf16" else torch.float32
     a, b = torch.randn(size, size, dtype=kind), torch.randn(size, size, dtype=kind)
     best = min(_timed(lambda: a @ b, 3, repeats))
@@ -191,6 +198,21 @@ def _child(config: dict[str, Any], queue: Any) -> None:
         raise
 
 
+def _spin() -> None:
+    """A busy competitor: one core's worth of pure-Python work until killed."""
+    count = 0
+    while True:
+        count += 1
+
+
+# the CPU-scale preset (configs/presets/cpu.yaml): model and scene sizes
+CPU_PRESET = dict(hidden_dim=64, num_heads=4, feedforward_dim=192, temporal_layers=1, dropout=0.0)
+
+
+def _key(result: dict[str, Any]) -> tuple:
+    return (result["model"], result.get("preset", "paper"), result["mode"], result["inputs"], result["dtype"], result.get("threads", THREADS))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="autobot_joint", choices=["autobot_joint", "autobot_ego"])
@@ -202,21 +224,52 @@ def main() -> None:
     parser.add_argument("--inputs", nargs="+", default=["motion", "pretrain"], choices=["motion", "pretrain"])
     parser.add_argument("--modes", nargs="+", default=["infer", "train"], choices=["infer", "train"])
     parser.add_argument("--tuned-malloc", action="store_true", help="run the measurements with " + " ".join(f"{k}={v}" for k, v in TUNED_MALLOC.items()))
+    parser.add_argument("--preset", default="paper", choices=["paper", "cpu"], help="cpu: configs/presets/cpu.yaml (d=64, 4 heads, batch 32, 64 polylines)")
+    parser.add_argument("--threads", type=int, default=THREADS, help="torch threads of the measured process")
+    parser.add_argument("--load", type=int, default=0, help="busy competitor processes running during the measurements")
     parser.add_argument("--json", help="also write the results here")
+    parser.add_argument("--compare", help="an earlier --json file: print each figure's ratio to it")
     args = parser.parse_args()
+    if args.load < 0 or args.threads < 1:
+        parser.error("--load must be >= 0 and --threads >= 1")
     if args.tuned_malloc:  # read by glibc when each spawned child starts
         os.environ.update(TUNED_MALLOC)
     shapes = dict(batch=args.batch, agents=8, history=20, future=30, polylines=100, points=10)
     model_config = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=args.num_heads, feedforward_dim=384, dropout=0.1, num_modes=6)
+    if args.preset == "cpu":
+        model_config.update(CPU_PRESET)
+        shapes.update(batch=32 if args.batch == 16 else args.batch, polylines=64)
+    before = {}
+    if args.compare:
+        with open(args.compare) as handle:
+            before = {_key(result): result for result in json.load(handle)}
     context = mp.get_context("spawn")
+    competitors = [context.Process(target=_spin, daemon=True) for _ in range(args.load)]
+    for competitor in competitors:
+        competitor.start()
+    try:
+        results = _measure(args, shapes, model_config, context, before)
+    finally:
+        for competitor in competitors:
+            competitor.kill()
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump(results, handle, indent=2)
+
+
+def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context: Any, before: dict) -> list[dict[str, Any]]:
     results: list[dict[str, Any]] = []
-    print(f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())} ({os.cpu_count()} CPUs, {THREADS} threads); best of {args.repeats}", flush=True)
+    print(
+        f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())} ({os.cpu_count()} CPUs, {args.threads} threads,"
+        f" {args.load} busy competitors); {args.preset} preset; best of {args.repeats}",
+        flush=True,
+    )
     for dtype in args.dtypes:
-        peak = matmul_peak(dtype)
+        peak = matmul_peak(dtype, threads=args.threads)
         for mode, inputs in [(mode, inputs) for mode in args.modes for inputs in args.inputs]:
             config = dict(
                 model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, inputs=inputs,
-                warmup=args.warmup, repeats=args.repeats,
+                warmup=args.warmup, repeats=args.repeats, threads=args.threads,
             )  # fmt: skip
             queue = context.Queue()
             process = context.Process(target=_child, args=(config, queue))
@@ -225,7 +278,7 @@ def main() -> None:
             process.join()
             if "error" in result:
                 raise RuntimeError(f"{dtype} {mode} failed: {result['error']}")
-            result["matmul_peak_flops_per_s"] = peak
+            result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load)
             results.append(result)
             if mode == "train":
                 line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"
@@ -237,13 +290,17 @@ def main() -> None:
             print(
                 f"{args.model} h{args.num_heads} {dtype} {inputs:8s} ({decoded:12s})  {line}  {result['flops'] / 1e9:6.1f} GFLOP"
                 f"  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s = {100 * result['flops_per_s'] / peak:4.1f}% of mm peak {peak / 1e9:.0f}"
-                f"  peak RSS {result['peak_rss_mib']:.0f} MiB  [{verdict}]",
+                f"  peak RSS {result['peak_rss_mib']:.0f} MiB  [{verdict}]" + _ratio(result, before),
                 flush=True,
             )
     print(f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())}", flush=True)
-    if args.json:
-        with open(args.json, "w") as handle:
-            json.dump(results, handle, indent=2)
+    return results
+
+
+def _ratio(result: dict[str, Any], before: dict) -> str:
+    """`` x2.10 vs before`` (speed-up: > 1 is faster) when the same configuration was measured before."""
+    old = before.get(_key(result))
+    return "" if old is None else f"  x{old['best_s'] / result['best_s']:.2f} vs --compare"
 
 
 if __name__ == "__main__":

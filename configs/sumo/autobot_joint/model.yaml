@@ -33,4 +33,4 @@ optim:
   min_lr_ratio: 0.01
 trainer:
   max_epochs: 25
-  precision: 32-true  # bf16-mixed: see benchmarks/autobot_speed.py; it helps on GPUs
+  precision: bf16-mixed  # matrix products in bf16 (AMX), attention and output heads in fp32: 1.25-1.45x (benchmarks/autobot_speed.py)

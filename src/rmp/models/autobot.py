@@ -138,7 +138,8 @@ class AgentEncoder(nn.Module):
     ) -> torch.Tensor:
         batch, agents, num_steps, _ = input_states.shape
         shown = shown & agent_mask[:, :, None]  # [B, N, T]
-        x = self.input_projection(self.features(input_states, displacement, known, shown))  # [B, N, T, D]
+        # positions in fp32 even under bf16 autocast (bf16 keeps 3 digits: 0.2 m at 50 m)
+        x = _full_precision(self.input_projection, self.features(input_states, displacement, known, shown))  # [B, N, T, D]
         x = x + self.type_embedding(_type_index(agent_type, self.num_agent_types))[:, :, None]
         time = self.time_encoding(num_steps if steps is None else steps)  # [T, D]
         if not self.time_encoding_every_layer:
@@ -188,7 +189,9 @@ class MapEncoder(nn.Module):
         points = map_points / self.position_scale * valid  # [B, S, P, 2]
         step_valid = valid[:, :, 1:] * valid[:, :, :-1]  # [B, S, P - 1, 1]
         direction = F.pad((points[:, :, 1:] - points[:, :, :-1]) * step_valid, (0, 0, 0, 1))  # [B, S, P, 2]
-        x = self.point_mlp(torch.cat([points, direction, valid], dim=-1))  # [B, S, P, D]
+        x = _full_precision(self.point_mlp[0], torch.cat([points, direction, valid], dim=-1))  # [B, S, P, D], fp32 positions
+        for layer in list(self.point_mlp)[1:]:
+            x = layer(x)  # [B, S, P, D]
         x = x.masked_fill(~map_valid[..., None], float("-inf")).amax(dim=2)  # [B, S, D]
         polyline_mask = map_valid.any(dim=-1)  # [B, S]
         x = torch.where(polyline_mask[..., None], x, torch.zeros((), dtype=x.dtype, device=x.device))
@@ -350,7 +353,7 @@ class AutoBotDecoder(nn.Module):
         context_mask = context_mask.reshape(batch * agents, context_steps)  # [B * N, T_c]
         for index, block in enumerate(self.blocks):
             x = block(x, context, context_mask, map_features, map_mask, agent_mask, temporal_done=index == 0)
-        raw = self.output(x).permute(0, 2, 1, 3, 4)  # [B, K, N, T', 5]
+        raw = _full_precision(self.output, x).permute(0, 2, 1, 3, 4)  # [B, K, N, T', 5]
         # offsets and spreads grow with the distance in steps from the anchor's shown cell, so a
         # cell next to a shown one starts close to it and far horizons may move further
         reach = (ahead.to(raw.dtype) + 1.0)[:, None, ..., None] * self.step_scale  # [B, 1, N, T', 1], metres
@@ -368,7 +371,7 @@ class AutoBotDecoder(nn.Module):
             else:
                 features, mask = map_features, map_mask
             queries = self.probability_map(queries, features, mask)
-        mode_logits = self.probability_output(self.probability_feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
+        mode_logits = _full_precision(self.probability_output, self.probability_feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
         if per_agent_modes:
             mode_logits = mode_logits.view(batch, agents, modes)  # [B, N, K]
         return {"loc": loc, "scale": scale, "rho": rho, "mode_logits": mode_logits}
@@ -517,6 +520,14 @@ class AutoBotEgo(AutoBot):
 
     def __init__(self, **config):
         super().__init__(joint=False, **config)
+
+
+def _full_precision(head: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``head(x)`` in fp32 even under bf16 autocast: used for the layers that read positions (the
+    input projections) and write them (the output heads); they are tiny, and a bf16 offset of 15 m
+    would carry about 6 cm of rounding into every predicted position and the loss."""
+    with torch.autocast(x.device.type, enabled=False):
+        return head(x.float())
 
 
 def _check_inputs(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

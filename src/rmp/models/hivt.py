@@ -47,6 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rmp.models.layers.attention import attend
+from rmp.models.layers.dropout import Dropout
 from rmp.models.layers.edge_attention import EdgeAttentionBlock
 from rmp.masking import anchor_positions, shown_motion
 from rmp.models.steps import check_steps
@@ -224,9 +225,9 @@ class TemporalLayer(nn.Module):
         self.out = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         self.feed_forward = nn.Sequential(
-            nn.Linear(dim, 4 * dim), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(4 * dim, dim)
+            nn.Linear(dim, 4 * dim), nn.ReLU(inplace=True), Dropout(dropout), nn.Linear(4 * dim, dim)
         )
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         """``x`` [S, L, D], ``key_mask`` [S, L] bool (True: may be attended; every row needs one)."""

@@ -55,7 +55,7 @@ DEFAULTS: dict[str, Any] = {
     "trainer": {
         "max_epochs": 20,
         "max_time": None,  # "DD:HH:MM:SS" wall-clock budget
-        "precision": "32-true",  # bf16-mixed is slower on CPU for these shapes (benchmarks/autobot_speed.py)
+        "precision": "32-true",  # the AutoBot configs set bf16-mixed (benchmarks/autobot_speed.py); evaluation runs in fp32
         "accelerator": "cpu",
         "devices": 1,
         "num_nodes": 1,

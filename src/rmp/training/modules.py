@@ -80,8 +80,10 @@ class _Stage(L.LightningModule):
         return values if steps is None else values[:, :, steps]
 
     def _masked(self, batch: dict[str, torch.Tensor], train: bool) -> dict[str, torch.Tensor]:
-        # evaluation masks are fixed (epoch 0) so every validation pass sees the same input
-        return self.masker(batch, epoch=self.current_epoch if train else 0)
+        # evaluation masks are fixed (epoch 0) so every validation pass sees the same input; under
+        # bf16-mixed only the network runs in autocast: the masks, the scene frame and the loss in fp32
+        with torch.autocast(self.device.type, enabled=False):
+            return self.masker(batch, epoch=self.current_epoch if train else 0)
 
     @staticmethod
     def _predicted_rows(batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> slice:
@@ -89,7 +91,8 @@ class _Stage(L.LightningModule):
         return slice(None) if output["loc"].shape[2] == batch["agent_states"].shape[1] else slice(0, 1)
 
     def _loss(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        losses = self.criterion(output, self._at_steps(batch["agent_states"][..., :2], output), self._at_steps(batch["target_mask"], output))
+        with torch.autocast(self.device.type, enabled=False):
+            losses = self.criterion(output, self._at_steps(batch["agent_states"][..., :2], output), self._at_steps(batch["target_mask"], output))
         losses.pop("posterior", None)
         return losses
 

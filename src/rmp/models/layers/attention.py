@@ -13,6 +13,10 @@ matmuls instead: the CPU flash kernel has a large cost per (sequence, head) that
 of 8-dimensional heads over tens of keys (the decoder's temporal and context attention, up to 2x
 faster this way), while with autograd its backward is the faster one. Both are the same function
 to float rounding.
+
+Under bf16 autocast on CPU the flash kernel runs in fp32 (measured on a [768, 16, 30, 8] causal
+problem, forward + backward: 573 ms in bf16, 90 ms with the inputs cast to fp32, 76 ms in plain fp32),
+while the projections around it take the bf16 matrix units.
 """
 
 from __future__ import annotations
@@ -37,6 +41,11 @@ def attend(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, num_head
         mask = mask.unsqueeze(1)  # [B, 1, L|1, S], broadcast over heads
     if _use_matmul(query, key, value, mask):
         out = _matmul_attention(q, k, v, mask)  # [B, H, L, Dh]
+    elif query.device.type == "cpu" and query.dtype in LOW_PRECISION:
+        # the CPU flash kernel in bf16 / fp16 is 6-8x slower than in fp32 (its backward above all),
+        # so under autocast the attention itself runs in fp32; the projections stay in bf16
+        with torch.autocast("cpu", enabled=False):
+            out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask).to(query.dtype)
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [B, H, L, Dh]
     return out.transpose(1, 2).reshape(batch, length, dim)  # [B, L, D]
@@ -47,6 +56,7 @@ def attend(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, num_head
 # longer memories (the map) are faster in the flash kernel
 MATMUL_MAX_KEYS = 64
 MATMUL_QUERY_MASKS = False
+LOW_PRECISION = (torch.bfloat16, torch.float16)
 
 
 def _use_matmul(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, mask: torch.Tensor | None) -> bool:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from rmp.models.layers.dropout import Dropout
+
 
 def edge_softmax(scores: torch.Tensor, receiver: torch.Tensor, num_receivers: int) -> torch.Tensor:
     """Softmax of ``scores`` [E, H] over the edges of each receiver (``receiver`` [E] int64 in
@@ -54,11 +56,11 @@ class EdgeAttentionBlock(nn.Module):
         self.gate_message = nn.Linear(dim, dim)
         self.gate_receiver = nn.Linear(dim, dim)
         self.out = nn.Linear(dim, dim)
-        self.attention_dropout = nn.Dropout(dropout)
-        self.dropout = nn.Dropout(dropout)
+        self.attention_dropout = Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.norm2 = nn.LayerNorm(dim)
         self.feed_forward = nn.Sequential(
-            nn.Linear(dim, 4 * dim), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(4 * dim, dim)
+            nn.Linear(dim, 4 * dim), nn.ReLU(inplace=True), Dropout(dropout), nn.Linear(4 * dim, dim)
         )
 
     def forward(

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from rmp.models.layers.dropout import Dropout
+
 
 class MLP(nn.Sequential):
     """``Linear -> [LayerNorm] -> ReLU -> [Dropout]`` repeated, then a last ``Linear``.
@@ -29,7 +31,7 @@ class MLP(nn.Sequential):
                 layers.append(nn.LayerNorm(hidden))
             layers.append(nn.ReLU(inplace=True))
             if dropout > 0:
-                layers.append(nn.Dropout(dropout))
+                layers.append(Dropout(dropout))
             width = hidden
         layers.append(nn.Linear(width, out_dim))
         super().__init__(*layers)
@@ -46,7 +48,7 @@ class FeedForward(nn.Module):
         super().__init__()
         self.linear1 = nn.Linear(dim, hidden_dim)
         self.linear2 = nn.Linear(hidden_dim, dim)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.linear2(self.dropout(torch.relu(self.linear1(x))))  # [..., D]

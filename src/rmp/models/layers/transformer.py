@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from rmp.models.layers.attention import CrossAttention, SelfAttention
+from rmp.models.layers.dropout import Dropout
 from rmp.models.layers.mlp import FeedForward
 
 
@@ -22,7 +23,7 @@ class SelfAttentionLayer(nn.Module):
         super().__init__()
         self.attention = SelfAttention(dim, num_heads, pack_length)
         self.norm = nn.LayerNorm(dim)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
         return self.norm(x + self.dropout(self.attention(x, key_mask, causal)))  # [B, L, D]
@@ -35,7 +36,7 @@ class CrossAttentionLayer(nn.Module):
         super().__init__()
         self.attention = CrossAttention(dim, num_heads, null_token)
         self.norm = nn.LayerNorm(dim)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor | None = None) -> torch.Tensor:
         return self.norm(x + self.dropout(self.attention(x, memory, memory_mask)))  # [B, L, D]
@@ -48,7 +49,7 @@ class FeedForwardLayer(nn.Module):
         super().__init__()
         self.feed_forward = FeedForward(dim, hidden_dim)
         self.norm = nn.LayerNorm(dim)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.norm(x + self.dropout(self.feed_forward(x)))  # [..., D]
