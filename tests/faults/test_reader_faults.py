@@ -126,3 +126,16 @@ def test_12_interaction_1e300_is_out_of_the_physical_bound_not_nan(interaction, 
     assert "line 5: x 1e+300 is out of the physical bound |position| <= 1e+07 m" in reasons[0]
     assert "line 150: vx 1e+300 is out of the physical bound |speed| <= 200 m/s" in reasons[1]
     assert not any("NaN" in reason or "infinite" in reason for reason in reasons)
+
+
+def test_12_argoverse1_non_utf8_row_names_its_line(tmp_path):
+    root = F.write_av1_dataset(tmp_path, count=1)
+    path = root / "train" / "data" / "1.csv"
+    lines = path.read_bytes().splitlines()
+    fields = lines[6].split(b",")
+    fields[2] = b"OTH\xffERS"  # OBJECT_TYPE of data line 7
+    lines[6] = b",".join(fields)
+    path.write_bytes(b"\n".join(lines) + b"\n")
+    with pytest.raises(ReaderError, match=r"1\.csv: malformed CSV at line 7: not UTF-8 text") as error:
+        av1.read_sequence(path, root / "map_files")
+    assert "unknown line" not in str(error.value)

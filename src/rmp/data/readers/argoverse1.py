@@ -30,7 +30,7 @@ from typing import Iterator
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import LANE, PolylineIndex, csv_line, take_limit, unique_cells
+from rmp.data.readers.base import LANE, PolylineIndex, csv_line, first_bad_csv_line, take_limit, unique_cells
 from rmp.scenario import (
     DEFAULT_SIZE,
     HEADING,
@@ -145,18 +145,6 @@ def _dictionary(table, name: str) -> tuple[np.ndarray, list[str]]:
     return column.indices.to_numpy(zero_copy_only=False), column.dictionary.to_pylist()
 
 
-def _first_bad_line(path: Path) -> str:
-    """Slow path for error messages: the first line that does not split into the six columns."""
-    try:
-        with open(path, "rb") as handle:
-            for number, raw in enumerate(handle, start=1):
-                if number > 1 and raw.strip() and raw.count(b",") != len(COLUMNS) - 1:
-                    return f"line {number}: {raw[:80]!r}"
-    except OSError:
-        pass
-    return "unknown line"
-
-
 def _read_table(path: Path) -> _Table:
     """Parse the CSV with pyarrow (single thread: faster than pandas for these small files)."""
     import pyarrow as pa
@@ -180,7 +168,8 @@ def _read_table(path: Path) -> _Table:
             convert_options=pacsv.ConvertOptions(column_types=types, strings_can_be_null=True),
         )
     except (pa.ArrowInvalid, UnicodeDecodeError) as error:
-        raise ReaderError(f"{path}: malformed CSV at {_first_bad_line(path)}: {str(error).splitlines()[0]}") from error
+        where = first_bad_csv_line(path, len(COLUMNS), {0: float, 3: float, 4: float}) or "unknown line"
+        raise ReaderError(f"{path}: malformed CSV at {where}: {str(error).splitlines()[0]}") from error
     if table.num_rows == 0:
         raise ReaderError(f"{path}: no data rows")
     for name in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME"):
