@@ -1,14 +1,18 @@
 """Reader throughput: sequences per second on one core, on format-exact generated files.
 
-    python benchmarks/readers.py [--count 300] [--readers argoverse1 argoverse2 ...] [--cache]
+    python benchmarks/readers.py [--count 300] [--readers argoverse1 argoverse2 ...] [--cache] [--av2-realistic]
+    python benchmarks/readers.py --readers argoverse2 --baseline OLD_MODULE.py [--repeats 5]
     python benchmarks/readers.py --constant-velocity [--count 100]
 
 Files are written by ``tests/readers/reader_fixtures.py`` into a temporary folder, sized like the real
 data where it matters for speed (Argoverse 1: ~30 agents per sequence and a city map of 20,000 lanes;
-Argoverse 2: ~40 tracks and ~100 lane segments per scenario; ScenarioNet: nuScenes conversions of
+Argoverse 2: ~40 tracks and ~100 lane segments per scenario, or with ``--av2-realistic`` the real sizes of
+30-150 tracks and 100-300 lane segments plus crossings and drivable areas; ScenarioNet: nuScenes conversions of
 ~800 KB per pickle, 50 tracks of 66-81 steps and 80 lanes with their polygons, as the real files).
 Each reader's ``convert`` runs in this one process; the one-time costs (city map index, nuScenes
-tables, INTERACTION file) are paid by a warm-up item and reported apart. ``--cache`` also times the
+tables, INTERACTION file) are paid by a warm-up item and reported apart. ``--baseline`` times another
+version of a reader module in the same process, alternating with the current one (machines shared
+with other jobs: compare ratios, not rates from different runs). ``--cache`` also times the
 whole ``write_cache`` path (encode + shards). ``--constant-velocity`` converts the ScenarioNet
 nuScenes files twice, with the velocity they store (a forward difference) and with the reader's
 backward differences, and scores constant velocity on both (nuScenes convention, focal = ego).
@@ -50,9 +54,24 @@ def make_argoverse1(root: Path, count: int) -> tuple[str, str]:
     return "argoverse1", "train"
 
 
+# --av2-realistic: track and lane-segment counts cycle through these (means 62 tracks, 200 segments)
+AV2_REALISTIC_TRACKS = (30, 40, 50, 60, 45, 150)
+AV2_REALISTIC_LANES = (100, 150, 200, 250, 300)
+
+
 def make_argoverse2(root: Path, count: int) -> tuple[str, str]:
     for k in range(count):
         F.write_av2_scenario(root / "train", f"scenario-{k:05d}", tracks=F.av2_tracks(extra=35 + k % 10), lane_copies=50)
+    return "argoverse2", "train"
+
+
+def make_argoverse2_realistic(root: Path, count: int) -> tuple[str, str]:
+    """Real AV2 sizes: 110 steps, 30-150 mostly partial tracks, 100-300 lane segments with shared
+    boundaries, crossings and drivable areas (``reader_fixtures.write_av2_city_map``)."""
+    for k in range(count):
+        tracks = F.av2_realistic_tracks(AV2_REALISTIC_TRACKS[k % len(AV2_REALISTIC_TRACKS)], seed=k)
+        F.write_av2_scenario(root / "train", f"scenario-{k:05d}", tracks=tracks,
+                             city_lanes=AV2_REALISTIC_LANES[k % len(AV2_REALISTIC_LANES)])
     return "argoverse2", "train"
 
 
@@ -129,25 +148,62 @@ def measure(plan: DatasetPlan) -> tuple[float, float, int]:
     return warm, count / max(elapsed, 1e-9), first[0].num_agents
 
 
+def load_baseline(path: str, name: str):
+    """The reader module of another version, from its file (e.g. ``git show HEAD:src/rmp/data/readers/argoverse2.py``)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"baseline_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def compare(plan: DatasetPlan, baseline: DatasetPlan, repeats: int) -> tuple[float, float]:
+    """Best steady sequences/s of ``plan`` and ``baseline`` over ``repeats`` runs, the two alternating in
+    this process (so that both see the same load)."""
+    best, best_baseline = 0.0, 0.0
+    for _ in range(repeats):
+        best = max(best, measure(plan)[1])
+        best_baseline = max(best_baseline, measure(baseline)[1])
+    return best, best_baseline
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=300, help="sequences per reader")
     parser.add_argument("--readers", nargs="*", default=list(MAKERS), choices=list(MAKERS))
     parser.add_argument("--cache", action="store_true", help="also time write_cache (one worker)")
+    parser.add_argument("--av2-realistic", action="store_true",
+                        help="Argoverse 2 at real sizes (30-150 tracks, 100-300 lane segments, crossings, drivable areas)")
+    parser.add_argument("--baseline", metavar="FILE", default=None,
+                        help="another version of the reader module (one reader): both timed alternately, best of --repeats")
+    parser.add_argument("--repeats", type=int, default=1, help="runs per reader; the best is reported")
     parser.add_argument("--constant-velocity", action="store_true",
                         help="score constant velocity on ScenarioNet nuScenes files, stored vs derived velocity")
     args = parser.parse_args()
     if args.constant_velocity:
         constant_velocity_on_scenarionet(args.count)
         return
-    print(f"{'reader':<12} {'seq/s/core':>10} {'first item s':>12} {'agents':>7}" + ("  write_cache seq/s" if args.cache else ""))
+    if args.baseline and len(args.readers) != 1:
+        parser.error("--baseline compares one reader: name it with --readers")
+    header = f"{'reader':<12} {'seq/s/core':>10} {'first item s':>12} {'agents':>7}"
+    header += f" {'baseline seq/s':>14} {'ratio':>6}" if args.baseline else ""
+    print(header + ("  write_cache seq/s" if args.cache else ""))
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.readers:
             root = Path(tmp) / name
-            source, split = MAKERS[name](root, args.count)
+            make = make_argoverse2_realistic if name == "argoverse2" and args.av2_realistic else MAKERS[name]
+            source, split = make(root, args.count)
             plan = plan_dataset(source, root, split)
             warm, rate, agents = measure(plan)
+            if args.baseline:
+                rate, baseline_rate = compare(plan, load_baseline(args.baseline, name).plan(root, split), args.repeats)
+            else:
+                rate = max([rate] + [measure(plan)[1] for _ in range(args.repeats - 1)])
             line = f"{name:<12} {rate:>10.0f} {warm:>12.3f} {agents:>7}"
+            if args.baseline:
+                line += f" {baseline_rate:>14.0f} {rate / baseline_rate:>6.2f}"
             if args.cache:
                 from rmp.data.cache import write_cache
 

@@ -154,8 +154,11 @@ def av2_tracks(extra: int = 0) -> list[tuple[Track, int]]:
 
 
 def write_av2_scenario(folder: Path, scenario_id: str, test: bool = False, tracks: list[tuple[Track, int]] | None = None,
-                       with_map: bool = True, lane_copies: int = 1) -> Path:
-    """``<folder>/<id>/scenario_<id>.parquet`` (+ ``log_map_archive_<id>.json``) with the release's columns and dtypes."""
+                       with_map: bool = True, lane_copies: int = 1, city_lanes: int = 0) -> Path:
+    """``<folder>/<id>/scenario_<id>.parquet`` (+ ``log_map_archive_<id>.json``) with the release's columns and dtypes.
+
+    ``city_lanes`` > 0 writes ``write_av2_city_map`` of that many lane segments instead of the two test lanes.
+    """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -202,7 +205,9 @@ def write_av2_scenario(folder: Path, scenario_id: str, test: bool = False, track
     out = folder / scenario_id
     out.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, out / f"scenario_{scenario_id}.parquet")
-    if with_map:
+    if with_map and city_lanes > 0:
+        write_av2_city_map(out / f"log_map_archive_{scenario_id}.json", city_lanes, seed=len(tracks))
+    elif with_map:
         write_av2_map(out / f"log_map_archive_{scenario_id}.json", lane_copies)
     return out / f"scenario_{scenario_id}.parquet"
 
@@ -237,6 +242,97 @@ def write_av2_map(path: Path, copies: int = 1) -> Path:
                          "edge2": _xyz(np.array([[124.0, 40.0], [124.0, 60.0]])), "id": 7001}}
     area = {"9001": {"area_boundary": _xyz(np.array([[70.0, 40.0], [170.0, 40.0], [170.0, 60.0], [70.0, 60.0]])), "id": 9001}}
     path.write_text(json.dumps({"lane_segments": lanes, "pedestrian_crossings": crossing, "drivable_areas": area}))
+    return path
+
+
+def av2_realistic_tracks(count: int, seed: int = 0) -> list[tuple[Track, int]]:
+    """``av2_tracks`` plus unscored agents up to ``count`` tracks, as a real scenario: most tracks partial
+    (fragments of 5-40 steps, others entering or leaving), ids as the release's numeric strings."""
+    rng = np.random.default_rng(seed)
+    kinds = ("vehicle", "vehicle", "vehicle", "pedestrian", "static", "background", "cyclist", "bus", "unknown")
+    more = []
+    for k in range(max(count - 5, 0)):
+        first = int(rng.integers(0, 100))
+        last = first + int(rng.integers(5, 40)) if k % 3 == 0 else int(rng.integers(max(first, 50), 110))
+        kind = kinds[k % len(kinds)]
+        more.append((Track(str(int(rng.integers(1000, 9999)) * 1000 + k), kind,
+                           (float(rng.uniform(0, 200)), float(rng.uniform(-50, 150))),
+                           (float(rng.uniform(-10, 10)), float(rng.uniform(-10, 10))), first, last), int(k % 4 == 0)))
+    return av2_tracks() + more
+
+
+def _xyz_cm(points: np.ndarray, z: float) -> list[dict[str, float]]:
+    """Points as the release writes them: metres to the centimetre."""
+    return [{"x": round(float(x), 2), "y": round(float(y), 2), "z": round(z, 2)} for x, y in points]
+
+
+def _curve(origin: np.ndarray, angle: float, bend: float, offset: float, along: np.ndarray) -> np.ndarray:
+    """[P, 2] points ``along`` metres from ``origin`` in direction ``angle``, ``offset`` metres to the left,
+    drifting left by ``bend * along**2``."""
+    direction = np.array([np.cos(angle), np.sin(angle)])
+    normal = np.array([-direction[1], direction[0]])
+    return origin + along[:, None] * direction + (offset + bend * along**2)[:, None] * normal
+
+
+def av2_city_lanes(count: int, seed: int = 0) -> dict[str, Any]:
+    """``count`` lane segments laid out as a real AV2 local map: blocks of 2-4 parallel lanes in chains of
+    15-40 m segments (gently curved, any orientation, within ~150 m of the scene), neighbours sharing
+    their boundary point for point (every other lane storing it reversed), 2-10 points per boundary and
+    the release's ``centerline`` (a point every ~2.5 m, z = 0): the point counts of the av2 API's sample
+    forecasting map."""
+    rng = np.random.default_rng(seed)
+    lanes: dict[str, Any] = {}
+    lane_id = 40_000_000 + 1000 * seed
+    while len(lanes) < count:
+        width, ways = 3.5, int(rng.integers(2, 5))
+        origin = rng.uniform([-50.0, -100.0], [250.0, 200.0])
+        angle, bend = float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-0.01, 0.01))
+        along = 0.0
+        for _ in range(int(rng.integers(2, 7))):
+            length, points = float(rng.uniform(15.0, 40.0)), int(rng.integers(2, 11))
+            s = along + np.linspace(0.0, length, points)
+            middle = along + np.linspace(0.0, length, int(length / 2.5) + 1)
+            along += length
+            heights = 12.0 + rng.normal(size=ways + 1)
+            ids = [lane_id + k for k in range(ways)]
+            for k in range(ways):
+                right, left = _curve(origin, angle, bend, width * k, s), _curve(origin, angle, bend, width * (k + 1), s)
+                if k % 2:
+                    right = right[::-1]
+                lanes[str(ids[k])] = {
+                    "centerline": _xyz_cm(_curve(origin, angle, bend, width * (k + 0.5), middle), 0.0),
+                    "id": ids[k], "is_intersection": bool(rng.random() < 0.2), "lane_type": "VEHICLE",
+                    "left_lane_boundary": _xyz_cm(left, float(heights[k + 1])),
+                    "right_lane_boundary": _xyz_cm(right, float(heights[k])),
+                    "left_lane_mark_type": "DASHED_WHITE", "right_lane_mark_type": "SOLID_WHITE",
+                    "left_neighbor_id": ids[k + 1] if k + 1 < ways else None,
+                    "right_neighbor_id": ids[k - 1] if k else None,
+                    "predecessors": [ids[k] - 10] if along > length else [], "successors": [ids[k] + 10]}
+            lane_id += 10
+        lane_id += 1000
+    return dict(list(lanes.items())[:count])
+
+
+def write_av2_city_map(path: Path, lane_segments: int = 200, crossings: int = 12, areas: int = 8, seed: int = 0) -> Path:
+    """A map archive sized and written like a real one (``json.dumps`` with sorted keys, centimetres):
+    ``av2_city_lanes``, pedestrian crossings (two 2-point edges each) and drivable areas of 20-200 points."""
+    rng = np.random.default_rng(seed + 1)
+    crossing = {}
+    for k in range(crossings):
+        corner = rng.uniform([0.0, -50.0], [200.0, 150.0])
+        edge = rng.uniform(3.0, 5.0) * np.array([1.0, 0.0]), rng.uniform(8.0, 20.0) * np.array([0.0, 1.0])
+        crossing[str(80_000 + k)] = {"edge1": _xyz_cm(np.array([corner, corner + edge[1]]), 11.0),
+                                     "edge2": _xyz_cm(np.array([corner + edge[0], corner + edge[0] + edge[1]]), 11.0),
+                                     "id": 80_000 + k}
+    area = {}
+    for k in range(areas):
+        angles = np.sort(rng.uniform(0.0, 2 * np.pi, int(rng.integers(20, 201))))
+        radius = rng.uniform(20.0, 80.0) * (1.0 + 0.2 * np.sin(3 * angles))
+        center = rng.uniform([0.0, -50.0], [200.0, 150.0])
+        outline = center + radius[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        area[str(90_000 + k)] = {"area_boundary": _xyz_cm(outline, 11.5), "id": 90_000 + k}
+    path.write_text(json.dumps({"pedestrian_crossings": crossing, "lane_segments": av2_city_lanes(lane_segments, seed),
+                                "drivable_areas": area}, sort_keys=True))
     return path
 
 

@@ -163,3 +163,141 @@ def test_lanes_near_the_focal_agent_survive_cache_and_loader(tmp_path):
     assert len(near) > 100
     assert segment_distance(near, kept).max() < 0.05
     assert len(kept) < batch["map_type"].ge(0).sum()  # the budget was binding: boundaries and far lanes compete
+
+
+# ----------------------------------------------------------------------------- fast paths (same arrays as the plain ones)
+
+
+def _map_arrays_of(path):
+    polylines = av2._read_map_polylines(path)
+    return polylines.points, polylines.sizes, polylines.types
+
+
+def _json_way(monkeypatch, path):
+    """The map read through ``json.loads`` alone (the fast decoder switched off)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(av2, "_decode_map", lambda data: None)
+        try:
+            return _map_arrays_of(path)
+        except ReaderError as error:
+            return str(error)
+
+
+@pytest.mark.parametrize("edit", [
+    None,  # as the release writes it: the fast decoder reads it
+    lambda text: json.dumps(json.loads(text), indent=1),  # other spacing: json.loads reads it
+    lambda text: text.replace('"x": 80.0', '"x": 8e1', 1),  # an exponent
+    lambda text: text.replace('"y": 52.0', '"y": -0', 1),  # -0: the integer 0 to json
+    lambda text: text.replace('"y": 52.0', '"y": -0.0', 1),
+    lambda text: text.replace('"x": 80.0', '"x": 080.0', 1),  # not JSON
+    lambda text: text.replace('"x": 80.0', '"x": 80.', 1),
+    lambda text: text.replace('"x": 80.0', '"x": 80.0.1', 1),
+    lambda text: text.replace('"x": 80.0', '"x": NaN', 1),
+    lambda text: text.replace('{"x": 80.0, "y": 52.0, "z": 1.5}', '{"y": 52.0, "x": 80.0, "z": 1.5}', 1),  # key order
+    lambda text: text.replace(', "z": 1.5}', '}', 1),  # no z
+    lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": "VE\\\\HICLE"', 1),  # a backslash
+    lambda text: text.replace('"left_lane_boundary": [', '"left_lane_boundary": [{"x": 1.0, "y": 2.0, "z": 3.0}], '
+                              '"left_lane_boundary": [', 1),  # a key twice
+    lambda text: text[: len(text) // 2],
+])
+def test_fast_map_decoding_gives_what_json_gives(tmp_path, monkeypatch, edit):
+    path = F.write_av2_map(tmp_path / "log_map_archive_m.json", copies=3)
+    if edit is not None:
+        path.write_text(edit(path.read_text()))
+    if edit is None:
+        assert av2._decode_map(path.read_bytes()) is not None
+    slow = _json_way(monkeypatch, path)
+    if isinstance(slow, str):  # the same error
+        with pytest.raises(ReaderError) as error:
+            _map_arrays_of(path)
+        assert str(error.value) == slow
+        return
+    for a, b in zip(_map_arrays_of(path), slow):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def test_fast_map_decoding_on_a_city_map(tmp_path, monkeypatch):
+    path = F.write_av2_city_map(tmp_path / "log_map_archive_c.json", lane_segments=120, seed=4)
+    assert av2._decode_map(path.read_bytes()) is not None  # the release's layout takes the fast way
+    for a, b in zip(_map_arrays_of(path), _json_way(monkeypatch, path)):
+        assert a.tobytes() == b.tobytes()
+    kinds = av2.read_map(path)[1]
+    assert kinds.count(PolylineType.LANE_CENTERLINE) == 120 and kinds.count(PolylineType.CROSSWALK) == 12
+    assert kinds.count(PolylineType.LANE_BOUNDARY) < 240  # shared boundaries kept once
+
+
+def test_numbers_read_as_json_reads_them():
+    for text in ("1.5,-2.25,0,0.5,-0.0,10,123456.789", "7", "0,0.0"):
+        values = av2._parse_numbers(text.encode(), text.count(",") + 1)
+        assert values.tobytes() == np.array(json.loads(f"[{text}]"), dtype=np.float64).tobytes()
+    for text in ("01", "1.", ".5", "-.5", "1.2.3", "1-2", "-", "", "1,,2", "-0", "2,-0,3"):
+        assert av2._parse_numbers(text.encode(), text.count(",") + 1) is None  # json decides
+
+
+def test_flat_geometry_matches_base():
+    from rmp.data.readers.base import PolylineIndex, resample_many
+
+    rng = np.random.default_rng(0)
+    lines = [np.cumsum(rng.normal(size=(int(n), 3)), axis=0) for n in rng.integers(1, 12, size=40)]
+    lines[3] = np.repeat(lines[3][:1], 4, axis=0)  # zero length
+    sizes = np.array([len(line) for line in lines])
+    assert av2._resample(np.concatenate(lines), sizes).tobytes() == resample_many(lines, av2.CENTERLINE_POINTS).tobytes()
+    flat = [line[:, :2] for line in lines] + [np.cumsum(rng.normal(size=(n, 2)), axis=0) for n in (128, 129, 300)]
+    polylines = av2._MapPolylines(np.concatenate(flat), np.array([len(line) for line in flat]),
+                                  rng.integers(0, 4, size=len(flat)).astype(np.int8))
+    index = PolylineIndex(flat, polylines.types.tolist())
+    for got, want in zip(av2._map_arrays(polylines), index.query(0.0, 0.0, None)):
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+    for got, want in zip(av2._map_arrays(polylines, np.array([[1.0, -2.0]]), 3.0), index.query(1.0, -2.0, 3.0)):
+        assert got.tobytes() == want.tobytes()
+
+
+# ----------------------------------------------------------------------------- inputs the plain way got wrong, map_radius
+
+
+def test_exact_duplicate_rows_are_read_once(tmp_path):
+    path = F.write_av2_scenario(tmp_path / "a", "s1")
+    table = pq.read_table(path)
+    boundary = table.column("track_id").to_pylist().index("1002")  # the pedestrian's first row
+    twice = pa.concat_tables([table.slice(0, boundary), table.slice(boundary - 1, 2), table.slice(boundary)])
+    pq.write_table(twice, path)
+    scenario, once = av2.read_scenario(path), av2.read_scenario(F.write_av2_scenario(tmp_path / "b", "s1"))
+    for name in ("states", "valid", "agent_type", "scored", "map_points"):
+        np.testing.assert_array_equal(getattr(scenario, name), getattr(once, name))
+
+
+def test_tracks_in_the_order_they_first_appear_whatever_the_file_dictionary(tmp_path):
+    path = F.write_av2_scenario(tmp_path, "s1")
+    table = pq.read_table(path)
+    ids = table.column("track_id").to_pylist()
+    dictionary = sorted(set(ids), reverse=True) + ["9999"]  # another order, and a track without rows
+    column = pa.DictionaryArray.from_arrays(pa.array([dictionary.index(v) for v in ids], pa.int32()), pa.array(dictionary))
+    pq.write_table(table.set_column(table.schema.get_field_index("track_id"), "track_id", column), path)
+    assert av2.read_scenario(path).track_ids.tolist() == list(dict.fromkeys(ids))
+
+
+def test_map_radius_keeps_the_map_near_the_focal_ego_and_scored_agents(tmp_path):
+    path = F.write_av2_crowded_scenario(tmp_path / "train")
+    whole = av2.read_scenario(path)
+    near = av2.read_scenario(path, map_radius=20.0)
+    assert 0 < len(near.map_type) < len(whole.map_type)
+    anchors = np.array([near.states[k, 49, [X, Y]] for k in {near.focal_index, near.ego_index}])  # no scored others
+
+    def meets(points, ok):
+        low, high = points[ok].min(axis=0), points[ok].max(axis=0)
+        return bool(((low <= anchors + 20.0) & (high >= anchors - 20.0)).all(axis=1).any())
+
+    assert all(meets(points, ok) for points, ok in zip(near.map_points, near.map_valid))
+    assert len(near.map_type) == sum(meets(points, ok) for points, ok in zip(whole.map_points, whole.map_valid))
+    # chosen from the history only: moving the future leaves the map as it is
+    table = pq.read_table(path)
+    future = table.column("timestep").to_numpy() >= av2.HISTORY_STEPS
+    moved = np.where(future, table.column("position_x").to_numpy() + 500.0, table.column("position_x").to_numpy())
+    pq.write_table(table.set_column(table.schema.get_field_index("position_x"), "position_x", pa.array(moved)), path)
+    np.testing.assert_array_equal(av2.read_scenario(path, map_radius=20.0).map_points, near.map_points)
+    # the plan carries it to every item; convert_dataset passes it on
+    assert av2.plan(tmp_path, "train", map_radius=20.0).items[0].map_radius == 20.0
+    summary = convert_dataset("argoverse2", tmp_path, tmp_path / "out", "train", progress=False, map_radius=20.0)
+    assert summary.count == 1
+    with pytest.raises(ValueError, match="map_radius"):
+        av2.plan(tmp_path, "train", map_radius=-1.0)

@@ -10,12 +10,17 @@ PEDESTRIAN; cyclist, motorcyclist, riderless_bicycle -> CYCLIST; static, backgro
 construction, unknown -> OTHER. Ego: track "AV"; focal: ``focal_track_id``; scored:
 ``object_category`` 2 (scored) or 3 (focal).
 
-Map (all of the scenario's local map, which AV2 already crops to the scene): lane centrelines as
+Map (all of the scenario's local map, which AV2 already crops to the scene, or with ``map_radius``
+the pieces near the focal agent, the AV and the scored agents): lane centrelines as
 the av2 API derives them (both boundaries resampled to 10 points evenly along their 3-D arc length,
 then averaged), both lane boundaries (LANE_BOUNDARY; a boundary two neighbouring lanes share is kept once),
 drivable-area outlines (ROAD_EDGE) and
 pedestrian crossings as closed polygons ``edge1 + reversed(edge2)`` (CROSSWALK). A stored
 ``centerline`` is ignored so that every map is derived the same way.
+
+Speed: a map archive written as the release writes it is decoded without a Python object per point
+(``_decode_map``), and the polylines are built for all lanes at once (``_resample``, ``_map_arrays``:
+``base.resample_many`` and ``PolylineIndex`` on lines stored back to back, bit for bit the same).
 """
 
 from __future__ import annotations
@@ -23,14 +28,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import threading
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
 from rmp.data.readers import DatasetPlan, ReaderError
-from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, PolylineIndex, closed, resample_count, resample_many, take_limit, unique_cells
-from rmp.scenario import DEFAULT_SIZE, HEADING, LENGTH, VX, VY, WIDTH, X, Y, AgentType, Scenario
+from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, MAX_POINTS_PER_POLYLINE, resample_count, take_limit, unique_cells
+from rmp.scenario import DEFAULT_SIZE, HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType, Scenario
 
 SOURCE = "argoverse2"
 TIME_STEP = 0.1
@@ -40,6 +46,8 @@ CENTERLINE_POINTS = 10
 AV_TRACK_ID = "AV"
 COLUMNS = ("observed", "track_id", "object_type", "object_category", "timestep", "position_x", "position_y",
            "heading", "velocity_x", "velocity_y", "focal_track_id", "scenario_id")
+READ_COLUMNS = COLUMNS[1:]  # "observed" must be there but is not used: the step index says it
+STRING_COLUMNS = ("track_id", "object_type", "focal_track_id", "scenario_id")  # read dictionary-encoded: fewer strings made
 SPLITS = ("train", "val", "test")
 
 AGENT_TYPES: dict[str, AgentType] = {
@@ -54,6 +62,8 @@ AGENT_TYPES: dict[str, AgentType] = {
     "construction": AgentType.OTHER,
     "unknown": AgentType.OTHER,
 }
+assert (X, Y, HEADING, VX, VY) == tuple(range(5)), "read_scenario writes the five measured features as one block"
+_SIZES = np.array([DEFAULT_SIZE[AgentType(t)] for t in range(len(AgentType))])  # [type, (length, width)] metres
 
 
 # ----------------------------------------------------------------------------- map
@@ -90,21 +100,333 @@ def _flat_points(records: list[Any], path: Path, names: list[str]) -> list[np.nd
     return [flat[end - size : end] for end, size in zip(ends, sizes)]
 
 
-def _unique_lines(lines: list[np.ndarray]) -> list[int]:
-    """Indices of ``lines`` ([P_i, D]) keeping the first of each polyline that repeats, whichever way
-    it runs (compared to the centimetre: end points, point count and coordinate sums)."""
-    if not lines:
-        return []
-    sizes = np.array([len(line) for line in lines])
-    flat = np.round(np.concatenate(lines)[:, :2], 2)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    first, last = flat[starts], flat[starts + sizes - 1]
-    swap = (first[:, 0] > last[:, 0]) | ((first[:, 0] == last[:, 0]) & (first[:, 1] > last[:, 1]))
-    low, high = np.where(swap[:, None], last, first), np.where(swap[:, None], first, last)
-    sums = np.round(np.add.reduceat(flat, starts, axis=0), 1)
-    keys = np.concatenate([low, high, sums, sizes[:, None]], axis=1) + 0.0  # + 0.0: -0.0 == 0.0
-    _, first_rows = np.unique(keys, axis=0, return_index=True)
-    return np.sort(first_rows).tolist()
+# A map archive as the release writes it (``json.dumps``: ``{"x": 1.0, "y": 2.0, "z": 3.0}`` points,
+# ", " and ": " separators) is decoded without making a Python object per point: every point list is
+# cut out of the text and all its numbers parsed by Arrow at once; ``json.loads`` reads what is left,
+# each list replaced by a placeholder string (a backslash and the list's index: the file has no
+# backslash, so none of its own strings looks like one). Any other text (other spacing or key order,
+# exponents, NaN, "-0", a stray backslash...) is left to ``json.loads`` as a whole, so both ways give
+# the same arrays and the same errors.
+_LIST_OPEN = b'[{"x": '
+_POINT = b'{"x": , "y": , "z": }'  # a point without its numbers
+_NUMBER = b"0123456789.-"
+_PLACEHOLDERS: list[bytes] = []  # '"\\k"' for k = 0, 1, ...: grown on demand (under _GROWING), shared by all maps
+_SLOTS: dict[str, int] = {}  # the string each placeholder decodes to -> k
+_SKELETONS = [b""]  # the longest run of point skeletons made so far, '{"x": , "y": , "z": }, {...}, '
+_GROWING = threading.Lock()
+
+
+@dataclasses.dataclass
+class _PointLists:
+    """The point lists of a map text: [P, 3] ``points`` of all lists, list k at ``offsets[k]`` with ``counts[k]`` points."""
+
+    points: np.ndarray
+    offsets: np.ndarray
+    counts: np.ndarray
+
+    def slot(self, value: Any) -> int | None:
+        """The index of the list that the placeholder ``value`` stands for; None for any other value."""
+        return _SLOTS.get(value) if type(value) is str else None
+
+
+def _is_digit(codes: np.ndarray) -> np.ndarray:
+    """[N] uint8 character codes -> whether each is 0-9 (uint8 arithmetic wraps the codes below "0")."""
+    return (codes - np.uint8(48)) < 10
+
+
+def _decode_map(data: bytes) -> tuple[Any, _PointLists] | None:
+    """``json.loads(data)`` with each list of points replaced by a placeholder (``_PointLists.slot``), or
+    None where the text is not written as the release writes it (then ``json.loads(data)`` decides)."""
+    if b"\\" in data:
+        return None
+    text = np.frombuffer(data, np.uint8)
+    size = len(text)
+    brackets = np.flatnonzero(text == ord("["))
+    brackets = brackets[(brackets >= 2) & (brackets + len(_LIST_OPEN) < size)]
+    window = text[brackets[:, None] + np.arange(len(_LIST_OPEN))]
+    opens = brackets[(window == np.frombuffer(_LIST_OPEN, np.uint8)).all(axis=1)]  # [K] the "[" of each list
+    if len(opens) == 0 or not ((text[opens - 2] == ord(":")) & (text[opens - 1] == ord(" "))).all():
+        return None  # no lists, or one that is not an object's value (": [")
+    closing = np.flatnonzero(text == ord("]"))
+    closing = closing[text[closing - 1] == ord("}")]
+    pick = np.searchsorted(closing, opens)
+    if pick[-1] >= len(closing):
+        return None
+    closes = closing[pick]  # [K] the "]" of each list: the first "}]" after its "["
+    if not (closes[:-1] < opens[1:]).all():
+        return None
+    view = memoryview(data)
+    bodies = b", ".join([view[start + 1 : stop] for start, stop in zip(opens.tolist(), closes.tolist())])  # "{...}, {...}"
+    skeleton = bodies.translate(None, _NUMBER)
+    count = (len(skeleton) + 2) // (len(_POINT) + 2)  # points
+    if skeleton != _skeleton(count):
+        return None  # other spacing or keys, or e / E / + / NaN in a number
+    numbers = bodies.translate(None, b'{}"xyz: ')  # "x,y,z,x,y,z,..."
+    points = _parse_numbers(numbers, 3 * count)
+    if points is None:
+        return None
+    braces = np.flatnonzero(text == ord("{"))
+    counts = np.searchsorted(braces, closes) - np.searchsorted(braces, opens)  # [K] points per list
+    offsets = np.cumsum(counts) - counts
+    if len(_PLACEHOLDERS) < len(opens):
+        with _GROWING:
+            for k in range(len(_PLACEHOLDERS), len(opens)):
+                _SLOTS["\\%d" % k] = k
+                _PLACEHOLDERS.append(b'"\\\\%d"' % k)
+    pieces = [b""] * (2 * len(opens) + 1)
+    pieces[1::2] = _PLACEHOLDERS[: len(opens)]
+    pieces[0::2] = [view[start:stop] for start, stop in zip([0] + (closes + 1).tolist(), opens.tolist() + [size])]
+    try:
+        payload = json.loads(b"".join(pieces))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return payload, _PointLists(points.reshape(count, 3), offsets, counts)
+
+
+def _skeleton(count: int) -> memoryview:
+    """``count`` points without their numbers, as ``json.dumps`` joins them: '{"x": , "y": , "z": }, {...'."""
+    width = len(_POINT) + 2
+    if len(_SKELETONS[0]) < count * width:
+        with _GROWING:
+            if len(_SKELETONS[0]) < count * width:
+                _SKELETONS[0] = (_POINT + b", ") * max(count, 2 * len(_SKELETONS[0]) // width)
+    return memoryview(_SKELETONS[0])[: count * width - 2]
+
+
+def _parse_numbers(numbers: bytes, count: int) -> np.ndarray | None:
+    """``count`` numbers "1.5,-2,0.25,..." (digits, "." and "-" only) -> [count] float64, as json reads
+    them; None unless every one is a number as JSON writes it and Arrow reads it as json does. Arrow
+    rejects an empty number, "-", "1-2", "1.2.3"; this rejects what Arrow would read but json not
+    ("1.", ".5", "-.5", "01") and "-0" (the integer 0 to json, -0.0 to Arrow)."""
+    import pyarrow as pa
+
+    codes = np.frombuffer(b"," + numbers + b",", np.uint8)  # a comma either side: every number between two
+    before, here, after = codes[:-2], codes[1:-1], codes[2:]
+    digit_before, digit_after = _is_digit(before), _is_digit(after)
+    first = (before == ord(",")) | (before == ord("-"))  # here: a number's first digit (or its "-")
+    bad = (here == ord(".")) & ~(digit_before & digit_after)  # "1.", ".5", "-.5"
+    bad |= (here == ord("0")) & first & (digit_after | ((before == ord("-")) & (after == ord(","))))  # "01", "-0"
+    if bad.any():
+        return None
+    commas = np.flatnonzero(here == ord(","))
+    if len(commas) != count - 1:
+        return None
+    offsets = np.empty(count + 1, dtype=np.int32)  # the numbers back to back, commas dropped
+    offsets[0], offsets[1:-1], offsets[-1] = 0, commas - np.arange(count - 1), len(numbers) - (count - 1)
+    strings = pa.StringArray.from_buffers(count, pa.py_buffer(offsets), pa.py_buffer(numbers.translate(None, b",")))
+    try:
+        values = strings.cast(pa.float64()).to_numpy()
+    except pa.ArrowInvalid:
+        return None
+    return values if np.isfinite(values).all() else None
+
+
+def _ranges(starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Indices ``starts[i] .. starts[i] + sizes[i] - 1`` for every i, concatenated."""
+    ends = sizes.cumsum()
+    return np.arange(ends[-1] if len(ends) else 0) + (starts - ends + sizes).repeat(sizes)
+
+
+def _gather(values: list[Any], lists: _PointLists | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """[P, 3] points back to back and [V] sizes of ``values`` when every one is a placeholder of ``lists``; else None."""
+    if lists is None:
+        return None
+    try:
+        slots = list(map(_SLOTS.get, values))
+    except TypeError:  # a list or an object: not a placeholder
+        return None
+    if None in slots:
+        return None
+    taken = np.array(slots, dtype=np.int64)
+    counts = lists.counts[taken]
+    return lists.points[_ranges(lists.offsets[taken], counts)], counts
+
+
+def _convert(values: list[Any], names: Any, path: Path, lists: _PointLists | None, together: bool) -> list[np.ndarray]:
+    """Each value (a list of {x, y, z}, or a placeholder of ``lists``) -> [P_i, 3]; ``names(i)`` names value i
+    in errors, the first bad one raising (``together``: converted in one pass as ``_flat_points`` does)."""
+    if lists is None and together:
+        return _flat_points(values, path, [names(i) for i in range(len(values))])
+    arrays = []
+    for i, value in enumerate(values):
+        slot = None if lists is None else lists.slot(value)
+        if slot is None:
+            arrays.append(_points(value, path, names(i)))
+        else:
+            arrays.append(lists.points[lists.offsets[slot] :][: lists.counts[slot]])
+    return arrays
+
+
+_FRACTION = np.linspace(0.0, 1.0, CENTERLINE_POINTS)  # where base.resample_many puts its targets
+
+
+def _resample(flat: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """``base.resample_many(lines, CENTERLINE_POINTS)`` of the lines ``flat`` [P, D] holds back to back
+    (``sizes`` [L]): [L, 10, D], the same arithmetic on the same concatenation (bit for bit), without a
+    Python pass per line."""
+    ends = sizes.cumsum()
+    starts = ends - sizes
+    step = flat[1:] - flat[:-1]
+    seg = np.empty(len(flat))
+    seg[0] = 0.0
+    seg[1:] = np.sqrt(np.add.reduce(step * step, axis=1))  # np.linalg.norm(step, axis=1)
+    seg[starts] = 0.0  # no segment across two lines
+    arc = seg.cumsum()
+    arc -= arc[starts].repeat(sizes)  # arc length from each line's start
+    total = arc[ends - 1]
+    offset = np.empty(len(sizes))
+    offset[0] = 0.0
+    offset[1:] = (total + 1.0).cumsum()[:-1]  # keeps the global key increasing
+    key = arc + offset.repeat(sizes)
+    target = offset[:, None] + total[:, None] * _FRACTION[None]  # [L, 10]
+    low = key.searchsorted(target, side="right") - 1
+    first, last = starts[:, None], (ends - 1)[:, None]
+    low = np.minimum(np.maximum(low, first), np.maximum(last - 1, first))
+    high = np.minimum(low + 1, last)
+    base = key[low]
+    span = key[high] - base
+    positive = span > 0
+    weight = np.where(positive, (target - base) / np.where(positive, span, 1.0), 0.0)
+    weight = np.minimum(np.maximum(weight, 0.0), 1.0)
+    start = flat[low]
+    return start + weight[..., None] * (flat[high] - start)
+
+
+def _unique_lines(flat: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Indices of the lines ``flat`` [P, D] holds back to back (``sizes`` [L]) keeping the first of each
+    polyline that repeats, whichever way it runs (compared to the centimetre: end points, point count and
+    coordinate sums)."""
+    if len(sizes) == 0:
+        return np.zeros(0, dtype=np.int64)
+    flat = flat[:, :2].round(2)
+    ends = sizes.cumsum()
+    starts = ends - sizes
+    keys = np.empty((len(sizes), 7))  # [L, (low end, high end, sums, size)]
+    first, last = flat[starts], flat[ends - 1]
+    swap = ((first[:, 0] > last[:, 0]) | ((first[:, 0] == last[:, 0]) & (first[:, 1] > last[:, 1])))[:, None]
+    keys[:, 0:2] = np.where(swap, last, first)
+    keys[:, 2:4] = np.where(swap, first, last)
+    keys[:, 4:6] = np.add.reduceat(flat, starts, axis=0).round(1)
+    keys[:, 6] = sizes
+    keys += 0.0  # -0.0 == 0.0
+    # the first rows of np.unique(keys, axis=0, return_index=True): a stable sort keeps each group's first row first
+    order = np.lexsort(keys.T)
+    ranked = keys[order]
+    new = np.empty(len(order), dtype=bool)
+    new[0] = True
+    new[1:] = (ranked[1:] != ranked[:-1]).any(axis=1)
+    return np.sort(order[new])
+
+
+def _polygons(xy: np.ndarray, area_sizes: np.ndarray, edge_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drivable areas then crossings, their points back to back in ``xy`` [P, 2] (each area's boundary, then
+    edge1, edge2 of each crossing; ``area_sizes`` [A], ``edge_sizes`` [2C]), as ``base.closed`` polylines:
+    an area's boundary, a crossing's edge1 + reversed(edge2), the first point repeated at the end where
+    there are more than two points and the ends are not ``np.allclose``. Returns [R] indices into ``xy``
+    and [A + C] sizes."""
+    sizes = np.concatenate([area_sizes, edge_sizes[0::2] + edge_sizes[1::2]])
+    order = np.arange(len(xy))
+    if len(edge_sizes):
+        edge_ends = edge_sizes.cumsum() + area_sizes.sum()
+        reverse = (np.arange(len(edge_sizes)) % 2 == 1).repeat(edge_sizes)  # every edge2, reversed in place
+        edges = order[len(order) - len(reverse) :]
+        edges[reverse] = ((2 * edge_ends - edge_sizes - 1).repeat(edge_sizes) - edges)[reverse]
+    if len(sizes) == 0:
+        return order, sizes
+    ends = sizes.cumsum()
+    first, last = xy[order[ends - sizes]], xy[order[ends - 1]]
+    again = (sizes > 2) & ~(np.abs(first - last) <= 1e-08 + 1e-05 * np.abs(last)).all(axis=1)
+    if again.any():
+        order = np.insert(order, ends[again], order[(ends - sizes)[again]])  # the first point again after the last
+    return order, sizes + again
+
+
+@dataclasses.dataclass
+class _MapPolylines:
+    """One map's polylines back to back: ``points`` [P, 2] metres (city frame), ``sizes`` [L] points per
+    polyline, ``types`` [L] ``PolylineType``."""
+
+    points: np.ndarray
+    sizes: np.ndarray
+    types: np.ndarray
+
+    def lines(self) -> list[np.ndarray]:
+        return np.split(self.points, self.sizes.cumsum()[:-1]) if len(self.sizes) else []
+
+
+def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
+    """The polylines of one ``log_map_archive_*.json``: lane centrelines, lane boundaries (each kept once:
+    neighbouring lanes share one, often in reverse order), drivable-area outlines, crossings."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReaderError(f"{path}: map file not found")
+    data = path.read_bytes()
+    decoded = _decode_map(data)
+    if decoded is None:
+        try:
+            payload, lists = json.loads(data), None
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ReaderError(f"{path}: not valid map JSON: {error}") from error
+    else:
+        payload, lists = decoded
+    if not isinstance(payload, dict) or not isinstance(payload.get("lane_segments"), dict):
+        raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
+    lanes = payload["lane_segments"]
+    for key, lane in lanes.items():
+        if not isinstance(lane, dict):
+            raise ReaderError(f"{path}: lane_segments[{key}] is not an object")
+    values = [lane.get(side) for lane in lanes.values() for side in _SIDES]  # left, right, left, right...
+    bound_count = len(values)
+    areas = payload.get("drivable_areas") or {}
+    crossings = payload.get("pedestrian_crossings") or {}
+    try:
+        values += [area.get("area_boundary") for _, area in areas.items()]
+        values += [edge for _, crossing in crossings.items() for edge in (crossing.get("edge1"), crossing.get("edge2"))]
+    except AttributeError:  # not objects: raise what comes first in the order lanes, areas, crossings
+        _map_values(payload, lanes, path, lists)
+        raise
+    area_count = len(areas)
+    gathered = _gather(values, lists)
+    points, sizes = gathered if gathered is not None else _map_values(payload, lanes, path, lists)  # [P, 3], [V]
+    bound_points = int(sizes[:bound_count].sum())
+    bounds, bound_sizes = points[:bound_points], sizes[:bound_count]
+    order, polygon_sizes = _polygons(points[bound_points:, :2], sizes[bound_count : bound_count + area_count],
+                                     sizes[bound_count + area_count :])
+    lane_count = bound_count // 2
+    if lane_count:
+        resampled = _resample(bounds, bound_sizes)  # [2L, 10, 3]: left, right, left, right...
+        centers = (resampled[0::2] + resampled[1::2]) / 2.0
+        kept = _unique_lines(bounds, bound_sizes)
+        ends = bound_sizes.cumsum()
+        rows = np.concatenate([_ranges(ends[kept] - bound_sizes[kept], bound_sizes[kept]), bound_points + order])
+        xy = np.concatenate([centers[:, :, :2].reshape(-1, 2), points[rows, :2]])
+        sizes = np.concatenate([np.full(lane_count, CENTERLINE_POINTS), bound_sizes[kept], polygon_sizes])
+    else:
+        kept, xy, sizes = np.zeros(0, dtype=np.int64), points[bound_points + order, :2], polygon_sizes
+    types = np.repeat(_KINDS, [lane_count, len(kept), area_count, len(polygon_sizes) - area_count])
+    return _MapPolylines(xy, sizes, types)
+
+
+_SIDES = ("left_lane_boundary", "right_lane_boundary")
+_KINDS = np.array([LANE, BOUNDARY, EDGE, CROSSWALK], dtype=np.int8)
+
+
+def _map_values(payload: dict[str, Any], lanes: dict[str, Any], path: Path,
+                lists: _PointLists | None) -> tuple[np.ndarray, np.ndarray]:
+    """The point lists of a map one by one, as they always were read: every lane boundary (left, right,
+    left...) in one pass, then each drivable area, then each crossing's edge1 and edge2, the first bad one
+    raising. Returns [P, 3] points back to back and [V] sizes."""
+    keys = list(lanes)
+    arrays = _convert([lane.get(side) for lane in lanes.values() for side in _SIDES],
+                      lambda i: f"lane_segments[{keys[i // 2]}].{_SIDES[i % 2]}", path, lists, together=True)
+    for key, area in (payload.get("drivable_areas") or {}).items():
+        arrays += _convert([area.get("area_boundary")], lambda i: f"drivable_areas[{key}]", path, lists, together=False)
+    for key, crossing in (payload.get("pedestrian_crossings") or {}).items():
+        for edge in ("edge1", "edge2"):
+            arrays += _convert([crossing.get(edge)], lambda i: f"pedestrian_crossings[{key}].{edge}", path, lists,
+                               together=False)
+    sizes = np.array([len(a) for a in arrays], dtype=np.int64)
+    return (np.concatenate(arrays) if arrays else np.zeros((0, 3))), sizes
 
 
 def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
@@ -113,38 +435,45 @@ def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
     Neighbouring lanes share a boundary (one lane's left is the other's right, often in reverse
     order): each boundary is kept once.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ReaderError(f"{path}: map file not found")
-    try:
-        payload = json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ReaderError(f"{path}: not valid map JSON: {error}") from error
-    if not isinstance(payload, dict) or not isinstance(payload.get("lane_segments"), dict):
-        raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
-    records, names = [], []
-    for key, lane in payload["lane_segments"].items():
-        if not isinstance(lane, dict):
-            raise ReaderError(f"{path}: lane_segments[{key}] is not an object")
-        for side in ("left_lane_boundary", "right_lane_boundary"):
-            records.append(lane.get(side))
-            names.append(f"lane_segments[{key}].{side}")
-    bounds = _flat_points(records, path, names)
-    resampled = resample_many(bounds, CENTERLINE_POINTS)  # [2L, 10, 3]: left, right, left, right...
-    centers = (resampled[0::2] + resampled[1::2]) / 2.0
-    lines: list[np.ndarray] = [c[:, :2] for c in centers]
-    types: list[int] = [LANE] * len(centers)
-    lines += [bounds[k][:, :2] for k in _unique_lines(bounds)]
-    types += [BOUNDARY] * (len(lines) - len(types))
-    for key, area in (payload.get("drivable_areas") or {}).items():
-        lines.append(closed(_points(area.get("area_boundary"), path, f"drivable_areas[{key}]")[:, :2]))
-        types.append(EDGE)
-    for key, crossing in (payload.get("pedestrian_crossings") or {}).items():
-        edge1 = _points(crossing.get("edge1"), path, f"pedestrian_crossings[{key}].edge1")[:, :2]
-        edge2 = _points(crossing.get("edge2"), path, f"pedestrian_crossings[{key}].edge2")[:, :2]
-        lines.append(closed(np.concatenate([edge1, edge2[::-1]])))
-        types.append(CROSSWALK)
-    return lines, types
+    polylines = _read_map_polylines(path)
+    return polylines.lines(), polylines.types.tolist()
+
+
+def _map_arrays(polylines: _MapPolylines, anchors: np.ndarray | None = None, radius: float | None = None,
+                max_points: int = MAX_POINTS_PER_POLYLINE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``PolylineIndex(lines, types).query`` around every [A, 2] ``anchors`` point at once: polylines cut
+    into pieces of at most ``max_points`` sharing their end points, those whose bounding box meets the
+    square of half-side ``radius`` metres around an anchor (all if ``radius`` is None). Returns
+    ``map_points`` [S, W, 2] float32, ``map_valid`` [S, W], ``map_type`` [S] int8."""
+    sizes, types = polylines.sizes, polylines.types
+    ends = sizes.cumsum()
+    begin, length = ends - sizes, sizes
+    if len(sizes) and sizes.max() > max_points:  # cut: pieces start every max_points - 1 points
+        step = max_points - 1
+        pieces = np.where(sizes <= max_points, 1, (sizes - 2) // step + 1)  # [L] len(range(0, size - 1, step))
+        line = np.arange(len(sizes)).repeat(pieces)  # [S] source polyline of each piece
+        index = np.arange(len(line)) - (pieces.cumsum() - pieces).repeat(pieces)  # piece index within its polyline
+        begin = begin[line] + step * index
+        length = np.minimum(max_points, sizes[line] - step * index)
+        types = types[line]
+    if radius is not None:
+        xy = polylines.points[_ranges(begin, length)]
+        cut = length.cumsum() - length
+        if len(cut):
+            low = np.stack([np.minimum.reduceat(xy[:, 0], cut), np.minimum.reduceat(xy[:, 1], cut)], axis=1)
+            high = np.stack([np.maximum.reduceat(xy[:, 0], cut), np.maximum.reduceat(xy[:, 1], cut)], axis=1)
+            anchors = np.asarray(anchors, dtype=np.float64).reshape(-1, 2)
+            near = (low[:, None] <= anchors[None] + radius) & (high[:, None] >= anchors[None] - radius)  # [S, A, 2]
+            hit = near.all(axis=2).any(axis=1)
+            begin, length, types = begin[hit], length[hit], types[hit]
+    width = int(length.max()) if len(length) else 1
+    map_points = np.zeros((len(length), width, 2), dtype=np.float32)
+    map_valid = np.zeros((len(length), width), dtype=bool)
+    if len(length):
+        cells = _ranges(np.arange(len(length)) * width, length)  # [row * width + column] of every point
+        map_points.reshape(-1, 2)[cells] = polylines.points[_ranges(begin, length)]
+        map_valid.reshape(-1)[cells] = True
+    return map_points, map_valid, types.astype(np.int8)
 
 
 # ----------------------------------------------------------------------------- scenarios
@@ -157,13 +486,46 @@ def _read_parquet(path: Path):
     if not path.is_file():
         raise ReaderError(f"{path}: scenario parquet not found")
     try:  # ParquetFile.read on one thread: twice as fast as read_table for these small files
-        table = pq.ParquetFile(path).read(columns=list(COLUMNS), use_threads=False)
+        file = pq.ParquetFile(path, read_dictionary=STRING_COLUMNS)
+        complete = set(COLUMNS) <= set(file.schema_arrow.names)
+        table = file.read(columns=list(READ_COLUMNS if complete else COLUMNS), use_threads=False)
     except (pa.ArrowInvalid, OSError, KeyError) as error:
         raise ReaderError(f"{path}: not a readable Argoverse 2 scenario parquet: {str(error).splitlines()[0]}") from error
-    missing = [name for name in COLUMNS if name not in table.column_names]
-    if missing:
+    if not complete:
+        missing = [name for name in COLUMNS if name not in table.column_names]
         raise ReaderError(f"{path}: not a readable Argoverse 2 scenario parquet: no column {', '.join(missing)}")
     return table
+
+
+def _first_seen(array: Any) -> tuple[list[Any], np.ndarray]:
+    """A column's distinct values in the order they first appear (as ``dictionary_encode`` gives them) and
+    [R] each row's index into them; the column may come dictionary-encoded from the file, in any order."""
+    import pyarrow as pa
+
+    if not pa.types.is_dictionary(array.type):
+        array = array.dictionary_encode()
+    codes = array.indices.to_numpy(zero_copy_only=False)
+    dictionary = array.dictionary.to_pylist()
+    first = np.full(len(dictionary), len(codes))
+    first[codes[::-1]] = np.arange(len(codes) - 1, -1, -1)  # the last write wins: each value's first row
+    if (first[1:] > first[:-1]).all() and first[-1] < len(codes) and len(set(dictionary)) == len(dictionary):
+        return dictionary, codes  # the file's dictionary is the one dictionary_encode makes
+    used = np.flatnonzero(first < len(codes))
+    used = used[np.argsort(first[used])]
+    values = [dictionary[k] for k in used]
+    if len(set(values)) < len(values):  # a file's dictionary holding a value twice
+        return _first_seen(array.dictionary_decode())
+    remap = np.zeros(len(first), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return values, remap[codes]
+
+
+def _current_positions(states: np.ndarray, valid: np.ndarray, agents: np.ndarray) -> np.ndarray:
+    """[A, 2] position of each of ``agents`` at its last valid history step (agents without one left out)."""
+    history = valid[agents, :HISTORY_STEPS]
+    seen = history.any(axis=1)
+    last = HISTORY_STEPS - 1 - np.argmax(history[:, ::-1], axis=1)
+    return states[agents[seen], last[seen]][:, [X, Y]].astype(np.float64)
 
 
 def read_scenario(
@@ -172,18 +534,25 @@ def read_scenario(
     *,
     test: bool | None = None,
     with_map: bool = True,
+    map_radius: float | None = None,
 ) -> Scenario:
     """Read one ``scenario_<id>.parquet`` (and its map JSON beside it) into a ``Scenario`` in the city frame.
 
     ``path`` may also be the scenario folder. ``test`` None infers it: no row after step 49.
+    ``map_radius`` (metres, None: the whole local map) keeps the map pieces whose bounding box meets the
+    square of that half-side around the current position (last history step) of the focal agent, the AV
+    or a scored agent.
     """
+    import pyarrow as pa
+
     path = Path(path)
     if path.is_dir():
         path = path / f"scenario_{path.name}.parquet"
     table = _read_parquet(path)
     if table.num_rows == 0:
         raise ReaderError(f"{path}: no rows")
-    col = {name: table.column(name) for name in COLUMNS}
+    batch = table.combine_chunks().to_batches()[0]  # one chunk per column, whatever the row groups
+    col = dict(zip(batch.schema.names, batch.columns))
     for name in ("track_id", "object_type", "timestep", "object_category"):
         if col[name].null_count:
             row = int(np.flatnonzero(col[name].is_null().to_numpy(zero_copy_only=False))[0])
@@ -195,42 +564,45 @@ def read_scenario(
         raise ReaderError(f"{path}: row {row}: timestep {step[row]} outside 0..{total - 1}")
     if test is None:
         test = bool(step.max() < HISTORY_STEPS)
-    values = np.stack([col[name].to_numpy(zero_copy_only=False).astype(np.float64)
-                       for name in ("position_x", "position_y", "heading", "velocity_x", "velocity_y")], axis=1)
-    bad = ~np.isfinite(values).all(axis=1)
-    if bad.any():
+    values = np.empty((len(step), 5))  # [R, (x, y, heading, vx, vy)]
+    for k, name in enumerate(("position_x", "position_y", "heading", "velocity_x", "velocity_y")):
+        values[:, k] = col[name].to_numpy(zero_copy_only=False)
+    if not np.isfinite(values).all():
+        bad = ~np.isfinite(values).all(axis=1)
         row = int(np.flatnonzero(bad)[0])
         raise ReaderError(f"{path}: row {row}: NaN or missing position/heading/velocity ({int(bad.sum())} rows)")
 
-    tracks = col["track_id"].combine_chunks().dictionary_encode()
-    codes = tracks.indices.to_numpy(zero_copy_only=False).astype(np.int64)
-    track_ids = np.asarray(tracks.dictionary.to_pylist(), dtype=str)
+    tracks, codes = _first_seen(col["track_id"])
+    track_ids = np.asarray(tracks, dtype=str)
     n = len(track_ids)
-    states = np.zeros((n, total, 7), dtype=np.float64)
-    valid = np.zeros((n, total), dtype=bool)
     keep = unique_cells(codes, step, values, str(path), track_ids, lambda row: f"row {row}")
-    codes, step, values = codes[keep], step[keep], values[keep]
-    for feature, k in ((X, 0), (Y, 1), (HEADING, 2), (VX, 3), (VY, 4)):
-        states[codes, step, feature] = values[:, k]
-    valid[codes, step] = True
-
-    kinds = col["object_type"].combine_chunks().dictionary_encode()
-    names = kinds.dictionary.to_pylist()
+    names, kind_codes = _first_seen(col["object_type"])
     unknown = [name for name in names if name not in AGENT_TYPES]
     if unknown:
         raise ReaderError(f"{path}: unknown object_type {unknown[0]!r}; expected one of {sorted(AGENT_TYPES)}")
-    per_row = np.array([int(AGENT_TYPES[name]) for name in names], dtype=np.int8)[kinds.indices.to_numpy(zero_copy_only=False)]
+    per_row = np.array([int(AGENT_TYPES[name]) for name in names], dtype=np.int8)[kind_codes]
+    category = np.zeros(n, dtype=np.int64)
+    np.maximum.at(category, codes, col["object_category"].to_numpy().astype(np.int64))
+    if not keep.all():
+        codes, step, values, per_row = codes[keep], step[keep], values[keep], per_row[keep]
+
+    # float32 cells written once: the same rounding as building float64 and casting
+    states = np.zeros((n, total, NUM_FEATURES), dtype=np.float32)
+    valid = np.zeros((n, total), dtype=bool)
+    cell = codes * total + step
+    states.reshape(n * total, NUM_FEATURES)[cell, X : VY + 1] = values  # X, Y, HEADING, VX, VY are features 0-4
+    valid.reshape(-1)[cell] = True
     agent_type = np.full(n, int(AgentType.OTHER), dtype=np.int8)
     latest_first = np.argsort(step, kind="stable")[::-1]
     agent_type[codes[latest_first]] = per_row[latest_first]  # one type per track: its earliest row's, never a future row's
-    category = np.zeros(n, dtype=np.int64)
-    np.maximum.at(category, codes, col["object_category"].to_numpy().astype(np.int64))
-    sizes = np.array([DEFAULT_SIZE[AgentType(t)] for t in range(len(AgentType))])
-    states[..., LENGTH] = sizes[agent_type, 0][:, None]
-    states[..., WIDTH] = sizes[agent_type, 1][:, None]
-    states[~valid] = 0.0
+    states[..., LENGTH] = np.where(valid, _SIZES[agent_type, 0][:, None], 0.0)
+    states[..., WIDTH] = np.where(valid, _SIZES[agent_type, 1][:, None], 0.0)
 
-    focal_ids = col["focal_track_id"].unique().to_pylist()
+    focal_column = col["focal_track_id"]
+    if pa.types.is_dictionary(focal_column.type) and len(focal_column.dictionary) == 1 and not focal_column.null_count:
+        focal_ids = focal_column.dictionary.to_pylist()  # one value in every row
+    else:
+        focal_ids = focal_column.unique().to_pylist()
     if len(focal_ids) != 1 or focal_ids[0] is None:
         raise ReaderError(f"{path}: focal_track_id holds {focal_ids[:3]}, expected one track id")
     where = {tid: k for k, tid in enumerate(track_ids)}
@@ -238,23 +610,26 @@ def read_scenario(
         raise ReaderError(f"{path}: no focal agent: focal_track_id {focal_ids[0]!r} has no rows")
     focal = where[focal_ids[0]]
     ego = where.get(AV_TRACK_ID, focal)
-    scenario_ids = col["scenario_id"].unique().to_pylist()
-    scenario_id = str(scenario_ids[0]) if scenario_ids and scenario_ids[0] else path.stem.removeprefix("scenario_")
+    first_id = col["scenario_id"][0].as_py()  # the first of its unique values
+    scenario_id = str(first_id) if first_id else path.stem.removeprefix("scenario_")
 
     if with_map:
         map_file = Path(map_path) if map_path is not None else path.parent / f"log_map_archive_{scenario_id}.json"
         if not map_file.is_file() and map_path is None:
             found = sorted(path.parent.glob("log_map_archive_*.json"))
             map_file = found[0] if found else map_file
-        lines, types = read_map(map_file)
-        map_points, map_valid, map_type = PolylineIndex(lines, types).query(0.0, 0.0, None)
+        anchors = None
+        if map_radius is not None:
+            agents = np.unique(np.concatenate([[focal, ego], np.flatnonzero(category >= 2)]))
+            anchors = _current_positions(states, valid, agents)
+        map_points, map_valid, map_type = _map_arrays(_read_map_polylines(map_file), anchors, map_radius)
     else:
         map_points, map_valid, map_type = np.zeros((0, 1, 2), np.float32), np.zeros((0, 1), bool), np.zeros(0, np.int8)
 
     return Scenario(
         scenario_id=scenario_id,
         source=SOURCE,
-        states=states.astype(np.float32),
+        states=states,
         valid=valid,
         agent_type=agent_type,
         track_ids=track_ids,
@@ -280,6 +655,7 @@ class ScenarioItem:
 
     path: str
     test: bool
+    map_radius: float | None = None
 
     def __str__(self) -> str:
         return self.path
@@ -287,19 +663,25 @@ class ScenarioItem:
 
 def convert_item(item: ScenarioItem) -> Iterator[Scenario]:
     """``write_cache`` convert function: one parquet -> one scenario."""
-    yield read_scenario(item.path, test=item.test)
+    yield read_scenario(item.path, test=item.test, map_radius=item.map_radius)
 
 
-def plan(in_dir: Path, split: str, limit: int | None = None, **_: Any) -> DatasetPlan:
-    """Work items of ``<in_dir>/<split>/<id>/scenario_<id>.parquet`` (or ``in_dir`` being the split folder)."""
+def plan(in_dir: Path, split: str, limit: int | None = None, map_radius: float | None = None, **_: Any) -> DatasetPlan:
+    """Work items of ``<in_dir>/<split>/<id>/scenario_<id>.parquet`` (or ``in_dir`` being the split folder).
+
+    ``map_radius`` (metres; None keeps the whole local map): see ``read_scenario``.
+    """
     if split not in SPLITS:
         raise ReaderError(f"unknown Argoverse 2 split {split!r}; expected one of {list(SPLITS)}")
+    if map_radius is not None and not float(map_radius) > 0.0:
+        raise ValueError(f"map_radius must be a positive number of metres or None, got {map_radius!r}")
     in_dir = Path(in_dir)
     folder = in_dir / split if (in_dir / split).is_dir() else in_dir
     scenario_dirs = sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
     if not scenario_dirs:
         raise ReaderError(f"{folder}: no scenario folders")
     paths = [d / f"scenario_{d.name}.parquet" for d in scenario_dirs]
-    items = [ScenarioItem(str(p), split == "test") for p in take_limit(paths, limit)]
+    radius = None if map_radius is None else float(map_radius)
+    items = [ScenarioItem(str(p), split == "test", radius) for p in take_limit(paths, limit)]
     return DatasetPlan(SOURCE, split, items, convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS, items_per_shard=512,
                        extra={"ego": "recording vehicle (track AV)"})
