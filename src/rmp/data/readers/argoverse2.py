@@ -158,8 +158,8 @@ def _decode_map(data: bytes) -> tuple[Any, _PointLists] | None:
     view = memoryview(data)
     bodies = b", ".join([view[start + 1 : stop] for start, stop in zip(opens.tolist(), closes.tolist())])  # "{...}, {...}"
     skeleton = bodies.translate(None, _NUMBER)
-    count = (len(skeleton) + 2) // (len(_POINT) + 2)  # points
-    if skeleton != _skeleton(count):
+    count, rest = divmod(len(skeleton) + 2, len(_POINT) + 2)  # points
+    if rest or not _skeletons(count).startswith(skeleton):
         return None  # other spacing or keys, or e / E / + / NaN in a number
     numbers = bodies.translate(None, b'{}"xyz: ')  # "x,y,z,x,y,z,..."
     points = _parse_numbers(numbers, 3 * count)
@@ -183,14 +183,13 @@ def _decode_map(data: bytes) -> tuple[Any, _PointLists] | None:
     return payload, _PointLists(points.reshape(count, 3), offsets, counts)
 
 
-def _skeleton(count: int) -> memoryview:
-    """``count`` points without their numbers, as ``json.dumps`` joins them: '{"x": , "y": , "z": }, {...'."""
-    width = len(_POINT) + 2
-    if len(_SKELETONS[0]) < count * width:
+def _skeletons(count: int) -> bytes:
+    """At least ``count`` points without their numbers, as ``json.dumps`` joins them: '{"x": , "y": , "z": }, {...'."""
+    if len(_SKELETONS[0]) < count * (len(_POINT) + 2):
         with _GROWING:
-            if len(_SKELETONS[0]) < count * width:
-                _SKELETONS[0] = (_POINT + b", ") * max(count, 2 * len(_SKELETONS[0]) // width)
-    return memoryview(_SKELETONS[0])[: count * width - 2]
+            if len(_SKELETONS[0]) < count * (len(_POINT) + 2):
+                _SKELETONS[0] = (_POINT + b", ") * max(count, 2 * len(_SKELETONS[0]) // (len(_POINT) + 2))
+    return _SKELETONS[0]
 
 
 def _parse_numbers(numbers: bytes, count: int) -> np.ndarray | None:
@@ -485,8 +484,8 @@ def _read_parquet(path: Path):
 
     if not path.is_file():
         raise ReaderError(f"{path}: scenario parquet not found")
-    try:  # ParquetFile.read on one thread: twice as fast as read_table for these small files
-        file = pq.ParquetFile(path, read_dictionary=STRING_COLUMNS)
+    try:  # ParquetFile.read on one thread, from the bytes in memory: faster than read_table for these small files
+        file = pq.ParquetFile(pa.BufferReader(path.read_bytes()), read_dictionary=STRING_COLUMNS, pre_buffer=False)
         complete = set(COLUMNS) <= set(file.schema_arrow.names)
         table = file.read(columns=list(READ_COLUMNS if complete else COLUMNS), use_threads=False)
     except (pa.ArrowInvalid, OSError, KeyError) as error:
