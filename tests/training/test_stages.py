@@ -84,11 +84,13 @@ def test_init_decoder_copies_everything(pretrained, synthetic_root, tmp_path):
 
 
 def test_resume_continues_the_same_run(synthetic_root, tmp_path):
-    straight = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "a", "trainer.max_epochs=2")))
-    fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=1")))
+    # in fp32: two bf16-mixed runs that agree to 1e-7 in fp32 weights may round apart by a few 1e-6
+    fp32 = "trainer.precision=32-true"
+    straight = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "a", "trainer.max_epochs=2", fp32)))
+    fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=1", fp32)))
     with pytest.raises(FileExistsError, match="--resume"):
-        fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=2")))
-    resumed = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=2")), resume=True)
+        fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=2", fp32)))
+    resumed = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "b", "trainer.max_epochs=2", fp32)), resume=True)
     assert resumed["steps"] == straight["steps"] and resumed["epochs"] == 2
     a = read_checkpoint(straight["last"])["state_dict"]
     b = read_checkpoint(resumed["last"])["state_dict"]
