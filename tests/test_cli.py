@@ -31,3 +31,19 @@ def test_help_lists_commands(capsys):
     out = capsys.readouterr().out
     for command in ("data", "pretrain", "finetune", "evaluate", "demo", "plot", "label-occlusion"):
         assert command in out
+
+
+def test_threads_option_is_checked_and_applied(tmp_path, capsys, monkeypatch):
+    import pytest
+    import torch
+
+    for command in ("evaluate", "predict"):
+        extra = ["--out", str(tmp_path / "p.npz")] if command == "predict" else []
+        with pytest.raises(SystemExit) as error:
+            main([command, str(tmp_path / "x.ckpt"), "--data", str(tmp_path), "--threads", "0"] + extra)
+        assert error.value.code == 2 and "--threads: must be >= 1, got 0" in capsys.readouterr().err
+    seen = []
+    monkeypatch.setattr(torch, "set_num_threads", seen.append)
+    # the threads are set before the checkpoint is read: a missing checkpoint still fails, after that
+    assert main(["evaluate", str(tmp_path / "missing.ckpt"), "--data", str(tmp_path), "--threads", "1"]) != 0
+    assert seen == [1]

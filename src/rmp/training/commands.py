@@ -384,9 +384,28 @@ def evaluate_add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", choices=["focal", "scored", "all"], default=None)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--out", type=Path, default=None, help="metrics JSON (default: next to the checkpoint)")
+    _threads_argument(parser)
+
+
+def _threads_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=_positive, default=None,
+                        help="torch threads (default: torch's); 1 keeps latency steady when other processes share the cores")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _set_threads(args: argparse.Namespace) -> None:
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
 
 
 def evaluate_run(args: argparse.Namespace) -> int:
+    _set_threads(args)
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.task, args.convention, args.agents, args.batch_size)
     rows = {"all selected agents": results["metrics"]}
     if "metrics_occluded_agents" in results:
@@ -405,9 +424,11 @@ def predict_add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--out", type=Path, required=True, help="an .npz file")
     parser.add_argument("--batch-size", type=int, default=64)
+    _threads_argument(parser)
 
 
 def predict_run(args: argparse.Namespace) -> int:
+    _set_threads(args)
     module = load_module(args.checkpoint)
     config = module.config
     dataset = ScenarioDataset(args.data / args.split, config["data"]["max_agents"], config["data"]["max_polylines"])
