@@ -4,6 +4,7 @@ import json
 import math
 
 import numpy as np
+import orjson
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -173,10 +174,21 @@ def _map_arrays_of(path):
     return polylines.points, polylines.sizes, polylines.types
 
 
+class _NoOrjson:
+    """Stands in for orjson: refuses every text, so ``json.loads`` reads it."""
+
+    JSONDecodeError = orjson.JSONDecodeError
+
+    @staticmethod
+    def loads(data):
+        raise orjson.JSONDecodeError("switched off", "", 0)
+
+
 def _json_way(monkeypatch, path):
-    """The map read through ``json.loads`` alone (the fast decoder switched off)."""
+    """The map read as it was before orjson: ``json.loads`` alone, each point list converted on its own."""
     with monkeypatch.context() as patch:
-        patch.setattr(av2, "_decode_map", lambda data: None)
+        patch.setattr(av2, "orjson", _NoOrjson)
+        patch.setattr(av2, "_all_points", lambda values: None)
         try:
             return _map_arrays_of(path)
         except ReaderError as error:
@@ -184,54 +196,78 @@ def _json_way(monkeypatch, path):
 
 
 @pytest.mark.parametrize("edit", [
-    None,  # as the release writes it: the fast decoder reads it
-    lambda text: json.dumps(json.loads(text), indent=1),  # other spacing: json.loads reads it
+    None,  # as the release writes it: orjson reads it
+    lambda text: json.dumps(json.loads(text), indent=1),  # other spacing
     lambda text: text.replace('"x": 80.0', '"x": 8e1', 1),  # an exponent
     lambda text: text.replace('"y": 52.0', '"y": -0', 1),  # -0: the integer 0 to json
     lambda text: text.replace('"y": 52.0', '"y": -0.0', 1),
+    lambda text: text.replace('"y": 52.0', '"y": 18446744073709551615', 1),  # beyond int64
+    lambda text: text.replace('"y": 52.0', '"y": 123456789012345678901234567890', 1),  # beyond uint64: a float to orjson
+    lambda text: text.replace('"y": 52.0', '"y": 1' + '0' * 400, 1),  # beyond float64: orjson refuses, numpy too
+    lambda text: text.replace('"y": 52.0', '"y": 1e400', 1),  # inf to json: orjson refuses
     lambda text: text.replace('"x": 80.0', '"x": 080.0', 1),  # not JSON
     lambda text: text.replace('"x": 80.0', '"x": 80.', 1),
     lambda text: text.replace('"x": 80.0', '"x": 80.0.1', 1),
-    lambda text: text.replace('"x": 80.0', '"x": NaN', 1),
+    lambda text: text.replace('"x": 80.0', '"x": NaN', 1),  # json only
+    lambda text: text.replace('"x": 80.0', '"x": "80.0"', 1),  # a string
+    lambda text: text.replace('"x": 80.0', '"x": null', 1),
+    lambda text: text.replace('"x": 80.0', '"x": true', 1),
+    lambda text: text.replace('"x": 80.0', '"x": [80.0]', 1),
     lambda text: text.replace('{"x": 80.0, "y": 52.0, "z": 1.5}', '{"y": 52.0, "x": 80.0, "z": 1.5}', 1),  # key order
+    lambda text: text.replace('{"x": 80.0, "y": 52.0, "z": 1.5}', '{"x": 80.0, "y": 52.0, "z": 1.5, "w": 1}', 1),
     lambda text: text.replace(', "z": 1.5}', '}', 1),  # no z
+    lambda text: text.replace('[{"x": 80.0', '[[80.0, 52.0, 1.5], {"x": 80.0', 1),  # a point as a list
+    lambda text: text.replace('"left_lane_boundary": [', '"left_lane_boundary": [], "x": [', 1),  # an empty list
+    lambda text: text.replace('"left_lane_boundary": [', '"left_lane_boundary": "abc", "x": [', 1),
     lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": "VE\\\\HICLE"', 1),  # a backslash
+    lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": "\\ud800"', 1),  # a lone surrogate: json only
+    lambda text: "\ufeff" + text,  # a byte-order mark: json only
     lambda text: text.replace('"left_lane_boundary": [', '"left_lane_boundary": [{"x": 1.0, "y": 2.0, "z": 3.0}], '
                               '"left_lane_boundary": [', 1),  # a key twice
     lambda text: text[: len(text) // 2],
 ])
-def test_fast_map_decoding_gives_what_json_gives(tmp_path, monkeypatch, edit):
+def test_map_reading_gives_what_json_gives(tmp_path, monkeypatch, edit):
     path = F.write_av2_map(tmp_path / "log_map_archive_m.json", copies=3)
     if edit is not None:
         path.write_text(edit(path.read_text()))
-    if edit is None:
-        assert av2._decode_map(path.read_bytes()) is not None
+    else:
+        assert isinstance(orjson.loads(path.read_bytes()), dict)  # orjson reads the release's layout
     slow = _json_way(monkeypatch, path)
     if isinstance(slow, str):  # the same error
         with pytest.raises(ReaderError) as error:
             _map_arrays_of(path)
         assert str(error.value) == slow
         return
-    for a, b in zip(_map_arrays_of(path), slow):
+    for a, b in zip(_map_arrays_of(path), slow, strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
-def test_fast_map_decoding_on_a_city_map(tmp_path, monkeypatch):
+def test_map_reading_on_a_city_map(tmp_path, monkeypatch):
     path = F.write_av2_city_map(tmp_path / "log_map_archive_c.json", lane_segments=120, seed=4)
-    assert av2._decode_map(path.read_bytes()) is not None  # the release's layout takes the fast way
-    for a, b in zip(_map_arrays_of(path), _json_way(monkeypatch, path)):
-        assert a.tobytes() == b.tobytes()
+    converted, real = [], av2._all_points
+    monkeypatch.setattr(av2, "_all_points", lambda values: converted.append(real(values)) or converted[-1])
+    fast = _map_arrays_of(path)
+    assert converted[-1] is not None  # every point list converted in one pass
+    for a, b in zip(fast, _json_way(monkeypatch, path), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
     kinds = av2.read_map(path)[1]
     assert kinds.count(PolylineType.LANE_CENTERLINE) == 120 and kinds.count(PolylineType.CROSSWALK) == 12
     assert kinds.count(PolylineType.LANE_BOUNDARY) < 240  # shared boundaries kept once
 
 
-def test_numbers_read_as_json_reads_them():
-    for text in ("1.5,-2.25,0,0.5,-0.0,10,123456.789", "7", "0,0.0"):
-        values = av2._parse_numbers(text.encode(), text.count(",") + 1)
-        assert values.tobytes() == np.array(json.loads(f"[{text}]"), dtype=np.float64).tobytes()
-    for text in ("01", "1.", ".5", "-.5", "1.2.3", "1-2", "-", "", "1,,2", "-0", "2,-0,3"):
-        assert av2._parse_numbers(text.encode(), text.count(",") + 1) is None  # json decides
+def test_orjson_reads_numbers_as_json_reads_them():
+    rng = np.random.default_rng(0)
+    bits = rng.integers(0, 2**63, size=2000, dtype=np.int64).view(np.float64)
+    texts = [repr(float(x)) for x in bits[np.isfinite(bits)]]
+    texts += [repr(float(x)) for x in rng.uniform(-1e4, 1e4, 2000).round(3)]
+    texts += ["-0", "-0.0", "0", "1E5", "1e-400", "5e-324", "2.2250738585072011e-308", "1.7976931348623157e308",
+              "9007199254740993", "18446744073709551616", "0.30000000000000000000000000001", "123456789.123456789e-3"]
+    text = "[" + ", ".join(texts) + "]"
+    assert np.array(orjson.loads(text)).tobytes() == np.array(json.loads(text), dtype=np.float64).tobytes()
+    for refused in ("1e400", "NaN", "-Infinity", "1" + "0" * 400):  # orjson refuses; json reads them
+        with pytest.raises(orjson.JSONDecodeError):
+            orjson.loads(f"[{refused}]")
+        assert av2._load_json(f"[{refused}]".encode(), None) == json.loads(f"[{refused}]")
 
 
 def test_flat_geometry_matches_base():

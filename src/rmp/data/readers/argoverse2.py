@@ -18,8 +18,8 @@ drivable-area outlines (ROAD_EDGE) and
 pedestrian crossings as closed polygons ``edge1 + reversed(edge2)`` (CROSSWALK). A stored
 ``centerline`` is ignored so that every map is derived the same way.
 
-Speed: a map archive written as the release writes it is decoded without a Python object per point
-(``_decode_map``), and the polylines are built for all lanes at once (``_resample``, ``_map_arrays``:
+Speed: a map archive is parsed by orjson (``_load_json``) and its points converted in one pass
+(``_all_points``), and the polylines are built for all lanes at once (``_resample``, ``_map_arrays``:
 ``base.resample_many`` and ``PolylineIndex`` on lines stored back to back, bit for bit the same).
 """
 
@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import operator
 import os
-import threading
+from itertools import chain
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import orjson
 
 from rmp.data.readers import DatasetPlan, ReaderError
 from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, MAX_POINTS_PER_POLYLINE, resample_count, take_limit, unique_cells
@@ -73,7 +75,7 @@ def _points(records: Any, path: Path, what: str) -> np.ndarray:
     """[{x, y, z}, ...] -> [P, 3] float64 (z = 0 where absent)."""
     try:
         points = np.array([(p["x"], p["y"], p.get("z", 0.0)) for p in records], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as error:
+    except (KeyError, TypeError, ValueError, OverflowError) as error:  # OverflowError: an integer beyond 2**64 from json
         raise ReaderError(f"{path}: {what}: points must be a list of {{x, y, z}}: {error!r}") from error
     if points.ndim != 2 or len(points) == 0:
         raise ReaderError(f"{path}: {what}: no points")
@@ -87,173 +89,42 @@ def centerline(left: np.ndarray, right: np.ndarray, count: int = CENTERLINE_POIN
     return (resample_count(left, count) + resample_count(right, count)) / 2.0
 
 
-def _flat_points(records: list[Any], path: Path, names: list[str]) -> list[np.ndarray]:
-    """Many [{x, y, z}, ...] lists -> [P_i, 3] arrays, converted in one pass (z = 0 where absent)."""
+_XYZ = operator.itemgetter("x", "y", "z")
+
+
+def _all_points(values: list[Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every value a list [{x, y, z}, ...] -> [P, 3] float64 points back to back and [V] sizes, in one pass
+    without a Python object per number; None where a value is anything else, a list is empty, a point has
+    no z or a coordinate is not finite (then ``_map_values`` names the bad value or reads z = 0)."""
     try:
-        sizes = [len(r) for r in records]
-        flat = np.array([(p["x"], p["y"], p.get("z", 0.0)) for r in records for p in r], dtype=np.float64).reshape(-1, 3)
-    except (KeyError, TypeError, ValueError, AttributeError):
-        return [_points(r, path, name) for r, name in zip(records, names)]  # slow path: names the bad record
+        sizes = np.fromiter(map(len, values), np.int64, count=len(values))
+        flat = np.fromiter(chain.from_iterable(map(_XYZ, chain.from_iterable(values))), np.float64,
+                           count=3 * int(sizes.sum()))
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None
     if min(sizes, default=1) == 0 or not np.isfinite(flat).all():
-        return [_points(r, path, name) for r, name in zip(records, names)]
-    ends = np.cumsum(sizes).tolist()
-    return [flat[end - size : end] for end, size in zip(ends, sizes)]
-
-
-# A map archive as the release writes it (``json.dumps``: ``{"x": 1.0, "y": 2.0, "z": 3.0}`` points,
-# ", " and ": " separators) is decoded without making a Python object per point: every point list is
-# cut out of the text and all its numbers parsed by Arrow at once; ``json.loads`` reads what is left,
-# each list replaced by a placeholder string (a backslash and the list's index: the file has no
-# backslash, so none of its own strings looks like one). Any other text (other spacing or key order,
-# exponents, NaN, "-0", a stray backslash...) is left to ``json.loads`` as a whole, so both ways give
-# the same arrays and the same errors.
-_LIST_OPEN = b'[{"x": '
-_POINT = b'{"x": , "y": , "z": }'  # a point without its numbers
-_NUMBER = b"0123456789.-"
-_PLACEHOLDERS: list[bytes] = []  # '"\\k"' for k = 0, 1, ...: grown on demand (under _GROWING), shared by all maps
-_SLOTS: dict[str, int] = {}  # the string each placeholder decodes to -> k
-_SKELETONS = [b""]  # the longest run of point skeletons made so far, '{"x": , "y": , "z": }, {...}, '
-_GROWING = threading.Lock()
-
-
-@dataclasses.dataclass
-class _PointLists:
-    """The point lists of a map text: [P, 3] ``points`` of all lists, list k at ``offsets[k]`` with ``counts[k]`` points."""
-
-    points: np.ndarray
-    offsets: np.ndarray
-    counts: np.ndarray
-
-    def slot(self, value: Any) -> int | None:
-        """The index of the list that the placeholder ``value`` stands for; None for any other value."""
-        return _SLOTS.get(value) if type(value) is str else None
-
-
-def _is_digit(codes: np.ndarray) -> np.ndarray:
-    """[N] uint8 character codes -> whether each is 0-9 (uint8 arithmetic wraps the codes below "0")."""
-    return (codes - np.uint8(48)) < 10
-
-
-def _decode_map(data: bytes) -> tuple[Any, _PointLists] | None:
-    """``json.loads(data)`` with each list of points replaced by a placeholder (``_PointLists.slot``), or
-    None where the text is not written as the release writes it (then ``json.loads(data)`` decides)."""
-    if b"\\" in data:
         return None
-    text = np.frombuffer(data, np.uint8)
-    size = len(text)
-    brackets = np.flatnonzero(text == ord("["))
-    brackets = brackets[(brackets >= 2) & (brackets + len(_LIST_OPEN) < size)]
-    window = text[brackets[:, None] + np.arange(len(_LIST_OPEN))]
-    opens = brackets[(window == np.frombuffer(_LIST_OPEN, np.uint8)).all(axis=1)]  # [K] the "[" of each list
-    if len(opens) == 0 or not ((text[opens - 2] == ord(":")) & (text[opens - 1] == ord(" "))).all():
-        return None  # no lists, or one that is not an object's value (": [")
-    closing = np.flatnonzero(text == ord("]"))
-    closing = closing[text[closing - 1] == ord("}")]
-    pick = np.searchsorted(closing, opens)
-    if pick[-1] >= len(closing):
-        return None
-    closes = closing[pick]  # [K] the "]" of each list: the first "}]" after its "["
-    if not (closes[:-1] < opens[1:]).all():
-        return None
-    view = memoryview(data)
-    bodies = b", ".join([view[start + 1 : stop] for start, stop in zip(opens.tolist(), closes.tolist())])  # "{...}, {...}"
-    skeleton = bodies.translate(None, _NUMBER)
-    count, rest = divmod(len(skeleton) + 2, len(_POINT) + 2)  # points
-    if rest or not _skeletons(count).startswith(skeleton):
-        return None  # other spacing or keys, or e / E / + / NaN in a number
-    numbers = bodies.translate(None, b'{}"xyz: ')  # "x,y,z,x,y,z,..."
-    points = _parse_numbers(numbers, 3 * count)
-    if points is None:
-        return None
-    braces = np.flatnonzero(text == ord("{"))
-    counts = np.searchsorted(braces, closes) - np.searchsorted(braces, opens)  # [K] points per list
-    offsets = np.cumsum(counts) - counts
-    if len(_PLACEHOLDERS) < len(opens):
-        with _GROWING:
-            for k in range(len(_PLACEHOLDERS), len(opens)):
-                _SLOTS["\\%d" % k] = k
-                _PLACEHOLDERS.append(b'"\\\\%d"' % k)
-    pieces = [b""] * (2 * len(opens) + 1)
-    pieces[1::2] = _PLACEHOLDERS[: len(opens)]
-    pieces[0::2] = [view[start:stop] for start, stop in zip([0] + (closes + 1).tolist(), opens.tolist() + [size])]
+    return flat.reshape(-1, 3), sizes
+
+
+def _load_json(data: bytes, path: Path) -> Any:
+    """``json.loads(data)``, read by orjson (twice as fast) wherever orjson reads the text: on every text it
+    takes it gives what json gives, numbers included; the rest (NaN, Infinity, a number beyond float64, a
+    lone surrogate, a byte-order mark, invalid UTF-8...) is left to json, which also words the errors."""
     try:
-        payload = json.loads(b"".join(pieces))
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    return payload, _PointLists(points.reshape(count, 3), offsets, counts)
-
-
-def _skeletons(count: int) -> bytes:
-    """At least ``count`` points without their numbers, as ``json.dumps`` joins them: '{"x": , "y": , "z": }, {...'."""
-    if len(_SKELETONS[0]) < count * (len(_POINT) + 2):
-        with _GROWING:
-            if len(_SKELETONS[0]) < count * (len(_POINT) + 2):
-                _SKELETONS[0] = (_POINT + b", ") * max(count, 2 * len(_SKELETONS[0]) // (len(_POINT) + 2))
-    return _SKELETONS[0]
-
-
-def _parse_numbers(numbers: bytes, count: int) -> np.ndarray | None:
-    """``count`` numbers "1.5,-2,0.25,..." (digits, "." and "-" only) -> [count] float64, as json reads
-    them; None unless every one is a number as JSON writes it and Arrow reads it as json does. Arrow
-    rejects an empty number, "-", "1-2", "1.2.3"; this rejects what Arrow would read but json not
-    ("1.", ".5", "-.5", "01") and "-0" (the integer 0 to json, -0.0 to Arrow)."""
-    import pyarrow as pa
-
-    codes = np.frombuffer(b"," + numbers + b",", np.uint8)  # a comma either side: every number between two
-    before, here, after = codes[:-2], codes[1:-1], codes[2:]
-    digit_before, digit_after = _is_digit(before), _is_digit(after)
-    first = (before == ord(",")) | (before == ord("-"))  # here: a number's first digit (or its "-")
-    bad = (here == ord(".")) & ~(digit_before & digit_after)  # "1.", ".5", "-.5"
-    bad |= (here == ord("0")) & first & (digit_after | ((before == ord("-")) & (after == ord(","))))  # "01", "-0"
-    if bad.any():
-        return None
-    commas = np.flatnonzero(here == ord(","))
-    if len(commas) != count - 1:
-        return None
-    offsets = np.empty(count + 1, dtype=np.int32)  # the numbers back to back, commas dropped
-    offsets[0], offsets[1:-1], offsets[-1] = 0, commas - np.arange(count - 1), len(numbers) - (count - 1)
-    strings = pa.StringArray.from_buffers(count, pa.py_buffer(offsets), pa.py_buffer(numbers.translate(None, b",")))
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        pass
     try:
-        values = strings.cast(pa.float64()).to_numpy()
-    except pa.ArrowInvalid:
-        return None
-    return values if np.isfinite(values).all() else None
+        return json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ReaderError(f"{path}: not valid map JSON: {error}") from error
 
 
 def _ranges(starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     """Indices ``starts[i] .. starts[i] + sizes[i] - 1`` for every i, concatenated."""
     ends = sizes.cumsum()
     return np.arange(ends[-1] if len(ends) else 0) + (starts - ends + sizes).repeat(sizes)
-
-
-def _gather(values: list[Any], lists: _PointLists | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """[P, 3] points back to back and [V] sizes of ``values`` when every one is a placeholder of ``lists``; else None."""
-    if lists is None:
-        return None
-    try:
-        slots = list(map(_SLOTS.get, values))
-    except TypeError:  # a list or an object: not a placeholder
-        return None
-    if None in slots:
-        return None
-    taken = np.array(slots, dtype=np.int64)
-    counts = lists.counts[taken]
-    return lists.points[_ranges(lists.offsets[taken], counts)], counts
-
-
-def _convert(values: list[Any], names: Any, path: Path, lists: _PointLists | None, together: bool) -> list[np.ndarray]:
-    """Each value (a list of {x, y, z}, or a placeholder of ``lists``) -> [P_i, 3]; ``names(i)`` names value i
-    in errors, the first bad one raising (``together``: converted in one pass as ``_flat_points`` does)."""
-    if lists is None and together:
-        return _flat_points(values, path, [names(i) for i in range(len(values))])
-    arrays = []
-    for i, value in enumerate(values):
-        slot = None if lists is None else lists.slot(value)
-        if slot is None:
-            arrays.append(_points(value, path, names(i)))
-        else:
-            arrays.append(lists.points[lists.offsets[slot] :][: lists.counts[slot]])
-    return arrays
 
 
 _FRACTION = np.linspace(0.0, 1.0, CENTERLINE_POINTS)  # where base.resample_many puts its targets
@@ -359,15 +230,7 @@ def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
     path = Path(path)
     if not path.is_file():
         raise ReaderError(f"{path}: map file not found")
-    data = path.read_bytes()
-    decoded = _decode_map(data)
-    if decoded is None:
-        try:
-            payload, lists = json.loads(data), None
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ReaderError(f"{path}: not valid map JSON: {error}") from error
-    else:
-        payload, lists = decoded
+    payload = _load_json(path.read_bytes(), path)
     if not isinstance(payload, dict) or not isinstance(payload.get("lane_segments"), dict):
         raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
     lanes = payload["lane_segments"]
@@ -382,11 +245,11 @@ def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
         values += [area.get("area_boundary") for _, area in areas.items()]
         values += [edge for _, crossing in crossings.items() for edge in (crossing.get("edge1"), crossing.get("edge2"))]
     except AttributeError:  # not objects: raise what comes first in the order lanes, areas, crossings
-        _map_values(payload, lanes, path, lists)
+        _map_values(payload, lanes, path)
         raise
     area_count = len(areas)
-    gathered = _gather(values, lists)
-    points, sizes = gathered if gathered is not None else _map_values(payload, lanes, path, lists)  # [P, 3], [V]
+    gathered = _all_points(values)
+    points, sizes = gathered if gathered is not None else _map_values(payload, lanes, path)  # [P, 3], [V]
     bound_points = int(sizes[:bound_count].sum())
     bounds, bound_sizes = points[:bound_points], sizes[:bound_count]
     order, polygon_sizes = _polygons(points[bound_points:, :2], sizes[bound_count : bound_count + area_count],
@@ -410,20 +273,16 @@ _SIDES = ("left_lane_boundary", "right_lane_boundary")
 _KINDS = np.array([LANE, BOUNDARY, EDGE, CROSSWALK], dtype=np.int8)
 
 
-def _map_values(payload: dict[str, Any], lanes: dict[str, Any], path: Path,
-                lists: _PointLists | None) -> tuple[np.ndarray, np.ndarray]:
+def _map_values(payload: dict[str, Any], lanes: dict[str, Any], path: Path) -> tuple[np.ndarray, np.ndarray]:
     """The point lists of a map one by one, as they always were read: every lane boundary (left, right,
-    left...) in one pass, then each drivable area, then each crossing's edge1 and edge2, the first bad one
-    raising. Returns [P, 3] points back to back and [V] sizes."""
-    keys = list(lanes)
-    arrays = _convert([lane.get(side) for lane in lanes.values() for side in _SIDES],
-                      lambda i: f"lane_segments[{keys[i // 2]}].{_SIDES[i % 2]}", path, lists, together=True)
+    left...), then each drivable area, then each crossing's edge1 and edge2, the first bad one raising.
+    Returns [P, 3] points back to back and [V] sizes."""
+    arrays = [_points(lane.get(side), path, f"lane_segments[{key}].{side}") for key, lane in lanes.items() for side in _SIDES]
     for key, area in (payload.get("drivable_areas") or {}).items():
-        arrays += _convert([area.get("area_boundary")], lambda i: f"drivable_areas[{key}]", path, lists, together=False)
+        arrays.append(_points(area.get("area_boundary"), path, f"drivable_areas[{key}]"))
     for key, crossing in (payload.get("pedestrian_crossings") or {}).items():
         for edge in ("edge1", "edge2"):
-            arrays += _convert([crossing.get(edge)], lambda i: f"pedestrian_crossings[{key}].{edge}", path, lists,
-                               together=False)
+            arrays.append(_points(crossing.get(edge), path, f"pedestrian_crossings[{key}].{edge}"))
     sizes = np.array([len(a) for a in arrays], dtype=np.int64)
     return (np.concatenate(arrays) if arrays else np.zeros((0, 3))), sizes
 
