@@ -318,7 +318,7 @@ class AutoBotDecoder(nn.Module):
     def queries(self, steps: torch.Tensor) -> torch.Tensor:
         """The decoder's input per (mode, step): [K, T', D]."""
         if self.seeds == "step_mode":
-            if int(steps.max()) >= self.step_mode_seeds.shape[0]:
+            if not torch.compiler.is_exporting() and int(steps.max()) >= self.step_mode_seeds.shape[0]:
                 raise ValueError(f"step {int(steps.max())} is beyond the decoder's seed_steps={self.step_mode_seeds.shape[0]}")
             return self.step_mode_seeds[steps].transpose(0, 1)  # [K, T', D]
         return self.mode_seeds[:, None] + self.time_encoding(steps)[None]  # [K, T', D]
@@ -343,12 +343,11 @@ class AutoBotDecoder(nn.Module):
         queries = self.queries(steps)  # [K, T', D]
         num_steps = queries.shape[1]
         # The decoder input depends only on (agent type, mode, step), so the first block's temporal
-        # self-attention is computed once per (type present, mode) and gathered: the same numbers
-        # for at most (types + 1) * K sequences instead of B * N * K.
-        present, row = torch.unique(_type_index(agent_type, self.num_agent_types), return_inverse=True)  # [U], [B, N]
-        seeds = self.type_embedding(present)[:, None, None] + queries[None]  # [U, K, T', D]
+        # self-attention is computed once per (type, mode) and gathered: the same numbers for
+        # (types + 1) * K sequences instead of B * N * K (every type row, so no data-dependent shape)
+        seeds = self.type_embedding.weight[:, None, None] + queries[None]  # [types + 1, K, T', D]
         first = self.blocks[0].temporal(seeds.reshape(-1, num_steps, dim), causal=self.blocks[0].causal).view_as(seeds)
-        x = first[row]  # [B, N, K, T', D]
+        x = first[_type_index(agent_type, self.num_agent_types)]  # [B, N, K, T', D]
         context = context.reshape(batch * agents, context_steps, dim)  # [B * N, T_c, D]
         context_mask = context_mask.reshape(batch * agents, context_steps)  # [B * N, T_c]
         for index, block in enumerate(self.blocks):
@@ -453,8 +452,14 @@ class AutoBot(nn.Module):
         )  # fmt: skip
 
     def forward(
-        self, batch: Mapping[str, torch.Tensor], steps: torch.Tensor | None = None, agents: str | None = None
+        self,
+        batch: Mapping[str, torch.Tensor],
+        steps: torch.Tensor | None = None,
+        agents: str | None = None,
+        encoded: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
+        """``encoded`` [T_c]: the steps to encode when the caller knows every other step is hidden in
+        every cell (an exported motion predictor: the history); None finds them (``encoded_steps``)."""
         if agents not in (None, "all"):
             raise ValueError(f"agents must be None (the backbone's own set) or 'all', got {agents!r}")
         input_states, shown, agent_mask, agent_type = _check_inputs(batch)
@@ -464,7 +469,8 @@ class AutoBot(nn.Module):
         positions = input_states[..., [X, Y]]
         displacement, known = shown_motion(positions, shown)  # [B, N, T, 2], [B, N, T]
         anchor, _, ahead = anchor_positions(positions, shown, steps, displacement)  # [B, N, T', 2], [B, N], [B, N, T']
-        encoded = self.encoded_steps(shown)  # [T_c] or None (all)
+        if encoded is None:
+            encoded = self.encoded_steps(shown)  # [T_c] or None (all)
         if encoded is not None:
             input_states, shown = input_states[:, :, encoded], shown[:, :, encoded]  # [B, N, T_c, ...]
             displacement, known = displacement[:, :, encoded], known[:, :, encoded]

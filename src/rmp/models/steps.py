@@ -12,6 +12,8 @@ def check_steps(steps: torch.Tensor | None, num_steps: int, device: torch.device
     steps = torch.as_tensor(steps, device=device)
     if steps.ndim != 1 or steps.numel() == 0 or steps.is_floating_point() or steps.dtype == torch.bool:
         raise ValueError(f"steps must be a non-empty 1-D integer tensor of step indices, got {steps.dtype} {tuple(steps.shape)}")
+    if torch.compiler.is_exporting():  # the exported graph takes the steps it was traced with
+        return steps.long()
     if int(steps.min()) < 0 or int(steps.max()) >= num_steps:
         raise ValueError(f"steps must lie in [0, {num_steps}), got {steps.min().item()}..{steps.max().item()}")
     return steps.long()

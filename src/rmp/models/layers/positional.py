@@ -34,6 +34,6 @@ class SinusoidalEncoding(nn.Module):
             if positions > self.max_length:
                 raise ValueError(f"sequence of {positions} steps is longer than max_length={self.max_length}")
             return self.table[:positions]  # [length, D]
-        if positions.numel() and (int(positions.min()) < 0 or int(positions.max()) >= self.max_length):
+        if not torch.compiler.is_exporting() and positions.numel() and (int(positions.min()) < 0 or int(positions.max()) >= self.max_length):
             raise ValueError(f"positions must lie in [0, {self.max_length}), got {positions.min()}..{positions.max()}")
         return self.table[positions]  # [L, D]

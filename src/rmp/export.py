@@ -1,0 +1,162 @@
+"""``rmp export CKPT OUT.pt2``: a fine-tuned AutoBot as a self-contained ``torch.export`` program.
+
+The exported program is the network of a motion-prediction (or scratch) checkpoint as a function of
+fixed-shape tensors, with its weights inside, loadable without this package's code
+(``torch.export.load(OUT).module()``, or from C++ after AOTInductor compilation)::
+
+    loc [B, K, N', Tf, 2], scale [B, K, N', Tf, 2], rho [B, K, N', Tf], mode_logits [B, K] | [B, N', K]
+        = program(history_states [B, N, Th, 7], history_shown [B, N, Th] bool, agent_mask [B, N] bool,
+                  agent_type [B, N] int64, map_points [B, S, P, 2], map_valid [B, S, P] bool, map_type [B, S] int64)
+
+Inputs are what ``rmp.masking.Masker`` gives the network for the motion task, cut to the history:
+states in the scene frame (the focal agent's last shown history cell at the origin, x along its
+heading), zero where not shown, FEATURES order (``rmp.scenario``); row 0 is the focal agent.
+Outputs are in the same frame (``rmp.scenario.to_source_frame`` with the scene's frame moves them
+back). B, N, S and P are fixed at export (those of the data the check runs on: the checkpoint's
+``data.max_agents`` / ``data.max_polylines``): pad with ``agent_mask`` / ``map_valid`` False.
+
+The export is checked before it is written: on scenes of the data's split, the program's outputs
+must equal the eager network's to ``TOLERANCE`` (metres for positions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+INPUTS = ("history_states", "history_shown", "agent_mask", "agent_type", "map_points", "map_valid", "map_type")
+OUTPUTS = ("loc", "scale", "rho", "mode_logits")
+TOLERANCE = 1e-4
+
+
+class ExportError(RuntimeError):
+    """A checkpoint that cannot be exported, or an export that does not reproduce the network."""
+
+
+class MotionPredictor(nn.Module):
+    """The network of a task checkpoint with the motion-prediction contract above (history in, future out).
+
+    The future cells are hidden for every agent, so only the ``history_steps`` columns are encoded
+    (``AutoBot(..., encoded=...)``: the same numbers as the training-time model, which drops steps
+    hidden everywhere) and the ``future_steps`` after them are decoded.
+    """
+
+    def __init__(self, network: nn.Module, history_steps: int, future_steps: int):
+        super().__init__()
+        self.network = network
+        self.history_steps = history_steps
+        self.future_steps = future_steps
+
+    def forward(self, history_states, history_shown, agent_mask, agent_type, map_points, map_valid, map_type):
+        batch, agents, history, features = history_states.shape
+        future = history_states.new_zeros(batch, agents, self.future_steps, features)
+        hidden = history_shown.new_zeros(batch, agents, self.future_steps)
+        inputs = {
+            "input_states": torch.cat([history_states, future], dim=2),  # [B, N, Th + Tf, F]
+            "shown": torch.cat([history_shown, hidden], dim=2),
+            "agent_mask": agent_mask,
+            "agent_type": agent_type,
+            "map_points": map_points,
+            "map_valid": map_valid,
+            "map_type": map_type,
+        }
+        steps = torch.arange(self.history_steps, self.history_steps + self.future_steps, device=history_states.device)
+        encoded = torch.arange(self.history_steps, device=history_states.device)
+        output = self.network(inputs, steps=steps, encoded=encoded)
+        return tuple(output[key] for key in OUTPUTS)
+
+
+def predictor_inputs(batch: dict[str, torch.Tensor], history_steps: int) -> tuple[torch.Tensor, ...]:
+    """A masked motion-prediction batch (``Masker`` output) -> the predictor's input tuple."""
+    return (
+        batch["input_states"][:, :, :history_steps].contiguous(),
+        batch["shown"][:, :, :history_steps].contiguous(),
+        batch["agent_mask"],
+        batch["agent_type"].long(),
+        batch["map_points"],
+        batch["map_valid"],
+        batch["map_type"].long(),
+    )
+
+
+def load_predictor(checkpoint: str | os.PathLike) -> tuple[MotionPredictor, dict]:
+    """The predictor of a task checkpoint and its module config; AutoBot backbones only."""
+    from rmp.models.autobot import AutoBot
+    from rmp.training.checkpoints import load_module
+
+    module = load_module(checkpoint)
+    if module.config["stage"] == "pretrain":
+        raise ExportError(f"{checkpoint}: a pretraining checkpoint; export a fine-tuned or scratch one")
+    if module.config["mask"]["task"] != "motion":
+        raise ExportError(f"{checkpoint}: trained for task {module.config['mask']['task']!r}; the export contract is motion prediction")
+    if not isinstance(module.network, AutoBot):
+        raise ExportError(f"{checkpoint}: {type(module.network).__name__} cannot be exported yet (AutoBot-Joint / AutoBot-Ego only)")
+    module.eval()
+    return MotionPredictor(module.network, module.history_steps, module.future_steps).eval(), module
+
+
+def check_batches(module, data: Path, split: str, count: int) -> list[tuple[torch.Tensor, ...]]:
+    """``count`` single-scene input tuples from the data's split, masked as the module masks them."""
+    from rmp.data.loader import ScenarioDataset
+
+    config = module.config
+    dataset = ScenarioDataset(data / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    if len(dataset) == 0:
+        raise ExportError(f"{dataset.cache.path}: no scenarios to check the export on")
+    indices = torch.linspace(0, len(dataset) - 1, min(count, len(dataset))).long().tolist()
+    with torch.no_grad():
+        return [predictor_inputs(module._masked(dataset.__getitems__([i]), train=False), module.history_steps) for i in indices]
+
+
+def max_difference(program: nn.Module, predictor: MotionPredictor, inputs: list[tuple[torch.Tensor, ...]]) -> float:
+    """The largest absolute difference between the program's and the eager predictor's outputs."""
+    worst = 0.0
+    with torch.no_grad():
+        for example in inputs:
+            for got, want in zip(program(*example), predictor(*example)):
+                worst = max(worst, float((got - want).abs().max()))
+    return worst
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, data: Path, split: str = "test", check: int = 8) -> dict:
+    """Export, check against the eager network on ``check`` scenes, write ``out`` atomically. Returns a summary."""
+    predictor, module = load_predictor(checkpoint)
+    inputs = check_batches(module, Path(data), split, check)
+    with torch.no_grad():
+        program = torch.export.export(predictor, inputs[0], strict=False)
+    difference = max_difference(program.module(), predictor, inputs)
+    if not difference <= TOLERANCE:
+        raise ExportError(f"{checkpoint}: the exported program differs from the network by {difference:.3g} (> {TOLERANCE:g})")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        torch.export.save(program, tmp)
+        reloaded = torch.export.load(tmp)
+        if not max_difference(reloaded.module(), predictor, inputs[:1]) <= TOLERANCE:
+            raise ExportError(f"{out}: the saved program does not reload to the same outputs")
+        os.replace(tmp, out)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    shapes = {name: list(tensor.shape) for name, tensor in zip(INPUTS, inputs[0])}
+    return {"out": str(out), "max_difference": difference, "checked_scenes": len(inputs), "inputs": shapes}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("checkpoint", type=Path, help="a fine-tuned or scratch motion-prediction checkpoint (AutoBot)")
+    parser.add_argument("out", type=Path, help="the program, e.g. model.pt2 (torch.export.load reads it)")
+    parser.add_argument("--data", type=Path, required=True, help="data root: the shapes and the check scenes come from its split")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--check", type=int, default=8, help="scenes on which the program must reproduce the network")
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = export_checkpoint(args.checkpoint, args.out, args.data, args.split, args.check)
+    shapes = ", ".join(f"{name} {shape}" for name, shape in summary["inputs"].items())
+    print(f"wrote {summary['out']}: max difference to the network {summary['max_difference']:.2g} on "
+          f"{summary['checked_scenes']} scenes; inputs {shapes}")
+    return 0

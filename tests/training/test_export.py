@@ -1,0 +1,62 @@
+"""``rmp export``: the exported program reproduces the checkpoint's predictions and reloads alone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_stages import tiny
+
+from rmp.cli import main
+from rmp.data.loader import ScenarioDataset
+from rmp.export import ExportError, MotionPredictor, export_checkpoint, predictor_inputs
+from rmp.models import create_model
+from rmp.training.checkpoints import load_module
+from rmp.training.commands import fit
+from rmp.training.config import load_config
+
+
+@pytest.fixture(scope="module")
+def scratch_run(synthetic_root, tmp_path_factory):
+    run = tmp_path_factory.mktemp("export") / "scratch"
+    return fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, run, "trainer.max_epochs=1")))
+
+
+def test_exported_program_gives_the_checkpoints_predictions(scratch_run, synthetic_root, tmp_path, capsys):
+    out = tmp_path / "model.pt2"
+    assert main(["export", scratch_run["best"], str(out), "--data", str(synthetic_root), "--check", "3"]) == 0
+    assert "max difference to the network" in capsys.readouterr().out and out.exists()
+    program = torch.export.load(out).module()  # no rmp class needed to run it
+    module = load_module(scratch_run["best"]).eval()
+    dataset = ScenarioDataset(synthetic_root / "test", module.config["data"]["max_agents"], module.config["data"]["max_polylines"])
+    for index in (0, 5, 17):  # scenes the export check did not all see
+        batch = module._masked(dataset.__getitems__([index]), train=False)
+        with torch.no_grad():
+            expected = module(batch)  # the path rmp evaluate / predict take
+            loc, scale, rho, logits = program(*predictor_inputs(batch, module.history_steps))
+        torch.testing.assert_close(loc, expected["loc"], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(scale, expected["scale"], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(logits, expected["mode_logits"], atol=1e-4, rtol=1e-4)
+        assert loc.shape[-2] == module.future_steps
+
+
+def test_predictor_matches_the_network_for_ego_with_padding(synthetic_root):
+    torch.manual_seed(0)
+    network = create_model("autobot_ego", hidden_dim=32, num_heads=4, feedforward_dim=64, dropout=0.0).eval()
+    torch.nn.init.normal_(network.decoder.output[-1].weight, std=0.1)
+    predictor = MotionPredictor(network, 20, 30)
+    from rmp.masking import Masker, MaskConfig
+
+    masker = Masker(MaskConfig(task="motion"))
+    batch = masker(ScenarioDataset(synthetic_root / "test", 6, 16).__getitems__([0, 1, 2]))
+    with torch.no_grad():
+        expected = network(batch, steps=torch.arange(20, 50))
+        got = predictor(*predictor_inputs(batch, 20))
+    torch.testing.assert_close(got[0], expected["loc"])
+    torch.testing.assert_close(got[3], expected["mode_logits"])
+
+
+def test_export_refuses_what_it_cannot_carry(synthetic_root, tmp_path):
+    run = fit(load_config(["sumo/autobot_joint/pretrain.yaml"], tiny(synthetic_root, tmp_path / "pre", "trainer.max_epochs=1")))
+    with pytest.raises(ExportError, match="a pretraining checkpoint"):
+        export_checkpoint(run["best"], tmp_path / "x.pt2", synthetic_root)
+    assert not (tmp_path / "x.pt2").exists()
