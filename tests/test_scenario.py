@@ -90,3 +90,70 @@ def test_scene_frame_compose_matches_sequential_transforms():
     p = np.array([[1.0, 2.0]])
     seq = transform_points(transform_points(p, outer), inner)
     np.testing.assert_allclose(transform_points(p, outer.compose(inner)), seq, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- vectorised paths vs plain loops
+
+
+def _pack_reference(polylines, types, p, spacing):
+    """``pack_polylines`` written out one polyline at a time (resampling shared: it is vectorised alone)."""
+    from rmp.scenario import _resample_lines
+
+    lines, kinds = [], []
+    for line, kind in zip(polylines, types):
+        line = np.asarray(line, dtype=np.float64)[:, :2]
+        line = line[np.isfinite(line).all(axis=1)]
+        if len(line):
+            lines.append(line)
+            kinds.append(int(kind))
+    if not lines:
+        return np.zeros((0, p, 2), np.float32), np.zeros((0, p), bool), np.zeros(0, np.int8)
+    sizes = np.array([len(line) for line in lines])
+    flat = np.concatenate(lines)
+    if spacing is not None:
+        flat, sizes = _resample_lines(flat, sizes, spacing)
+    rows, valid, row_types = [], [], []
+    for line, size, kind in zip(np.split(flat, np.cumsum(sizes)[:-1]), sizes, kinds):
+        starts = [0] if size <= p else range(0, size - 1, p - 1)
+        for start in starts:
+            piece = line[start : start + p]
+            rows.append(np.concatenate([piece, np.zeros((p - len(piece), 2))]))
+            valid.append(np.arange(p) < len(piece))
+            row_types.append(kind)
+    return np.array(rows).astype(np.float32), np.array(valid), np.array(row_types, dtype=np.int8)
+
+
+def _random_polylines(rng):
+    lines, types = [], []
+    for _ in range(int(rng.integers(0, 30))):
+        size = int(rng.choice([1, 2, 3, 10, 40, 200]))
+        line = rng.normal(size=(size, int(rng.choice([2, 3])))).cumsum(axis=0) * rng.choice([0.0, 0.3, 5.0])
+        line += rng.choice([0.0, 4.0e6])  # UTM-sized coordinates
+        if rng.random() < 0.2:
+            line[rng.integers(0, size)] = np.nan  # dropped; a one-point line vanishes
+        lines.append(line.astype(rng.choice([np.float32, np.float64])))
+        types.append(int(rng.integers(0, 4)))
+    return lines, types
+
+
+def test_pack_polylines_matches_a_plain_loop():
+    rng = np.random.default_rng(0)
+    for trial in range(60):
+        lines, types = _random_polylines(rng)
+        for p, spacing in ((10, 2.0), (2, 0.5), (20, None), (5, 1.0)):
+            got = pack_polylines(lines, types, p, spacing)
+            want = _pack_reference(lines, types, p, spacing)
+            for a, b in zip(got, want, strict=True):
+                assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), (trial, p, spacing)
+
+
+def test_normalize_matches_the_whole_array_transform():
+    from rmp.scenario import anchor_frame, transform_points
+
+    for seed in range(20):
+        scenario = random_scenario(seed)
+        scenario.map_valid[:, -3:] &= np.random.default_rng(seed).random(scenario.map_valid[:, -3:].shape) < 0.5
+        frame = anchor_frame(scenario)
+        want = transform_points(scenario.map_points, frame)  # every point, padding included, then zeroed
+        want[~scenario.map_valid] = 0.0
+        assert normalize(scenario).map_points.tobytes() == want.astype(np.float32).tobytes()

@@ -215,8 +215,8 @@ def _move(scenario: Scenario, frame: SceneFrame, inverse: bool) -> Scenario:
     delta = frame.theta if inverse else -frame.theta
     states[..., HEADING] = wrap_angle(states[..., HEADING] + delta)
     states[~scenario.valid] = 0.0
-    map_points = transform_points(scenario.map_points, frame, inverse)
-    map_points[~scenario.map_valid] = 0.0
+    map_points = np.zeros(scenario.map_points.shape)  # padding stays 0; rows are mostly padding
+    map_points[scenario.map_valid] = transform_points(scenario.map_points[scenario.map_valid], frame, inverse)
     return dataclasses.replace(
         scenario, states=states.astype(np.float32), map_points=map_points.astype(np.float32)
     )
@@ -361,18 +361,37 @@ def pack_polylines(
 
     Each polyline is resampled at ``spacing`` metres (``None`` keeps the source's points) and cut
     into pieces of at most ``points_per_polyline`` points that share their end points, so no
-    segment of the road is lost. Vectorised over all polylines.
+    segment of the road is lost; points that are not finite are dropped, and polylines left empty.
     Returns ``map_points`` [S, P, 2], ``map_valid`` [S, P], ``map_type`` [S].
     """
-    p = points_per_polyline
     lines = [np.asarray(line, dtype=np.float64)[:, :2] for line in polylines]
-    lines = [line[np.isfinite(line).all(axis=1)] for line in lines]
-    kinds = np.asarray([int(k) for k, line in zip(types, lines) if len(line)], dtype=np.int8)
-    lines = [line for line in lines if len(line)]
-    if not lines:
+    flat = np.concatenate(lines) if lines else np.zeros((0, 2))
+    sizes = np.array([len(line) for line in lines], dtype=np.int64)
+    return pack_flat_polylines(flat, sizes, np.asarray([int(k) for k in types], dtype=np.int8), points_per_polyline,
+                               spacing)
+
+
+def pack_flat_polylines(
+    flat: np.ndarray,
+    sizes: np.ndarray,
+    types: np.ndarray,
+    points_per_polyline: int,
+    spacing: float | None = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pack_polylines`` of L polylines stored back to back: ``flat`` [sum P_i, >= 2] metres, ``sizes`` [L]
+    points per polyline, ``types`` [L] ``PolylineType``. Vectorised over all polylines."""
+    p = points_per_polyline
+    flat = np.asarray(flat, dtype=np.float64)[:, :2]
+    sizes = np.asarray(sizes, dtype=np.int64)
+    finite = np.isfinite(flat).all(axis=1)
+    if not finite.all():
+        line = np.repeat(np.arange(len(sizes)), sizes)
+        flat, sizes = flat[finite], np.bincount(line[finite], minlength=len(sizes))
+    kept = sizes > 0
+    kinds = np.asarray(types, dtype=np.int8)[: len(sizes)][kept]
+    sizes = sizes[kept]
+    if not len(sizes):
         return np.zeros((0, p, 2), np.float32), np.zeros((0, p), bool), np.zeros(0, np.int8)
-    flat = np.concatenate(lines)
-    sizes = np.array([len(line) for line in lines])
     if spacing is not None:
         flat, sizes = _resample_lines(flat, sizes, spacing)
     starts = np.cumsum(sizes) - sizes

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 import sys
@@ -117,3 +118,60 @@ def test_parallel_conversion_equals_serial(tmp_path):
     a, b = ScenarioCache(tmp_path / "a"), ScenarioCache(tmp_path / "b")
     for i in range(9):
         np.testing.assert_array_equal(a[i]["states"], b[i]["states"])
+
+
+# ----------------------------------------------------------------------------- vectorised encoding vs plain loops
+
+
+def test_rank_polylines_matches_the_distance_to_every_point():
+    from rmp.data.cache import rank_polylines
+    from rmp.scenario import X, Y, last_observed
+
+    rng = np.random.default_rng(0)
+    for seed in range(30):
+        scenario = random_scenario(seed)
+        s, p = int(rng.integers(0, 40)), int(rng.choice([1, 5, 10]))
+        points = (rng.normal(size=(s, p, 2)) * 30).astype(np.float32)
+        points[: s // 4] = points[: s // 4, :1]  # ties: rows at the same distance keep their order
+        valid = rng.random((s, p)) < 0.7
+        valid[: s // 5] = False  # rows without a point go last
+        scored = rng.random(scenario.num_agents) < 0.5
+        got = rank_polylines(points, valid, scenario.states, scenario.valid, scored, scenario.history_steps, 1)
+        last = last_observed(scenario.valid, scenario.history_steps)
+        chosen = [k for k in range(scenario.num_agents) if (scored[k] or k == 1) and last[k] >= 0]
+        anchors = [np.zeros(2)] + [scenario.states[k, last[k], [X, Y]].astype(np.float64) for k in chosen]
+        gap = [min((np.linalg.norm(points[r, c] - a) for c in range(p) if valid[r, c] for a in anchors), default=np.inf)
+               for r in range(s)]
+        assert got.tolist() == sorted(range(s), key=lambda r: gap[r])
+
+
+def test_check_values_names_the_first_bad_cell_as_a_full_scan_does():
+    from rmp.data.cache import check_values
+    from rmp.scenario import ScenarioError
+
+    rng = np.random.default_rng(1)
+    for seed in range(20):
+        scenario = random_scenario(seed)
+        states, points = scenario.states.copy(), scenario.map_points.copy()
+        states[~scenario.valid] = np.nan  # invalid cells are never looked at
+        points[~scenario.map_valid] = 1e30
+        cells, map_cells = np.argwhere(scenario.valid), np.argwhere(scenario.map_valid)
+        for agent, step in cells[rng.choice(len(cells), 3)]:
+            states[agent, step, rng.integers(0, 7)] = rng.choice([np.nan, np.inf, 1e9])
+        line, point = map_cells[rng.integers(len(map_cells))]
+        points[line, point, 1] = -2e7
+        for case in (dict(states=states), dict(map_points=points)):
+            bad = dataclasses.replace(scenario, **case)
+            with pytest.raises(ScenarioError) as error:
+                check_values(bad)
+            if "map_points" in case:
+                assert f"map polyline {line} point {point}: " in str(error.value) and "(1 points like it)" in str(error.value)
+            else:  # the first bad cell in (agent, step) order, of the first quantity checked that has one
+                message = str(error.value)
+                what = message.split(": ")[2].split(" ")[0]
+                columns = {"position": [0, 1], "speed": [3, 4], "size": [5, 6], "heading": [2]}[what]
+                limit = {"position": 1e7, "speed": 200.0, "size": 100.0, "heading": 1e3}[what]
+                wrong = (~(np.abs(states[..., columns].astype(np.float64)) <= limit)).any(axis=-1) & scenario.valid
+                agent, step = np.argwhere(wrong)[0]
+                assert f"agent {str(scenario.track_ids[agent])!r} step {step}: {what} " in message
+                assert f"({int(wrong.sum())} cells like it)" in message

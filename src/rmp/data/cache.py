@@ -47,7 +47,7 @@ from rmp.scenario import (
     Visibility,
     last_observed,
     normalize,
-    pack_polylines,
+    pack_flat_polylines,
 )
 
 log = logging.getLogger(__name__)
@@ -146,10 +146,17 @@ def rank_polylines(
     chosen &= last >= 0
     anchors = states[np.flatnonzero(chosen), last[chosen]][:, [X, Y]].astype(np.float64)
     anchors = np.concatenate([np.zeros((1, 2)), anchors])  # [Q, 2], the focal anchor first
+    valid_points = points[point_valid]  # [V, 2], row by row
+    counts = point_valid.sum(axis=1)  # [S]
+    nearest = np.full(len(valid_points), np.inf)  # [V] squared distance to the nearest anchor
+    for chunk in range(0, len(anchors), 8):  # bounded memory: [V, 8] distances at a time
+        dx = valid_points[:, 0, None] - anchors[None, chunk : chunk + 8, 0]
+        dy = valid_points[:, 1, None] - anchors[None, chunk : chunk + 8, 1]
+        nearest = np.minimum(nearest, (dx * dx + dy * dy).min(axis=1))
     gap = np.full(len(points), np.inf)
-    for chunk in range(0, len(anchors), 8):  # bounded memory: [S, P, 8] distances at a time
-        d = np.linalg.norm(points[:, :, None] - anchors[None, None, chunk : chunk + 8], axis=-1).min(axis=2)
-        gap = np.minimum(gap, np.where(point_valid, d, np.inf).min(axis=1))
+    rows = counts > 0
+    if rows.any():  # sqrt after the min: the same values as the min of np.linalg.norm (sqrt is monotone)
+        gap[rows] = np.sqrt(np.minimum.reduceat(nearest, (np.cumsum(counts) - counts)[rows]))
     return np.argsort(gap, kind="stable")
 
 
@@ -189,29 +196,34 @@ def check_values(scenario: Scenario) -> None:
     if np.shape(scenario.states)[:2] != valid.shape:
         return  # a shape error: ``Scenario.validate`` names it
     float32 = np.asarray(scenario.states).dtype == np.float32
-    states = np.asarray(scenario.states, np.float64)
+    agents, steps = np.nonzero(valid)  # [V] the valid cells, row by row; only they are checked
+    states = np.asarray(scenario.states)[agents, steps].astype(np.float64)  # [V, F]
     checks = (("position", [X, Y]), ("speed", [VX, VY]), ("size", [LENGTH, WIDTH]), ("heading", [HEADING]))
     for what, columns in checks:
-        values = states[..., columns]
+        values = states[:, columns]
         bad = ~(np.abs(values) <= BOUNDS[what])  # NaN compares False: caught as well
-        cells = bad.any(axis=-1) & valid
+        cells = bad.any(axis=-1)
         if cells.any():
-            agent, step = (int(i[0]) for i in np.nonzero(cells))
-            example = states[agent, step, columns]
-            first = float(example[np.flatnonzero(bad[agent, step])[0]])
+            cell = int(np.argmax(cells))
+            agent, step = int(agents[cell]), int(steps[cell])
+            example = values[cell]
+            first = float(example[np.flatnonzero(bad[cell])[0]])
             raise ScenarioError(f"scenario {str(scenario.scenario_id)!r}: agent {str(scenario.track_ids[agent])!r} step {step}: "
                                 f"{what} {example.tolist()} {_problem(what, first, float32)} ({int(cells.sum())} cells like it)")
-    points = np.asarray(scenario.map_points, np.float64)
+    points = np.asarray(scenario.map_points)
     if points.size and np.shape(scenario.map_valid) == points.shape[:2]:
-        bad = ~(np.abs(points) <= BOUNDS["position"])
-        lines = bad.any(axis=-1) & np.asarray(scenario.map_valid, bool)
-        if lines.any():
-            line, point = (int(i[0]) for i in np.nonzero(lines))
-            first = float(points[line, point][np.flatnonzero(bad[line, point])[0]])
-            float32 = np.asarray(scenario.map_points).dtype == np.float32
+        lines, columns = np.nonzero(np.asarray(scenario.map_valid, bool))  # [M] the valid points, row by row
+        values = points[lines, columns].astype(np.float64)  # [M, 2]
+        bad = ~(np.abs(values) <= BOUNDS["position"])
+        wrong = bad.any(axis=-1)
+        if wrong.any():
+            k = int(np.argmax(wrong))
+            line, point = int(lines[k]), int(columns[k])
+            first = float(values[k][np.flatnonzero(bad[k])[0]])
+            float32 = points.dtype == np.float32
             raise ScenarioError(f"scenario {str(scenario.scenario_id)!r}: map polyline {line} point {point}: "
-                                f"{points[line, point].tolist()} {_problem('position', first, float32)} "
-                                f"({int(lines.sum())} points like it)")
+                                f"{values[k].tolist()} {_problem('position', first, float32)} "
+                                f"({int(wrong.sum())} points like it)")
 
 
 def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str, np.ndarray]:
@@ -248,9 +260,9 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
         vis[:k] = scene.visibility[order]
         row["visibility"] = vis
 
-    lines = [pts[ok] for pts, ok in zip(scene.map_points, scene.map_valid) if ok.any()]
-    kinds = [kind for kind, ok in zip(scene.map_type, scene.map_valid) if ok.any()]
-    points, point_valid, types = pack_polylines(lines, kinds, config.points_per_polyline, config.polyline_spacing)
+    counts = scene.map_valid.sum(axis=1)  # [S] valid points per row: its polyline, back to back in map_points[map_valid]
+    points, point_valid, types = pack_flat_polylines(scene.map_points[scene.map_valid], counts, scene.map_type,
+                                                     config.points_per_polyline, config.polyline_spacing)
     keep = rank_polylines(points, point_valid, states[:k], valid[:k], row["scored"][:k], scene.history_steps,
                           row["ego_index"])[: config.max_polylines]
     m, p = config.max_polylines, config.points_per_polyline
