@@ -2,6 +2,7 @@
 
     python benchmarks/readers.py [--count 300] [--readers argoverse1 argoverse2 ...] [--cache] [--av2-realistic]
     python benchmarks/readers.py --readers argoverse2 --baseline OLD_MODULE.py [--repeats 5]
+    python benchmarks/readers.py --readers argoverse2 --cache --cache-baseline OLD_DIR [--baseline OLD_MODULE.py]
     python benchmarks/readers.py --constant-velocity [--count 100]
 
 Files are written by ``tests/readers/reader_fixtures.py`` into a temporary folder, sized like the real
@@ -13,7 +14,10 @@ Each reader's ``convert`` runs in this one process; the one-time costs (city map
 tables, INTERACTION file) are paid by a warm-up item and reported apart. ``--baseline`` times another
 version of a reader module in the same process, alternating with the current one (machines shared
 with other jobs: compare ratios, not rates from different runs). ``--cache`` also times the
-whole ``write_cache`` path (encode + shards). ``--constant-velocity`` converts the ScenarioNet
+whole ``write_cache`` path (read + encode + shards); ``--cache-baseline DIR`` times it as well with the
+``scenario.py`` and ``cache.py`` of another version found in DIR (``git show REV:src/rmp/scenario.py >
+DIR/scenario.py``, the same for ``src/rmp/data/cache.py``), alternating, on the baseline reader where
+``--baseline`` names one. ``--constant-velocity`` converts the ScenarioNet
 nuScenes files twice, with the velocity they store (a forward difference) and with the reader's
 backward differences, and scores constant velocity on both (nuScenes convention, focal = ego).
 """
@@ -159,6 +163,42 @@ def load_baseline(path: str, name: str):
     return module
 
 
+def load_cache_baseline(folder: str):
+    """The ``rmp.data.cache`` module of another version, on that version's ``rmp.scenario``: ``cache.py`` and
+    ``scenario.py`` in ``folder``."""
+    import importlib.util
+
+    scenario = load_baseline(str(Path(folder) / "scenario.py"), "scenario")
+    path = Path(folder) / "cache.py"
+    spec = importlib.util.spec_from_loader("baseline_cache", loader=None)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    text = path.read_text().replace("from rmp.scenario import", f"from {scenario.__name__} import")
+    exec(compile(text, str(path), "exec"), module.__dict__)
+    return module
+
+
+def measure_cache(cache_module, plan: DatasetPlan, folder: Path, source: str, split: str) -> float:
+    """Sequences per second of ``cache_module.write_cache`` over ``plan`` (one worker) into a new ``folder``."""
+    start = time.perf_counter()
+    summary = cache_module.write_cache(folder, plan.items, plan.convert, source=source, split=split,
+                                       time_step=plan.time_step, history_steps=plan.history_steps,
+                                       future_steps=plan.future_steps, progress=False)
+    return summary.count / (time.perf_counter() - start)
+
+
+def same_arrays(folder: Path, other: Path) -> bool:
+    """Whether two caches hold the same shards, array by array (dtype, shape and bytes)."""
+    shards = sorted(path.relative_to(folder) for path in folder.glob("shard_*/*.npy"))
+    if shards != sorted(path.relative_to(other) for path in other.glob("shard_*/*.npy")):
+        return False
+    for name in shards:
+        a, b = np.load(folder / name), np.load(other / name)
+        if a.dtype != b.dtype or a.shape != b.shape or a.tobytes() != b.tobytes():
+            return False
+    return True
+
+
 def compare(plan: DatasetPlan, baseline: DatasetPlan, repeats: int) -> tuple[float, float]:
     """Best steady sequences/s of ``plan`` and ``baseline`` over ``repeats`` runs, the two alternating in
     this process (so that both see the same load)."""
@@ -178,6 +218,8 @@ def main() -> None:
                         help="Argoverse 2 at real sizes (30-150 tracks, 100-300 lane segments, crossings, drivable areas)")
     parser.add_argument("--baseline", metavar="FILE", default=None,
                         help="another version of the reader module (one reader): both timed alternately, best of --repeats")
+    parser.add_argument("--cache-baseline", metavar="DIR", default=None,
+                        help="with --cache: scenario.py and cache.py of another version, write_cache timed alternately")
     parser.add_argument("--repeats", type=int, default=1, help="runs per reader; the best is reported")
     parser.add_argument("--constant-velocity", action="store_true",
                         help="score constant velocity on ScenarioNet nuScenes files, stored vs derived velocity")
@@ -189,7 +231,10 @@ def main() -> None:
         parser.error("--baseline compares one reader: name it with --readers")
     header = f"{'reader':<12} {'seq/s/core':>10} {'first item s':>12} {'agents':>7}"
     header += f" {'baseline seq/s':>14} {'ratio':>6}" if args.baseline else ""
-    print(header + ("  write_cache seq/s" if args.cache else ""))
+    if args.cache_baseline and not args.cache:
+        parser.error("--cache-baseline needs --cache")
+    header += "  write_cache seq/s" if args.cache else ""
+    print(header + ("  baseline  ratio" if args.cache_baseline else ""))
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.readers:
             root = Path(tmp) / name
@@ -197,21 +242,28 @@ def main() -> None:
             source, split = make(root, args.count)
             plan = plan_dataset(source, root, split)
             warm, rate, agents = measure(plan)
+            baseline_plan = load_baseline(args.baseline, name).plan(root, split) if args.baseline else None
             if args.baseline:
-                rate, baseline_rate = compare(plan, load_baseline(args.baseline, name).plan(root, split), args.repeats)
+                rate, baseline_rate = compare(plan, baseline_plan, args.repeats)
             else:
                 rate = max([rate] + [measure(plan)[1] for _ in range(args.repeats - 1)])
             line = f"{name:<12} {rate:>10.0f} {warm:>12.3f} {agents:>7}"
             if args.baseline:
                 line += f" {baseline_rate:>14.0f} {rate / baseline_rate:>6.2f}"
             if args.cache:
-                from rmp.data.cache import write_cache
+                import rmp.data.cache as cache
 
-                start = time.perf_counter()
-                summary = write_cache(Path(tmp) / f"cache-{name}", plan.items, plan.convert, source=source, split=split,
-                                      time_step=plan.time_step, history_steps=plan.history_steps,
-                                      future_steps=plan.future_steps, progress=False)
-                line += f"  {summary.count / (time.perf_counter() - start):>17.0f}"
+                old_cache = load_cache_baseline(args.cache_baseline) if args.cache_baseline else None
+                best, best_old = 0.0, 0.0
+                for k in range(args.repeats if old_cache else 1):
+                    best = max(best, measure_cache(cache, plan, Path(tmp) / f"cache-{name}-{k}", source, split))
+                    if old_cache:
+                        best_old = max(best_old, measure_cache(old_cache, baseline_plan or plan,
+                                                               Path(tmp) / f"cache-{name}-baseline-{k}", source, split))
+                line += f"  {best:>17.0f}"
+                if old_cache:
+                    same = same_arrays(Path(tmp) / f"cache-{name}-0", Path(tmp) / f"cache-{name}-baseline-0")
+                    line += f"  {best_old:>8.0f}  {best / best_old:>5.2f}  arrays {'identical' if same else 'DIFFER'}"
             print(line, flush=True)
 
 

@@ -337,3 +337,21 @@ def test_map_radius_keeps_the_map_near_the_focal_ego_and_scored_agents(tmp_path)
     assert summary.count == 1
     with pytest.raises(ValueError, match="map_radius"):
         av2.plan(tmp_path, "train", map_radius=-1.0)
+
+
+def test_the_garbage_collector_is_on_again_after_a_map(tmp_path):
+    import gc
+
+    path = F.write_av2_map(tmp_path / "log_map_archive_m.json", copies=1)
+    av2.read_map(path)
+    assert gc.isenabled()
+    path.write_text('{"lane_segments": {')
+    with pytest.raises(ReaderError):
+        av2.read_map(path)
+    assert gc.isenabled()
+    gc.disable()  # one that a caller turned off stays off
+    try:
+        av2.read_map(F.write_av2_map(tmp_path / "log_map_archive_n.json", copies=1))
+        assert not gc.isenabled()
+    finally:
+        gc.enable()

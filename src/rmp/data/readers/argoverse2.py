@@ -25,7 +25,9 @@ Speed: a map archive is parsed by orjson (``_load_json``) and its points convert
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
 import json
 import operator
 import os
@@ -224,12 +226,25 @@ class _MapPolylines:
         return np.split(self.points, self.sizes.cumsum()[:-1]) if len(self.sizes) else []
 
 
-def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
-    """The polylines of one ``log_map_archive_*.json``: lane centrelines, lane boundaries (each kept once:
-    neighbouring lanes share one, often in reverse order), drivable-area outlines, crossings."""
-    path = Path(path)
-    if not path.is_file():
-        raise ReaderError(f"{path}: map file not found")
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off for the block. Parsing a map makes ~15,000 objects (a dict per
+    point): with the collector on, the lists and lane objects alive meanwhile are promoted to its oldest
+    generation, so full collections of the whole process come ~5x as often (~0.5 ms per scenario, more than
+    orjson saves). Nothing in a parsed map is in a cycle: it is freed on return, before the collector runs."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _map_point_lists(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The point lists of a map file: [P, 3] points back to back, [V] sizes (every lane's left and right
+    boundary, then each drivable area, then each crossing's edge1 and edge2), the number of boundaries and
+    of areas."""
     payload = _load_json(path.read_bytes(), path)
     if not isinstance(payload, dict) or not isinstance(payload.get("lane_segments"), dict):
         raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
@@ -247,9 +262,19 @@ def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
     except AttributeError:  # not objects: raise what comes first in the order lanes, areas, crossings
         _map_values(payload, lanes, path)
         raise
-    area_count = len(areas)
     gathered = _all_points(values)
     points, sizes = gathered if gathered is not None else _map_values(payload, lanes, path)  # [P, 3], [V]
+    return points, sizes, bound_count, len(areas)
+
+
+def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
+    """The polylines of one ``log_map_archive_*.json``: lane centrelines, lane boundaries (each kept once:
+    neighbouring lanes share one, often in reverse order), drivable-area outlines, crossings."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReaderError(f"{path}: map file not found")
+    with _collector_paused():
+        points, sizes, bound_count, area_count = _map_point_lists(path)  # the parsed JSON is freed on return
     bound_points = int(sizes[:bound_count].sum())
     bounds, bound_sizes = points[:bound_points], sizes[:bound_count]
     order, polygon_sizes = _polygons(points[bound_points:, :2], sizes[bound_count : bound_count + area_count],
