@@ -162,6 +162,18 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
             with _autocast(dtype):
                 model(batch, steps=steps)
 
+        if config.get("exported"):  # the rmp export program (motion inputs, fp32)
+            from rmp.export import MotionPredictor, predictor_inputs
+
+            predictor = MotionPredictor(model, shapes["history"], shapes["future"]).eval()
+            example = predictor_inputs(batch, shapes["history"])
+            with torch.no_grad():
+                program = torch.export.export(predictor, example, strict=False).module()
+
+            def step() -> None:
+                with torch.inference_mode():
+                    program(*example)
+
         scenes = 1
     times = _timed(step, config["warmup"], config["repeats"])
     with FlopCounterMode(display=False) as counter:
@@ -172,7 +184,7 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
         "model": config["model"],
         "mode": mode,
         "inputs": inputs,
-        "dtype": dtype,
+        "dtype": dtype + ("-export" if config.get("exported") else ""),
         "best_s": best,
         "median_s": statistics.median(times),
         "scenes_per_s": scenes / best,
@@ -227,6 +239,7 @@ def main() -> None:
     parser.add_argument("--preset", default="paper", choices=["paper", "cpu"], help="cpu: configs/presets/cpu.yaml (d=64, 4 heads, batch 32, 64 polylines)")
     parser.add_argument("--threads", type=int, default=THREADS, help="torch threads of the measured process")
     parser.add_argument("--load", type=int, default=0, help="busy competitor processes running during the measurements")
+    parser.add_argument("--export", action="store_true", help="also time the rmp export program (fp32, motion inputs)")
     parser.add_argument("--json", help="also write the results here")
     parser.add_argument("--compare", help="an earlier --json file: print each figure's ratio to it")
     args = parser.parse_args()
@@ -266,8 +279,11 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
     )
     for dtype in args.dtypes:
         peak = matmul_peak(dtype, threads=args.threads)
-        for mode, inputs in [(mode, inputs) for mode in args.modes for inputs in args.inputs]:
-            config = dict(
+        runs = [(mode, inputs, False) for mode in args.modes for inputs in args.inputs]
+        if args.export and dtype == "fp32" and "infer" in args.modes and "motion" in args.inputs:
+            runs.append(("infer", "motion", True))
+        for mode, inputs, exported in runs:
+            config = dict(exported=exported,
                 model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, inputs=inputs,
                 warmup=args.warmup, repeats=args.repeats, threads=args.threads,
             )  # fmt: skip
@@ -288,7 +304,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
                 verdict = f"target <= {TARGET_LATENCY_MS:.0f} ms" + (f", official {OFFICIAL_LATENCY_MS:.0f} ms" if inputs == "motion" else "")
             decoded = "future steps" if inputs == "motion" else "all steps"
             print(
-                f"{args.model} h{args.num_heads} {dtype} {inputs:8s} ({decoded:12s})  {line}  {result['flops'] / 1e9:6.1f} GFLOP"
+                f"{args.model} {args.preset} {result['dtype']:11s} {inputs:8s} ({decoded:12s})  {line}  {result['flops'] / 1e9:6.1f} GFLOP"
                 f"  {result['flops_per_s'] / 1e9:6.1f} GFLOP/s = {100 * result['flops_per_s'] / peak:4.1f}% of mm peak {peak / 1e9:.0f}"
                 f"  peak RSS {result['peak_rss_mib']:.0f} MiB  [{verdict}]" + _ratio(result, before),
                 flush=True,
