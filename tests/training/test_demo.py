@@ -21,3 +21,20 @@ def test_demo_end_to_end_tiny(tmp_path, capsys):
         assert (out / "figures" / figure).stat().st_size > 5000
     for split in ("train", "val", "test"):
         assert (data / split / "manifest.json").exists()
+
+
+def test_a_rerun_replaces_the_earlier_report_and_nothing_else(tmp_path):
+    from rmp.training.demo import _clear_previous
+
+    out = tmp_path / "report"
+    (out / "pretrain").mkdir(parents=True)
+    (out / "pretrain" / "config.yaml").write_text("stage: pretrain\n")
+    (out / "report.json").write_text("{}")
+    (out / "notes.txt").write_text("mine")
+    _clear_previous(out)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    other = tmp_path / "other"
+    (other / "scratch").mkdir(parents=True)  # a folder of that name, not a demo run
+    with pytest.raises(FileExistsError, match="not a demo report"):
+        _clear_previous(other)
+    assert (other / "scratch").exists()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -63,6 +64,7 @@ def run_demo(
     pre_min = pretrain_minutes if pretrain_minutes is not None else pre_min
     fine_min = finetune_minutes if finetune_minutes is not None else fine_min
     out.mkdir(parents=True, exist_ok=True)
+    _clear_previous(out)
     timings: dict[str, float] = {}
 
     start = time.perf_counter()
@@ -127,6 +129,21 @@ def _constant_velocity_row(config: dict[str, Any], data: Path) -> dict[str, floa
     metrics = build_metrics(1, config["eval"]["convention"], False, float(config["eval"]["miss_threshold"]))
     agents = "focal" if config["model"]["name"] == "autobot_ego" else config["eval"]["agents"]
     return evaluate_constant_velocity(dataset, metrics, agents)
+
+
+DEMO_PRODUCTS = ("pretrain", "finetune", "scratch", "figures", "report.json", "comparison.txt")
+
+
+def _clear_previous(out: Path) -> None:
+    """A rerun of the demo replaces the report of an earlier one (its own run folders and files only)."""
+    found = [out / name for name in DEMO_PRODUCTS if (out / name).exists()]
+    if not found:
+        return
+    if not (out / "report.json").exists() and not any((path / "config.yaml").exists() for path in found if path.is_dir()):
+        raise FileExistsError(f"{out}: holds files that are not a demo report; choose another --out")
+    log.info("replacing the earlier demo report in %s", out)
+    for path in found:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
 def _figures(out: Path, data: Path, tuned: str, scratch: str) -> None:
