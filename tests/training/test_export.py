@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 from test_stages import tiny
@@ -60,3 +62,30 @@ def test_export_refuses_what_it_cannot_carry(synthetic_root, tmp_path):
     with pytest.raises(ExportError, match="a pretraining checkpoint"):
         export_checkpoint(run["best"], tmp_path / "x.pt2", synthetic_root)
     assert not (tmp_path / "x.pt2").exists()
+
+
+def test_slim_checkpoint_predicts_like_the_full_one(scratch_run, synthetic_root, tmp_path):
+    from rmp.training.checkpoints import read_checkpoint, slim_checkpoint
+
+    slim = tmp_path / "slim.ckpt"
+    slim_checkpoint(scratch_run["best"], slim)
+    payload = read_checkpoint(slim)
+    assert "optimizer_states" not in payload and slim.stat().st_size < 0.6 * Path(scratch_run["best"]).stat().st_size
+    full, small = load_module(scratch_run["best"]).eval(), load_module(slim).eval()
+    dataset = ScenarioDataset(synthetic_root / "test", full.config["data"]["max_agents"], full.config["data"]["max_polylines"])
+    batch = full._masked(dataset.__getitems__([0, 1]), train=False)
+    with torch.no_grad():
+        torch.testing.assert_close(small(batch)["loc"], full(batch)["loc"], rtol=0, atol=0)
+
+
+def test_the_shipped_sumo_model_loads_and_predicts(synthetic_root):
+    shipped = Path(__file__).resolve().parents[2] / "models" / "sumo" / "autobot_ego_scratch_20min.ckpt"
+    module = load_module(shipped).eval()  # weights-only read
+    assert module.config["model"]["name"] == "autobot_ego" and module.config["mask"]["task"] == "motion"
+    dataset = ScenarioDataset(synthetic_root / "test", module.config["data"]["max_agents"], module.config["data"]["max_polylines"])
+    batch = module._masked(dataset.__getitems__([0, 1, 2]), train=False)
+    with torch.no_grad():
+        out = module(batch)
+    assert out["loc"].shape == (3, 6, 1, 30, 2) and torch.isfinite(out["loc"]).all()
+    probabilities = out["mode_logits"].softmax(-1)
+    assert probabilities.max() > 1.0 / 6 + 0.01  # a trained mode head, not a uniform one

@@ -124,6 +124,21 @@ class SafeCheckpointIO(TorchCheckpointIO):
         return read_payload(path, map_location if map_location is not None else "cpu")
 
 
+def slim_checkpoint(source: str | os.PathLike, out: str | os.PathLike) -> dict[str, Any]:
+    """Write ``out`` with only what ``load_module`` needs (weights and hyperparameters, no optimiser
+    or loop state): a checkpoint to ship, a third of the size. It loads, predicts and evaluates like
+    the source; it cannot resume training. Returns the payload written."""
+    payload = read_checkpoint(source)
+    slim = {
+        "state_dict": {name: tensor for name, tensor in payload["state_dict"].items() if "metrics" not in name},
+        "hyper_parameters": payload["hyper_parameters"],
+        "epoch": payload.get("epoch"),
+        "global_step": payload.get("global_step"),
+    }
+    write_checkpoint(slim, out)
+    return slim
+
+
 def load_module(path: str | os.PathLike, config_overrides: dict[str, Any] | None = None):
     """Rebuild the LightningModule of a checkpoint (optionally with changed config groups)."""
     payload = read_checkpoint(path)
