@@ -51,6 +51,9 @@ estimate: >
   0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
   0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
   cores run other jobs expect up to twice as long.
+  Measured 2026-12-15 (bf16-mixed AutoBots): HiVT-64 seed 0 scratch 10.9 min, RMP 5.0 + 4.0 min, plus
+  about 0.5 min of evaluation each; an AutoBot-Ego pretraining step (every agent and step decoded) took
+  3.4 s against 0.18 s for a task step in rmp demo, so its RMP runs take about 25 min each.
 quick:
   seeds: [0, 1]
   budget: {pretrain: 2, finetune: 2, validate_every: 2}

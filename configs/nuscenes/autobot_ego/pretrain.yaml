@@ -6,3 +6,5 @@ mask:
   profile: pointwise
   ratio: 0.75
   target_policy: all
+trainer:
+  precision: 32-true  # see configs/sumo/autobot_ego/pretrain.yaml
