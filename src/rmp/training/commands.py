@@ -29,6 +29,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import OmegaConf
 
+from rmp.data.cache import count_argument
 from rmp.data.loader import ScenarioDataModule, ScenarioDataset, make_loader
 from rmp.scenario import Visibility, to_source_frame
 from rmp.training.checkpoints import (
@@ -388,15 +389,8 @@ def evaluate_add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _threads_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--threads", type=_positive, default=None,
+    parser.add_argument("--threads", type=count_argument, default=None,
                         help="torch threads (default: torch's); 1 keeps latency steady when other processes share the cores")
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _set_threads(args: argparse.Namespace) -> None:
