@@ -294,3 +294,45 @@ def test_untrained_model_predicts_the_anchor(name: str) -> None:
     both = batch["shown"][:, rows, history - 2] & batch["shown"][:, rows, history - 1]
     for mode in range(output["loc"].shape[1]):
         torch.testing.assert_close(output["loc"][:, mode][both], expected[:, rows][both], atol=1e-5, rtol=0)
+
+
+def test_ego_decodes_chosen_rows_as_decoding_all() -> None:
+    """AutoBot-Ego with a [B, R] tensor of rows (pretraining with pretrain.decode_rows): each chosen
+    row's outputs are those of decoding every row; AutoBot-Joint refuses a subset."""
+    torch.manual_seed(0)
+    model = create_model("autobot_ego", **TINY).eval()
+    batch = make_batch(batch_size=3, num_agents=5)
+    rows = torch.tensor([[2, 0], [4, 1], [3, 3]])
+    with torch.no_grad():
+        every = model(batch, agents="all")
+        chosen = model(batch, agents=rows)
+    assert chosen["loc"].shape[2] == 2 and chosen["mode_logits"].shape == (3, 2, model.num_modes)
+    for b in range(3):
+        for r in range(2):
+            row = int(rows[b, r])
+            for key in ("loc", "scale", "rho"):
+                torch.testing.assert_close(chosen[key][b, :, r], every[key][b, :, row], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(chosen["mode_logits"][b, r], every["mode_logits"][b, row], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="row subset is for AutoBot-Ego"):
+        create_model("autobot_joint", **TINY)(batch, agents=rows)
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+def test_probability_queries_from_the_decoder(name: str) -> None:
+    """probability_queries='decoder': the mode logits change with the decoded trajectories (the
+    queries carry them), stay finite for padded agents, and a misspelt value is refused."""
+    torch.manual_seed(0)
+    model = create_model(name, probability_queries="decoder", **TINY).eval()
+    batch = make_batch(batch_size=2, num_agents=4)
+    with torch.no_grad():
+        before = model(batch)["mode_logits"]
+        model.decoder.step_mode_seeds.add_(torch.randn_like(model.decoder.step_mode_seeds))  # other decoded features
+        after = model(batch)["mode_logits"]
+    assert torch.isfinite(before).all() and not torch.allclose(before, after)
+    seeds = create_model(name, **TINY).eval()
+    with torch.no_grad():
+        base = seeds(batch)["mode_logits"]
+        seeds.decoder.step_mode_seeds.add_(torch.randn_like(seeds.decoder.step_mode_seeds))
+        torch.testing.assert_close(seeds(batch)["mode_logits"], base)  # AutoBots' queries ignore the trajectories
+    with pytest.raises(ValueError, match="probability_queries"):
+        create_model(name, probability_queries="decoded", **TINY)

@@ -183,3 +183,28 @@ def test_hivt_pretrains_transfers_and_evaluates_through_the_same_stages(syntheti
     assert main(["evaluate", tuned["best"], "--data", str(synthetic_root), "--out", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())["metrics"]
     assert metrics["num_agents"] > 0 and np.isfinite(metrics["min_fde"])
+
+
+def test_ego_pretraining_on_a_row_subset(synthetic_root, tmp_path):
+    """pretrain.decode_rows: a training step decodes R rows per scene, drawn among the agents with a
+    loss-target cell (only they are scored), and the run trains; the config check refuses it for a
+    joint backbone and a value below 1."""
+    config = load_config(["sumo/autobot_ego/pretrain.yaml"], tiny(
+        synthetic_root, tmp_path / "p", "pretrain.decode_rows=2", "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
+    ))
+    data = datamodule(config)
+    data.setup("fit")
+    module = build_module(config, data)
+    batch = module._masked(next(iter(data.train_dataloader())), train=True)
+    rows = module.training_rows(batch)
+    assert rows.shape == (batch["agent_mask"].shape[0], 2)
+    eligible = batch["agent_mask"] & batch["target_mask"].any(-1)
+    picked = eligible.gather(1, rows)
+    assert (picked | (eligible.sum(1, keepdim=True) < 2)).all()  # eligible rows first
+    loss = module.training_step(next(iter(data.train_dataloader())), 0)
+    assert torch.isfinite(loss) and loss.requires_grad
+    assert fit(config)["steps"] > 0
+    with pytest.raises(ValueError, match="decode_rows is for autobot_ego"):
+        load_config(["sumo/autobot_joint/pretrain.yaml"], ["pretrain.decode_rows=2"])
+    with pytest.raises(ValueError, match="whole number >= 1"):
+        load_config(["sumo/autobot_ego/pretrain.yaml"], ["pretrain.decode_rows=0"])

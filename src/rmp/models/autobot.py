@@ -256,6 +256,11 @@ class AutoBotDecoder(nn.Module):
     offset from the anchor in units of ``step_scale * (ahead + 1)`` metres (and the spread in the
     same units), and its last layer starts at zero, so an untrained decoder predicts the anchor.
 
+    Mode probabilities: K learned queries attend to ``scene`` (and the map with
+    ``probability_attends_map``); with ``probability_queries="decoder"`` each query also carries its
+    mode's decoded features pooled over steps and agents, so the head scores the hypotheses it sees
+    (AutoBots: ``"seeds"``, the queries know nothing of the trajectories).
+
     Decoder queries: ``seeds="step_mode"`` learns one seed per (step, mode), as AutoBots does;
     ``"mode_sinusoid"`` adds a learned seed per mode to the sinusoidal encoding of the step.
     Temporal self-attention runs over the decoded steps only (a subset such as the future is its
@@ -282,9 +287,13 @@ class AutoBotDecoder(nn.Module):
         causal: bool = True,
         probability_attends_map: bool = True,
         step_scale: float = 0.5,
+        probability_queries: str = "seeds",
     ):
         super().__init__()
         self.step_scale = step_scale
+        if probability_queries not in ("seeds", "decoder"):
+            raise ValueError(f"probability_queries must be 'seeds' or 'decoder', got {probability_queries!r}")
+        self.probability_queries = probability_queries
         if seeds not in ("step_mode", "mode_sinusoid"):
             raise ValueError(f"decoder seeds must be 'step_mode' or 'mode_sinusoid', got {seeds!r}")
         self.num_agent_types = num_agent_types
@@ -310,6 +319,10 @@ class AutoBotDecoder(nn.Module):
         nn.init.zeros_(self.output[-1].weight)  # offset 0 from the anchor, unit-ish scales, rho 0
         nn.init.zeros_(self.output[-1].bias)
         self.probability_seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
+        # "decoder": each mode's query also carries its decoded trajectory (pooled over agents and steps)
+        self.probability_pool = (
+            nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, hidden_dim)) if probability_queries == "decoder" else None
+        )
         self.probability_attention = CrossAttentionLayer(hidden_dim, num_heads, dropout)
         self.probability_map = CrossAttentionLayer(hidden_dim, num_heads, dropout) if probability_attends_map else None
         self.probability_feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
@@ -362,6 +375,8 @@ class AutoBotDecoder(nn.Module):
 
         memory = batch * agents if per_agent_modes else batch
         queries = self.probability_seeds.expand(memory, modes, dim)  # [B | B * N, K, D]
+        if self.probability_pool is not None:
+            queries = queries + self.probability_pool(self.pooled_modes(x, agent_mask, per_agent_modes))
         queries = self.probability_attention(queries, scene, scene_mask)
         if self.probability_map is not None:
             if per_agent_modes:
@@ -374,6 +389,16 @@ class AutoBotDecoder(nn.Module):
         if per_agent_modes:
             mode_logits = mode_logits.view(batch, agents, modes)  # [B, N, K]
         return {"loc": loc, "scale": scale, "rho": rho, "mode_logits": mode_logits}
+
+    @staticmethod
+    def pooled_modes(x: torch.Tensor, agent_mask: torch.Tensor, per_agent_modes: bool) -> torch.Tensor:
+        """Decoder features [B, N, K, T', D] -> one vector per mode: the mean over steps and (scene-level
+        modes) over the real agents, [B, K, D]; per agent, [B * N, K, D]."""
+        per_mode = x.mean(dim=3)  # [B, N, K, D]
+        if per_agent_modes:
+            return per_mode.flatten(0, 1)  # [B * N, K, D]
+        weight = agent_mask.to(per_mode.dtype)[:, :, None, None]  # [B, N, 1, 1]
+        return (per_mode * weight).sum(1) / weight.sum(1).clamp(min=1)  # [B, K, D]
 
 
 class AutoBot(nn.Module):
@@ -394,6 +419,8 @@ class AutoBot(nn.Module):
     ``forward(batch, steps, agents)``: ``steps`` [T'] are the step indices to decode (e.g. the future
     steps for motion prediction); None decodes all T. ``agents="all"`` decodes every row (pretraining
     reconstructs every agent); AutoBot-Ego then decodes each row as its own ego, with per-agent modes.
+    AutoBot-Ego also takes ``agents`` = a [B, R] int64 tensor of rows: those rows only, each as its own
+    ego (N' = R; pretraining with ``pretrain.decode_rows``), with the outputs of decoding every row.
     ``agents=None``: the backbone's own set (joint: every row; ego: the focal row 0, N' = 1).
 
     Only shown cells reach the network: positions, headings and sizes of shown cells, the motion
@@ -435,6 +462,7 @@ class AutoBot(nn.Module):
         causal_decoder: bool = True,
         probability_attends_map: bool = True,
         step_scale: float = 0.5,
+        probability_queries: str = "seeds",
     ):
         super().__init__()
         self.joint = joint
@@ -448,7 +476,7 @@ class AutoBot(nn.Module):
         self.decoder = AutoBotDecoder(
             hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
             max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block, decoder_seeds,
-            seed_steps, causal_decoder, probability_attends_map, step_scale,
+            seed_steps, causal_decoder, probability_attends_map, step_scale, probability_queries,
         )  # fmt: skip
 
     def forward(
@@ -460,8 +488,13 @@ class AutoBot(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """``encoded`` [T_c]: the steps to encode when the caller knows every other step is hidden in
         every cell (an exported motion predictor: the history); None finds them (``encoded_steps``)."""
+        rows = None
+        if isinstance(agents, torch.Tensor):  # [B, R] row indices, each decoded as its own ego
+            if self.joint:
+                raise ValueError("AutoBot-Joint decodes every agent with scene-level modes; a row subset is for AutoBot-Ego")
+            rows, agents = agents, "all"
         if agents not in (None, "all"):
-            raise ValueError(f"agents must be None (the backbone's own set) or 'all', got {agents!r}")
+            raise ValueError(f"agents must be None (the backbone's own set), 'all' or a [B, R] tensor of rows, got {agents!r}")
         input_states, shown, agent_mask, agent_type = _check_inputs(batch)
         num_steps = input_states.shape[2]
         steps = check_steps(steps, num_steps, input_states.device)  # [T']
@@ -481,6 +514,13 @@ class AutoBot(nn.Module):
         if self.joint:
             decoded = slice(None)
             scene, scene_mask = context.reshape(batch_size, -1, dim), shown.reshape(batch_size, -1)  # [B, N * T, D]
+        elif rows is not None:  # the chosen rows, each decoded as its own ego
+            per_agent = True
+            context, shown, agent_type, agent_mask, anchor, ahead = (
+                gather_rows(value, rows) for value in (context, shown, agent_type, agent_mask, anchor, ahead)
+            )  # [B, R, ...]
+            decoded = slice(None)
+            scene, scene_mask = context.reshape(-1, context_steps, dim), shown.reshape(-1, context_steps)  # [B * R, T_c, D]
         elif agents == "all":  # every row decoded as its own ego, each with its own modes
             decoded, per_agent = slice(None), True
             scene, scene_mask = context.reshape(-1, context_steps, dim), shown.reshape(-1, context_steps)  # [B * N, T_c, D]
@@ -526,6 +566,12 @@ class AutoBotEgo(AutoBot):
 
     def __init__(self, **config):
         super().__init__(joint=False, **config)
+
+
+def gather_rows(values: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``values`` [B, N, ...] at the agent rows ``rows`` [B, R] (int64) -> [B, R, ...]."""
+    index = rows.reshape(*rows.shape, *([1] * (values.ndim - 2))).expand(-1, -1, *values.shape[2:])
+    return values.gather(1, index)
 
 
 def _full_precision(head: nn.Module, x: torch.Tensor) -> torch.Tensor:

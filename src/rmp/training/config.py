@@ -1,7 +1,7 @@
 """Run configuration: YAML files under ``configs/`` with command-line overrides (OmegaConf).
 
 A config has the groups ``data``, ``model``, ``mask``, ``loss``, ``optim``, ``trainer``, ``eval``,
-``finetune`` and the keys ``stage``, ``seed``, ``run_dir``. ``load_config`` starts from
+``pretrain``, ``finetune`` and the keys ``stage``, ``seed``, ``run_dir``. ``load_config`` starts from
 ``DEFAULTS``, merges the files in order (``base:`` entries in a file are merged first) and then
 ``key=value`` overrides such as ``trainer.max_epochs=3 mask.ratio=0.5``.
 """
@@ -71,6 +71,9 @@ DEFAULTS: dict[str, Any] = {
         "agents": "scored",  # focal | scored | all
         "miss_threshold": 2.0,
     },
+    "pretrain": {
+        "decode_rows": None,  # AutoBot-Ego: rows decoded per scene in a training step (None: every row)
+    },
     "finetune": {
         "pretrained": None,  # a pretraining checkpoint
         "init_decoder": False,  # True: start the task decoder from the pretraining decoder
@@ -128,6 +131,14 @@ def _check(config: DictConfig) -> None:
         raise ValueError("a pretraining run needs mask.task=pretrain")
     if config.stage != "pretrain" and config.mask.task == "pretrain":
         raise ValueError(f"a {config.stage} run needs a task mask (mask.task=motion|conditional|occlusion)")
+    rows = config.pretrain.decode_rows
+    if rows is not None:
+        if isinstance(rows, bool) or not isinstance(rows, int) or rows < 1:
+            raise ValueError(f"pretrain.decode_rows must be a whole number >= 1 or null (every row), got {rows!r}")
+        if config.model.get("name") != "autobot_ego":
+            raise ValueError(
+                f"pretrain.decode_rows is for autobot_ego (each row decoded as its own ego); {config.model.get('name')} decodes every agent jointly"
+            )
 
 
 def _check_constructor_keys(config: DictConfig) -> None:

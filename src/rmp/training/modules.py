@@ -22,6 +22,7 @@ import time
 from rmp.losses import create_loss
 from rmp.masking import MaskConfig, Masker
 from rmp.metrics import agent_set, motion_metrics
+from rmp.models.autobot import gather_rows
 from rmp.models.registry import create_model
 from rmp.scenario import Visibility
 
@@ -159,9 +160,41 @@ class _Stage(L.LightningModule):
 
 
 class PretrainModule(_Stage):
-    """Random-mask pretraining: K completions of every agent over every step."""
+    """Random-mask pretraining: K completions of every agent over every step.
+
+    With ``pretrain.decode_rows = R`` (AutoBot-Ego) a training step decodes R random rows per scene,
+    drawn among the agents with a loss-target cell, instead of all of them (every row is its own ego,
+    so the cost grows with the rows decoded); every agent is still reconstructed, on average R / N of
+    the steps. Validation decodes every row.
+    """
 
     decode_agents = "all"
+
+    def training_rows(self, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """[B, R] rows to decode in this training step, or None (every row)."""
+        rows = (self.config.get("pretrain") or {}).get("decode_rows")
+        agents = batch["agent_mask"].shape[1]
+        if rows is None or int(rows) >= agents:
+            return None
+        eligible = batch["agent_mask"] & batch["target_mask"].any(dim=-1)  # [B, N]
+        # random order among the eligible rows, the others after them
+        score = torch.rand(eligible.shape, device=eligible.device) + eligible.to(torch.float32)
+        return score.topk(int(rows), dim=1).indices  # [B, R]
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        batch = self._masked(batch, train=True)
+        rows = None if self.is_joint else self.training_rows(batch)
+        if rows is None:
+            output = self(batch)
+            losses = self._loss(batch, output)
+        else:
+            output = self.network(batch, steps=self.decode_steps(), agents=rows)
+            chosen = {key: gather_rows(batch[key], rows) for key in ("agent_states", "target_mask")}
+            losses = self._loss(chosen, output)
+        size = batch["agent_states"].shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=size, prog_bar=False)
+        self.log("train_loss", losses["total"].detach(), batch_size=size, prog_bar=True, logger=False)
+        return losses["total"]
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         batch = self._masked(batch, train=False)
