@@ -13,7 +13,8 @@ Argoverse 2: ~40 tracks and ~100 lane segments per scenario, or with ``--av2-rea
 Each reader's ``convert`` runs in this one process; the one-time costs (city map index, nuScenes
 tables, INTERACTION file) are paid by a warm-up item and reported apart. ``--baseline`` times another
 version of a reader module in the same process, alternating with the current one (machines shared
-with other jobs: compare ratios, not rates from different runs). ``--cache`` also times the
+with other jobs: compare ratios, not rates from different runs), and checks that both give the same
+scenarios, array for array. ``--cache`` also times the
 whole ``write_cache`` path (read + encode + shards); ``--cache-baseline DIR`` times it as well with the
 ``scenario.py`` and ``cache.py`` of another version found in DIR (``git show REV:src/rmp/scenario.py >
 DIR/scenario.py``, the same for ``src/rmp/data/cache.py``), alternating, on the baseline reader where
@@ -199,6 +200,27 @@ def same_arrays(folder: Path, other: Path) -> bool:
     return True
 
 
+def same_scenarios(plan: DatasetPlan, baseline: DatasetPlan) -> bool:
+    """Whether both readers give the same scenarios for every item: each field equal, arrays by dtype, shape
+    and bytes (``metadata`` arrays too)."""
+    def fields(scenario) -> dict:
+        out = {}
+        for name, value in vars(scenario).items():
+            if name == "metadata":
+                value = {key: (v.dtype.str, v.shape, v.tobytes()) if isinstance(v, np.ndarray) else v
+                         for key, v in value.items()}
+            elif isinstance(value, np.ndarray):
+                value = (value.dtype.str, value.shape, value.tobytes())
+            out[name] = value
+        return out
+
+    for item, baseline_item in zip(plan.items, baseline.items, strict=True):
+        ours, theirs = list(plan.convert(item)), list(baseline.convert(baseline_item))
+        if len(ours) != len(theirs) or any(fields(a) != fields(b) for a, b in zip(ours, theirs)):
+            return False
+    return True
+
+
 def compare(plan: DatasetPlan, baseline: DatasetPlan, repeats: int) -> tuple[float, float]:
     """Best steady sequences/s of ``plan`` and ``baseline`` over ``repeats`` runs, the two alternating in
     this process (so that both see the same load)."""
@@ -230,7 +252,7 @@ def main() -> None:
     if args.baseline and len(args.readers) != 1:
         parser.error("--baseline compares one reader: name it with --readers")
     header = f"{'reader':<12} {'seq/s/core':>10} {'first item s':>12} {'agents':>7}"
-    header += f" {'baseline seq/s':>14} {'ratio':>6}" if args.baseline else ""
+    header += f" {'baseline seq/s':>14} {'ratio':>6}  outputs" if args.baseline else ""
     if args.cache_baseline and not args.cache:
         parser.error("--cache-baseline needs --cache")
     header += "  write_cache seq/s" if args.cache else ""
@@ -250,6 +272,7 @@ def main() -> None:
             line = f"{name:<12} {rate:>10.0f} {warm:>12.3f} {agents:>7}"
             if args.baseline:
                 line += f" {baseline_rate:>14.0f} {rate / baseline_rate:>6.2f}"
+                line += "  identical" if same_scenarios(plan, baseline_plan) else "  DIFFER"
             if args.cache:
                 import rmp.data.cache as cache
 

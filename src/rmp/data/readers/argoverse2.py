@@ -21,6 +21,8 @@ pedestrian crossings as closed polygons ``edge1 + reversed(edge2)`` (CROSSWALK).
 Speed: a map archive is parsed by orjson (``_load_json``) and its points converted in one pass
 (``_all_points``), and the polylines are built for all lanes at once (``_resample``, ``_map_arrays``:
 ``base.resample_many`` and ``PolylineIndex`` on lines stored back to back, bit for bit the same).
+At real sizes (~280 KB of map JSON) about half of a scenario's time is orjson making and freeing a dict
+per point (centrelines included, which are then ignored); the parquet read is another tenth.
 """
 
 from __future__ import annotations
@@ -132,16 +134,24 @@ def _ranges(starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
 _FRACTION = np.linspace(0.0, 1.0, CENTERLINE_POINTS)  # where base.resample_many puts its targets
 
 
-def _resample(flat: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+def _resample(flat: np.ndarray, sizes: np.ndarray, columns: int | None = None) -> np.ndarray:
     """``base.resample_many(lines, CENTERLINE_POINTS)`` of the lines ``flat`` [P, D] holds back to back
     (``sizes`` [L]): [L, 10, D], the same arithmetic on the same concatenation (bit for bit), without a
-    Python pass per line."""
+    Python pass per line. ``columns``: only the first ``columns`` coordinates of the result (the arc length
+    still measured in all D)."""
     ends = sizes.cumsum()
     starts = ends - sizes
     step = flat[1:] - flat[:-1]
+    square = step * step
+    if flat.shape[1] < 8:  # np.linalg.norm(step, axis=1): add.reduce sums fewer than 8 terms left to right
+        length = square[:, 0].copy()
+        for k in range(1, flat.shape[1]):
+            length += square[:, k]
+    else:
+        length = np.add.reduce(square, axis=1)
     seg = np.empty(len(flat))
     seg[0] = 0.0
-    seg[1:] = np.sqrt(np.add.reduce(step * step, axis=1))  # np.linalg.norm(step, axis=1)
+    seg[1:] = np.sqrt(length)
     seg[starts] = 0.0  # no segment across two lines
     arc = seg.cumsum()
     arc -= arc[starts].repeat(sizes)  # arc length from each line's start
@@ -160,8 +170,12 @@ def _resample(flat: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     positive = span > 0
     weight = np.where(positive, (target - base) / np.where(positive, span, 1.0), 0.0)
     weight = np.minimum(np.maximum(weight, 0.0), 1.0)
-    start = flat[low]
-    return start + weight[..., None] * (flat[high] - start)
+    out = np.empty(low.shape + (flat.shape[1] if columns is None else columns,))  # [L, 10, D]
+    for k in range(out.shape[-1]):  # one coordinate at a time: 1-D gathers, faster than gathering rows
+        coordinate = flat[:, k]
+        start = coordinate[low]
+        out[..., k] = start + weight * (coordinate[high] - start)
+    return out
 
 
 def _unique_lines(flat: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -281,12 +295,12 @@ def _read_map_polylines(path: str | os.PathLike) -> _MapPolylines:
                                      sizes[bound_count + area_count :])
     lane_count = bound_count // 2
     if lane_count:
-        resampled = _resample(bounds, bound_sizes)  # [2L, 10, 3]: left, right, left, right...
+        resampled = _resample(bounds, bound_sizes, columns=2)  # [2L, 10, 2]: left, right, left, right...
         centers = (resampled[0::2] + resampled[1::2]) / 2.0
         kept = _unique_lines(bounds, bound_sizes)
         ends = bound_sizes.cumsum()
         rows = np.concatenate([_ranges(ends[kept] - bound_sizes[kept], bound_sizes[kept]), bound_points + order])
-        xy = np.concatenate([centers[:, :, :2].reshape(-1, 2), points[rows, :2]])
+        xy = np.concatenate([centers.reshape(-1, 2), points[rows, :2]])
         sizes = np.concatenate([np.full(lane_count, CENTERLINE_POINTS), bound_sizes[kept], polygon_sizes])
     else:
         kept, xy, sizes = np.zeros(0, dtype=np.int64), points[bound_points + order, :2], polygon_sizes
@@ -458,7 +472,11 @@ def read_scenario(
     tracks, codes = _first_seen(col["track_id"])
     track_ids = np.asarray(tracks, dtype=str)
     n = len(track_ids)
-    keep = unique_cells(codes, step, values, str(path), track_ids, lambda row: f"row {row}")
+    cell = codes * total + step  # [R] each row's (track, step) cell
+    if np.bincount(cell, minlength=n * total).max() > 1:  # a cell twice: unique_cells drops or names the rows
+        keep = unique_cells(codes, step, values, str(path), track_ids, lambda row: f"row {row}")
+    else:
+        keep = None
     names, kind_codes = _first_seen(col["object_type"])
     unknown = [name for name in names if name not in AGENT_TYPES]
     if unknown:
@@ -466,20 +484,20 @@ def read_scenario(
     per_row = np.array([int(AGENT_TYPES[name]) for name in names], dtype=np.int8)[kind_codes]
     category = np.zeros(n, dtype=np.int64)
     np.maximum.at(category, codes, col["object_category"].to_numpy().astype(np.int64))
-    if not keep.all():
-        codes, step, values, per_row = codes[keep], step[keep], values[keep], per_row[keep]
+    if keep is not None and not keep.all():
+        codes, step, values, per_row, cell = codes[keep], step[keep], values[keep], per_row[keep], cell[keep]
 
-    # float32 cells written once: the same rounding as building float64 and casting
-    states = np.zeros((n, total, NUM_FEATURES), dtype=np.float32)
     valid = np.zeros((n, total), dtype=bool)
-    cell = codes * total + step
-    states.reshape(n * total, NUM_FEATURES)[cell, X : VY + 1] = values  # X, Y, HEADING, VX, VY are features 0-4
     valid.reshape(-1)[cell] = True
-    agent_type = np.full(n, int(AgentType.OTHER), dtype=np.int8)
-    latest_first = np.argsort(step, kind="stable")[::-1]
-    agent_type[codes[latest_first]] = per_row[latest_first]  # one type per track: its earliest row's, never a future row's
-    states[..., LENGTH] = np.where(valid, _SIZES[agent_type, 0][:, None], 0.0)
-    states[..., WIDTH] = np.where(valid, _SIZES[agent_type, 1][:, None], 0.0)
+    row_type = np.zeros((n, total), dtype=np.int8)
+    row_type.reshape(-1)[cell] = per_row
+    agent_type = row_type[np.arange(n), valid.argmax(axis=1)]  # one type per track: its earliest row's, never a future row's
+    # float32 cells written once, all seven features: the same rounding as building float64 and casting
+    rows = np.empty((len(cell), NUM_FEATURES))  # [R, F]
+    rows[:, X : VY + 1] = values  # X, Y, HEADING, VX, VY are features 0-4
+    rows[:, [LENGTH, WIDTH]] = _SIZES[agent_type[codes]]
+    states = np.zeros((n, total, NUM_FEATURES), dtype=np.float32)
+    states.reshape(n * total, NUM_FEATURES)[cell] = rows
 
     focal_column = col["focal_track_id"]
     if pa.types.is_dictionary(focal_column.type) and len(focal_column.dictionary) == 1 and not focal_column.null_count:
