@@ -47,6 +47,7 @@ from rmp.data.synthetic import random_scenario
 from rmp.losses import AutoBotLoss
 from rmp.masking import apply_mask, loss_target, motion_mask
 from rmp.models import create_model
+from rmp.models.autobot import gather_rows
 from rmp.scenario import normalize
 
 THREADS = 2  # default; --threads
@@ -128,17 +129,24 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
     dtype, mode, inputs = config["dtype"], config["mode"], config["inputs"]
     shapes = config["shapes"]
     steps = decoded_steps(inputs, shapes["history"], shapes["future"])
+    # AutoBot-Ego pretraining decodes rows as their own egos: every row, or decode_rows random ones
+    agents: Any = None
+    if inputs == "pretrain" and config["model"] == "autobot_ego":
+        agents = "all"
     if mode == "train":
         batch = make_batch(shapes["batch"], shapes["agents"], shapes["history"], shapes["future"], shapes["polylines"], shapes["points"], inputs=inputs)
         columns = slice(None) if steps is None else steps
         target = batch["agent_states"][:, :, columns, :2]  # [B, N, T', 2], the decoded steps
         target_mask = batch["target_mask"][:, :, columns]  # [B, N, T']
+        if agents == "all" and config.get("decode_rows"):
+            agents = torch.rand(batch["agent_mask"].shape).argsort(dim=1)[:, : config["decode_rows"]]  # [B, R]
+            target, target_mask = gather_rows(target, agents), gather_rows(target_mask, agents)
         optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
         model.train()
 
         def step() -> None:
             with _autocast(dtype):
-                output = model(batch, steps=steps)
+                output = model(batch, steps=steps, agents=agents)
             terms = loss_fn(output, target, target_mask)
             optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
@@ -146,7 +154,7 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
 
         def counted() -> None:
             with _autocast(dtype):
-                output = model(batch, steps=steps)
+                output = model(batch, steps=steps, agents=agents)
             loss_fn(output, target, target_mask)["total"].backward()
 
         scenes = shapes["batch"]
@@ -240,6 +248,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=THREADS, help="torch threads of the measured process")
     parser.add_argument("--load", type=int, default=0, help="busy competitor processes running during the measurements")
     parser.add_argument("--export", action="store_true", help="also time the rmp export program (fp32, motion inputs)")
+    parser.add_argument("--decode-rows", type=int, default=None,
+                        help="AutoBot-Ego pretraining input: rows decoded per scene (pretrain.decode_rows; default every row)")
     parser.add_argument("--json", help="also write the results here")
     parser.add_argument("--compare", help="an earlier --json file: print each figure's ratio to it")
     args = parser.parse_args()
@@ -285,7 +295,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
         for mode, inputs, exported in runs:
             config = dict(exported=exported,
                 model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, inputs=inputs,
-                warmup=args.warmup, repeats=args.repeats, threads=args.threads,
+                warmup=args.warmup, repeats=args.repeats, threads=args.threads, decode_rows=args.decode_rows,
             )  # fmt: skip
             queue = context.Queue()
             process = context.Process(target=_child, args=(config, queue))
@@ -294,7 +304,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
             process.join()
             if "error" in result:
                 raise RuntimeError(f"{dtype} {mode} failed: {result['error']}")
-            result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load)
+            result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load, decode_rows=args.decode_rows)
             results.append(result)
             if mode == "train":
                 line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"

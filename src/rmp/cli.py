@@ -26,6 +26,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("train",), "rmp.training.commands:train", "train a task model from scratch (the baseline)"),
     (("evaluate",), "rmp.training.commands:evaluate", "metrics of a checkpoint on a split (table + JSON)"),
     (("predict",), "rmp.training.commands:predict", "predictions of a checkpoint, in the source frame"),
+    (("slim",), "rmp.training.checkpoints:slim", "a checkpoint without optimiser state, to ship (loads, predicts; cannot resume)"),
     (("export",), "rmp.export", "a motion-prediction checkpoint as a checked torch.export program (.pt2)"),
     (("demo",), "rmp.training.demo", "the whole study on a small SUMO benchmark, in about 10 minutes"),
     (("experiment",), "rmp.experiments.runner", "a seeded study of configs/experiments (results/NAME/*.json; --report, --quick)"),

@@ -78,6 +78,19 @@ def test_slim_checkpoint_predicts_like_the_full_one(scratch_run, synthetic_root,
         torch.testing.assert_close(small(batch)["loc"], full(batch)["loc"], rtol=0, atol=0)
 
 
+def test_slim_command(scratch_run, tmp_path, capsys):
+    """``rmp slim CKPT OUT`` writes the slim checkpoint; a broken source is a clear error, nothing written."""
+    from rmp.cli import main
+    from rmp.training.checkpoints import read_checkpoint
+
+    assert main(["slim", str(scratch_run["last"]), str(tmp_path / "s.ckpt")]) == 0
+    assert "MB (from" in capsys.readouterr().out and "optimizer_states" not in read_checkpoint(tmp_path / "s.ckpt")
+    broken = tmp_path / "broken.ckpt"
+    broken.write_bytes(b"not a checkpoint")
+    assert main(["slim", str(broken), str(tmp_path / "t.ckpt")]) == 1
+    assert "broken.ckpt" in capsys.readouterr().err and not (tmp_path / "t.ckpt").exists()
+
+
 def test_the_shipped_sumo_model_loads_and_predicts(synthetic_root):
     shipped = Path(__file__).resolve().parents[2] / "models" / "sumo" / "autobot_ego_scratch_20min.ckpt"
     module = load_module(shipped).eval()  # weights-only read

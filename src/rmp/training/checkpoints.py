@@ -201,3 +201,24 @@ def freeze(network: nn.Module, prefixes: tuple[str, ...]) -> int:
             param.requires_grad_(False)
             count += param.numel()
     return count
+
+
+# --------------------------------------------------------------------------- rmp slim
+def slim_add_arguments(parser) -> None:
+    parser.add_argument("checkpoint", type=Path, help="a training checkpoint (.ckpt)")
+    parser.add_argument("out", type=Path, help="the slim checkpoint to write (.ckpt)")
+
+
+def slim_run(args) -> int:
+    """``rmp slim CKPT OUT``: weights and config only (to ship; it cannot resume training)."""
+    import sys
+
+    try:
+        slim = slim_checkpoint(args.checkpoint, args.out)
+    except CheckpointError as error:
+        print(f"rmp slim: {error}", file=sys.stderr)
+        return 1
+    before, after = os.path.getsize(args.checkpoint), os.path.getsize(args.out)
+    print(f"{args.out}: {after / 1e6:.1f} MB (from {before / 1e6:.1f} MB), step {slim.get('global_step')}, "
+          f"{slim['hyper_parameters']['config']['model']['name']} {slim['hyper_parameters']['config']['stage']}")
+    return 0
