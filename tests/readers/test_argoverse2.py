@@ -185,8 +185,9 @@ class _NoOrjson:
 
 
 def _json_way(monkeypatch, path):
-    """The map read as it was before orjson: ``json.loads`` alone, each point list converted on its own."""
+    """The map read as it was before msgspec and orjson: ``json.loads`` alone, each point list converted on its own."""
     with monkeypatch.context() as patch:
+        patch.setattr(av2, "_typed_point_lists", lambda data: None)
         patch.setattr(av2, "orjson", _NoOrjson)
         patch.setattr(av2, "_all_points", lambda values: None)
         try:
@@ -242,17 +243,117 @@ def test_map_reading_gives_what_json_gives(tmp_path, monkeypatch, edit):
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
-def test_map_reading_on_a_city_map(tmp_path, monkeypatch):
-    path = F.write_av2_city_map(tmp_path / "log_map_archive_c.json", lane_segments=120, seed=4)
-    converted, real = [], av2._all_points
-    monkeypatch.setattr(av2, "_all_points", lambda values: converted.append(real(values)) or converted[-1])
-    fast = _map_arrays_of(path)
-    assert converted[-1] is not None  # every point list converted in one pass
-    for a, b in zip(fast, _json_way(monkeypatch, path), strict=True):
+def _orjson_way(monkeypatch, path):
+    """The map read without msgspec: orjson, the point lists converted in one pass where they can be."""
+    with monkeypatch.context() as patch:
+        patch.setattr(av2, "_MAP_DECODER", None)  # as where msgspec is not installed
+        try:
+            return _map_arrays_of(path)
+        except ReaderError as error:
+            return str(error)
+
+
+def _same(got, want):
+    assert type(got) is type(want)
+    if isinstance(want, str):  # the same error
+        assert got == want
+        return
+    for a, b in zip(got, want, strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def test_map_reading_on_a_city_map(tmp_path, monkeypatch):
+    pytest.importorskip("msgspec")
+    path = F.write_av2_city_map(tmp_path / "log_map_archive_c.json", lane_segments=120, seed=4)
+    typed, converted = [], []
+    real_typed, real_all = av2._typed_point_lists, av2._all_points
+    monkeypatch.setattr(av2, "_typed_point_lists", lambda data: typed.append(real_typed(data)) or typed[-1])
+    monkeypatch.setattr(av2, "_all_points", lambda values: converted.append(real_all(values)) or converted[-1])
+    fast = _map_arrays_of(path)
+    assert len(typed) == 1 and typed[-1] is not None and not converted  # msgspec read it, orjson never ran
+    without_msgspec = _orjson_way(monkeypatch, path)
+    assert len(converted) == 1 and converted[-1] is not None  # there every point list was converted in one pass
+    _same(fast, without_msgspec)
+    _same(fast, _json_way(monkeypatch, path))
     kinds = av2.read_map(path)[1]
     assert kinds.count(PolylineType.LANE_CENTERLINE) == 120 and kinds.count(PolylineType.CROSSWALK) == 12
     assert kinds.count(PolylineType.LANE_BOUNDARY) < 240  # shared boundaries kept once
+
+
+def test_typed_and_orjson_ways_give_the_same_arrays(tmp_path, monkeypatch):
+    pytest.importorskip("msgspec")
+    paths = [F.write_av2_map(tmp_path / "log_map_archive_m.json", copies=3),
+             F.write_av2_crowded_scenario(tmp_path / "train").parent / "log_map_archive_crowd.json"]
+    paths += [F.write_av2_city_map(tmp_path / f"log_map_archive_c{seed}.json", lane_segments=60 * seed, seed=seed)
+              for seed in (1, 2, 3)]
+    for path in paths:
+        assert av2._typed_point_lists(path.read_bytes()) is not None
+        _same(_map_arrays_of(path), _orjson_way(monkeypatch, path))
+
+
+@pytest.mark.parametrize("edit", [
+    lambda text: text.replace('"drivable_areas": {', '"drivable_areas": [], "x": {', 1),  # not the schema: [] or {} is {}
+    lambda text: text.replace('"pedestrian_crossings": {', '"pedestrian_crossings": [], "x": {', 1),
+    lambda text: text.replace('"x": 80.0', '"x": true', 1),  # 1.0 to numpy
+    lambda text: text.replace('"x": 80.0', '"x": NaN', 1),
+    lambda text: text.replace('"x": 80.0', '"x": 1e400', 1),
+    lambda text: text.replace(', "z": 1.5}', ', "z": null}', 1),
+    lambda text: text.replace('{"x": 80.0, ', '{', 1),  # no x
+    lambda text: text.replace('"right_lane_boundary": [', '"right": [', 1),  # no right boundary
+    lambda text: text.replace('"left_lane_boundary": [', '"left_lane_boundary": [], "x": [', 1),  # an empty list
+    lambda text: text.replace('"area_boundary": [', '"area_boundary": {"a": 1}, "x": [', 1),
+    lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": "V\u00c9HICLE"', 1),  # not ASCII (UTF-8)
+    lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": "V\udcc9HICLE"', 1),  # a surrogate in UTF-8: json reads it
+    lambda text: text.encode().replace(b'"lane_type": "VEHICLE"', b'"lane_type": "V\xffHICLE"', 1),  # not UTF-8, unread
+    lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": "V\\udcc9HICLE"', 1),  # a lone surrogate escaped
+    lambda text: text.replace('"lane_type": "VEHICLE"', '"lane_type": ' + "[" * 1200 + "]" * 1200, 1),  # too deep
+    lambda text: text.replace('"lane_segments": {', '"lane_segments": {"1": [], ', 1),  # a lane not an object
+    lambda text: text.replace('"lane_segments": {', '"lane_segments": [{', 1),
+    lambda text: text.replace('"lane_segments"', '"lanes"', 1),
+    lambda text: "[" + text + "]",
+    lambda text: text + "x",
+    lambda text: text[: len(text) // 3],
+    lambda text: "",
+])
+def test_maps_the_typed_decoder_refuses_read_as_before(tmp_path, monkeypatch, edit):
+    pytest.importorskip("msgspec")
+    path = F.write_av2_map(tmp_path / "log_map_archive_m.json", copies=2)
+    text = edit(path.read_text())
+    path.write_bytes(text if isinstance(text, bytes) else text.encode("utf-8", "surrogatepass"))
+    assert av2._typed_point_lists(path.read_bytes()) is None
+    try:
+        got = _map_arrays_of(path)
+    except ReaderError as error:
+        got = str(error)
+    except Exception as error:  # what the orjson way raises where it is not a ReaderError (e.g. RecursionError)
+        got = type(error).__name__
+    with monkeypatch.context() as patch:
+        patch.setattr(av2, "_MAP_DECODER", None)
+        try:
+            want = _map_arrays_of(path)
+        except ReaderError as error:
+            want = str(error)
+        except Exception as error:
+            want = type(error).__name__
+    _same(got, want)
+
+
+def test_point_array_reads_the_floats_bit_for_bit(monkeypatch):
+    msgspec = pytest.importorskip("msgspec")
+    rng = np.random.default_rng(0)
+    bits = rng.integers(0, 2**63, size=3 * 70_000, dtype=np.int64) * rng.choice([-1, 1], size=3 * 70_000)
+    values = bits.view(np.float64)
+    values[~np.isfinite(values)] = -0.0
+    values[:6] = [0.0, -0.0, 5e-324, -1.7976931348623157e308, 2.2250738585072014e-308, 1.5]
+    decoder = msgspec.json.Decoder(list[av2._Point])
+    for count in (0, 1, 15, 16, 65_535, 65_536, 70_000):  # MessagePack array headers of 1, 3 and 5 bytes
+        want = values[: 3 * count].reshape(-1, 3)
+        points = decoder.decode(orjson.dumps([{"x": x, "y": y, "z": z} for x, y, z in want.tolist()]))
+        got = av2._point_array(points)
+        assert got.shape == (count, 3) and got.tobytes() == want.tobytes()
+        with monkeypatch.context() as patch:  # the bytes laid out otherwise: read one attribute at a time
+            patch.setattr(av2, "_PACKED_MARKS", (av2._PACKED_MARKS[0], av2._PACKED_MARKS[1] + 1))
+            assert av2._point_array(points).tobytes() == want.tobytes()
 
 
 def test_orjson_reads_numbers_as_json_reads_them():
@@ -355,3 +456,18 @@ def test_the_garbage_collector_is_on_again_after_a_map(tmp_path):
         assert not gc.isenabled()
     finally:
         gc.enable()
+
+
+def test_the_reader_works_without_msgspec(tmp_path, monkeypatch):
+    import importlib.util
+    import sys
+
+    monkeypatch.setitem(sys.modules, "msgspec", None)  # import msgspec raises ImportError
+    spec = importlib.util.spec_from_file_location("argoverse2_without_msgspec", av2.__file__)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    assert module.msgspec is None and module._typed_point_lists(b'{"lane_segments": {}}') is None
+    path = F.write_av2_city_map(tmp_path / "log_map_archive_c.json", lane_segments=40, seed=2)
+    got, want = module._read_map_polylines(path), av2._read_map_polylines(path)
+    _same((got.points, got.sizes, got.types), (want.points, want.sizes, want.types))

@@ -18,11 +18,16 @@ drivable-area outlines (ROAD_EDGE) and
 pedestrian crossings as closed polygons ``edge1 + reversed(edge2)`` (CROSSWALK). A stored
 ``centerline`` is ignored so that every map is derived the same way.
 
-Speed: a map archive is parsed by orjson (``_load_json``) and its points converted in one pass
-(``_all_points``), and the polylines are built for all lanes at once (``_resample``, ``_map_arrays``:
-``base.resample_many`` and ``PolylineIndex`` on lines stored back to back, bit for bit the same).
-At real sizes (~280 KB of map JSON) about half of a scenario's time is orjson making and freeing a dict
-per point (centrelines included, which are then ignored); the parquet read is another tenth.
+Speed: a map archive is decoded by msgspec against a schema of only the fields read (``_typed_point_lists``):
+the lane boundaries, drivable areas and crossings become small typed points, everything else (the
+stored centrelines, ~40 % of the points, ids, mark types) is skipped without a Python object; where
+msgspec is not installed or refuses the text (anything but the plain ASCII layout the release writes:
+a bad value, NaN, a truncated file, a byte-order mark...), orjson parses it (``_load_json``), its points are
+converted in one pass (``_all_points``) and, failing that, one by one (``_map_values``), which names
+the bad value: both ways give the same arrays. The polylines are built for all lanes at once
+(``_resample``, ``_map_arrays``: ``base.resample_many`` and ``PolylineIndex`` on lines stored back to
+back, bit for bit the same). At real sizes (~280 KB of map JSON) the map decode is about a quarter of a
+scenario's time, the parquet read a tenth.
 """
 
 from __future__ import annotations
@@ -39,6 +44,11 @@ from typing import Any, Iterator
 
 import numpy as np
 import orjson
+
+try:  # optional: without it every map takes the orjson way (same arrays, slower)
+    import msgspec
+except ImportError:  # pragma: no cover - depends on the environment
+    msgspec = None
 
 from rmp.data.readers import DatasetPlan, ReaderError
 from rmp.data.readers.base import BOUNDARY, CROSSWALK, EDGE, LANE, MAX_POINTS_PER_POLYLINE, resample_count, take_limit, unique_cells
@@ -123,6 +133,97 @@ def _load_json(data: bytes, path: Path) -> Any:
         return json.loads(data)
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ReaderError(f"{path}: not valid map JSON: {error}") from error
+
+
+if msgspec is not None:
+
+    class _Point(msgspec.Struct, gc=False):
+        """One map point, metres; z = 0 where absent (as ``_map_values`` reads it)."""
+
+        x: float
+        y: float
+        z: float = 0.0
+
+    class _Lane(msgspec.Struct, gc=False):
+        left_lane_boundary: list[_Point]
+        right_lane_boundary: list[_Point]
+
+    class _Area(msgspec.Struct, gc=False):
+        area_boundary: list[_Point]
+
+    class _Crossing(msgspec.Struct, gc=False):
+        edge1: list[_Point]
+        edge2: list[_Point]
+
+    class _MapArchive(msgspec.Struct, gc=False):
+        """The fields of a map archive the reader uses; the others are skipped unread."""
+
+        lane_segments: dict[str, _Lane]
+        drivable_areas: dict[str, _Area] | None = None
+        pedestrian_crossings: dict[str, _Crossing] | None = None
+
+    _MAP_DECODER: Any = msgspec.json.Decoder(_MapArchive)
+    _PACKER: Any = msgspec.msgpack.Encoder()
+else:  # pragma: no cover - depends on the environment
+    _MAP_DECODER = _PACKER = None
+
+_COORDINATES = tuple(operator.attrgetter(name) for name in ("x", "y", "z"))
+# msgspec's MessagePack of one _Point: a map of 3 (0x83), then per field its name as a 1-character string
+# (0xa1, the letter) and its value as a big-endian float64 (0xcb, 8 bytes): 34 bytes, x at 4, y at 15, z at 26
+_PACKED_POINT = np.dtype({"names": ["x", "y", "z"], "formats": [">f8"] * 3, "offsets": [4, 15, 26], "itemsize": 34})
+_PACKED_MARKS = (np.array([0, 1, 2, 3, 12, 13, 14, 23, 24, 25]), np.frombuffer(b"\x83\xa1x\xcb\xa1y\xcb\xa1z\xcb", np.uint8))
+
+
+def _point_array(points: list[Any]) -> np.ndarray:
+    """[P] ``_Point`` -> [P, 3] float64. msgspec writes them all as MessagePack in one C pass, every point
+    in the same 34 bytes, from which numpy takes the three big-endian doubles (bit for bit the floats);
+    were the bytes laid out otherwise (another msgspec), the points are read one attribute at a time."""
+    flat = np.empty((len(points), 3))  # [P, 3]
+    if not points:
+        return flat
+    packed = _PACKER.encode(points)
+    head = len(packed) - _PACKED_POINT.itemsize * len(points)  # the array's header: 1, 3 or 5 bytes
+    if head == (1 if len(points) < 16 else 3 if len(points) < 2**16 else 5):
+        columns, marks = _PACKED_MARKS
+        body = np.frombuffer(packed, np.uint8, offset=head).reshape(len(points), _PACKED_POINT.itemsize)
+        if (body[:, columns] == marks).all():
+            records = np.frombuffer(packed, _PACKED_POINT, offset=head)
+            for k, name in enumerate(_PACKED_POINT.names):
+                flat[:, k] = records[name]
+            return flat
+    for k, coordinate in enumerate(_COORDINATES):  # one coordinate at a time: no tuple per point
+        flat[:, k] = np.fromiter(map(coordinate, points), np.float64, count=len(points))
+    return flat
+
+
+def _typed_point_lists(data: bytes) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+    """What ``_map_point_lists`` returns, decoded by msgspec straight into typed points: [P, 3] float64
+    points back to back, [V] sizes, the number of boundaries and of areas. None where msgspec is missing
+    or anything could come out otherwise than the orjson way (then that way reads the text and words
+    any error): text that is not ASCII (msgspec does not check the UTF-8 of strings it skips), text that
+    msgspec refuses (not JSON, NaN, a number beyond float64, a lone surrogate, too deep, or not the
+    schema: a value of another type, a field missing), an empty point list or a coordinate that is not
+    finite. Where both read the text they read the same numbers (correctly rounded; -0 an integer,
+    so 0.0), the last of a key given twice, and integers or no z as ``_map_values`` does."""
+    if _MAP_DECODER is None or not data.isascii():
+        return None
+    try:
+        archive = _MAP_DECODER.decode(data)
+    except (msgspec.DecodeError, RecursionError):  # RecursionError: nested too deep
+        return None
+    lanes = archive.lane_segments.values()
+    values = [side for lane in lanes for side in (lane.left_lane_boundary, lane.right_lane_boundary)]
+    bound_count = len(values)
+    areas = archive.drivable_areas or {}
+    values += [area.area_boundary for area in areas.values()]
+    values += [edge for crossing in (archive.pedestrian_crossings or {}).values() for edge in (crossing.edge1, crossing.edge2)]
+    sizes = np.fromiter(map(len, values), np.int64, count=len(values))
+    if not sizes.all():  # an empty point list: _map_values names it
+        return None
+    flat = _point_array(list(chain.from_iterable(values)))
+    if not np.isfinite(flat).all():
+        return None
+    return flat, sizes, bound_count, len(areas)
 
 
 def _ranges(starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -242,8 +343,8 @@ class _MapPolylines:
 
 @contextlib.contextmanager
 def _collector_paused() -> Iterator[None]:
-    """Python's cyclic garbage collector off for the block. Parsing a map makes ~15,000 objects (a dict per
-    point): with the collector on, the lists and lane objects alive meanwhile are promoted to its oldest
+    """Python's cyclic garbage collector off for the block. Parsing a map makes thousands of objects (a point
+    each, lists; orjson's way ~15,000 dicts): with the collector on, the lists and lane objects alive meanwhile are promoted to its oldest
     generation, so full collections of the whole process come ~5x as often (~0.5 ms per scenario, more than
     orjson saves). Nothing in a parsed map is in a cycle: it is freed on return, before the collector runs."""
     enabled = gc.isenabled()
@@ -259,7 +360,11 @@ def _map_point_lists(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
     """The point lists of a map file: [P, 3] points back to back, [V] sizes (every lane's left and right
     boundary, then each drivable area, then each crossing's edge1 and edge2), the number of boundaries and
     of areas."""
-    payload = _load_json(path.read_bytes(), path)
+    data = path.read_bytes()
+    typed = _typed_point_lists(data)
+    if typed is not None:
+        return typed
+    payload = _load_json(data, path)
     if not isinstance(payload, dict) or not isinstance(payload.get("lane_segments"), dict):
         raise ReaderError(f"{path}: no 'lane_segments' (not an Argoverse 2 map archive)")
     lanes = payload["lane_segments"]
