@@ -105,3 +105,20 @@ def test_json_is_written_atomically(tmp_path, monkeypatch):
     with pytest.raises(TypeError):
         write_json(path, {"a": Unserialisable()})
     assert json.loads(path.read_text()) == {"a": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]
+
+
+def test_constant_velocity_is_scored_on_the_models_own_agents(synthetic_root):
+    """The baseline of a run is scored on the agents its model is scored on: the focal agent for the
+    per-agent models (AutoBot-Ego, HiVT), eval.agents for the joint one (HiVT was once read against
+    every scored agent while the model was scored on the focal one)."""
+    from rmp.training.config import load_config, to_dict
+    from rmp.training.modules import scored_agents
+
+    counts = {}
+    for name, expected in (("hivt64", "focal"), ("autobot_ego", "focal"), ("autobot_joint", "scored")):
+        config = to_dict(load_config([f"sumo/{name}/scratch.yaml"], [f"data.root={synthetic_root}"]))
+        assert scored_agents(config) == expected
+        figures = runner.constant_velocity_figures(config, synthetic_root, "test")
+        assert figures["agents"] == expected
+        counts[name] = figures["argoverse"]["num_agents"]
+    assert counts["hivt64"] == counts["autobot_ego"] < counts["autobot_joint"]

@@ -91,14 +91,16 @@ def test_slim_command(scratch_run, tmp_path, capsys):
     assert "broken.ckpt" in capsys.readouterr().err and not (tmp_path / "t.ckpt").exists()
 
 
-def test_the_shipped_sumo_model_loads_and_predicts(synthetic_root):
-    shipped = Path(__file__).resolve().parents[2] / "models" / "sumo" / "autobot_ego_scratch_20min.ckpt"
+@pytest.mark.parametrize("file,name,rows", [("autobot_ego_scratch_20min.ckpt", "autobot_ego", 1), ("hivt64_motion_scratch_seed2.ckpt", "hivt64", 8)])
+def test_the_shipped_sumo_model_loads_and_predicts(synthetic_root, file, name, rows):
+    shipped = Path(__file__).resolve().parents[2] / "models" / "sumo" / file
     module = load_module(shipped).eval()  # weights-only read
-    assert module.config["model"]["name"] == "autobot_ego" and module.config["mask"]["task"] == "motion"
+    assert module.config["model"]["name"] == name and module.config["mask"]["task"] == "motion"
     dataset = ScenarioDataset(synthetic_root / "test", module.config["data"]["max_agents"], module.config["data"]["max_polylines"])
     batch = module._masked(dataset.__getitems__([0, 1, 2]), train=False)
     with torch.no_grad():
         out = module(batch)
-    assert out["loc"].shape == (3, 6, 1, 30, 2) and torch.isfinite(out["loc"]).all()
-    probabilities = out["mode_logits"].softmax(-1)
+        prediction, probabilities, _, _ = module.future_outputs(batch, out)
+    assert prediction.shape[:2] == (3, 6) and prediction.shape[2] in (1, rows) and prediction.shape[3:] == (30, 2)
+    assert torch.isfinite(prediction).all()
     assert probabilities.max() > 1.0 / 6 + 0.01  # a trained mode head, not a uniform one

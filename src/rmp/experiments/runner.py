@@ -275,10 +275,12 @@ def constant_velocity_figures(config: dict[str, Any], data_root: Path, split: st
     from rmp.baselines import constant_velocity, evaluate_constant_velocity
     from rmp.data.loader import ScenarioDataset, make_loader
     from rmp.masking import occlusion_mask
-    from rmp.training.modules import build_metrics
+    from rmp.training.modules import build_metrics, scored_agents
 
-    joint = config["model"]["name"] == "autobot_joint"
-    agents = "focal" if config["model"]["name"] == "autobot_ego" else config["eval"]["agents"]
+    from rmp.models.registry import is_joint
+
+    joint = is_joint(config["model"]["name"])
+    agents = scored_agents(config)  # the set the model itself is scored on (HiVT / AutoBot-Ego: focal)
     figures: dict[str, Any] = {"agents": agents if scored == "model" else scored}
     miss = float(config["eval"]["miss_threshold"])
     for convention in CONVENTIONS:

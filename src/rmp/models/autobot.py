@@ -554,6 +554,7 @@ class AutoBotJoint(AutoBot):
     """AutoBot-Joint: decodes every agent with scene-level modes."""
 
     fixed_options = ("joint",)
+    joint = True  # scene-level modes (the instance attribute says the same)
 
     def __init__(self, **config):
         super().__init__(joint=True, **config)
@@ -563,6 +564,7 @@ class AutoBotEgo(AutoBot):
     """AutoBot-Ego: decodes the focal agent (row 0) only; social attention in the encoder only."""
 
     fixed_options = ("joint",)
+    joint = False
 
     def __init__(self, **config):
         super().__init__(joint=False, **config)

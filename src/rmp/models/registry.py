@@ -50,6 +50,15 @@ def model_options(name: str) -> set[str]:
     return options - fixed - set(getattr(builder, "fixed_options", ()))
 
 
+def is_joint(name: str) -> bool:
+    """Whether the model registered as ``name`` predicts with scene-level (joint) modes; the others
+    are scored on the focal agent (``rmp.training.modules.scored_agents``)."""
+    if name not in MODELS:
+        raise KeyError(f"unknown model {name!r}; registered: {sorted(MODELS)}")
+    builder = MODELS[name]
+    return bool(getattr(builder.func if isinstance(builder, functools.partial) else builder, "joint", False))
+
+
 def list_models() -> list[str]:
     return sorted(MODELS)
 

@@ -42,7 +42,7 @@ from rmp.training.checkpoints import (
     transfer_pretrained,
 )
 from rmp.training.config import load_config, to_dict
-from rmp.training.modules import STAGES, build_metrics
+from rmp.training.modules import STAGES, build_metrics, scored_agents
 
 log = logging.getLogger(__name__)
 
@@ -292,7 +292,7 @@ def evaluate_checkpoint(
     k = int(config["model"]["num_modes"])
     results: dict[str, Any] = {
         "checkpoint": str(checkpoint), "split": split, "task": config["mask"]["task"], "convention": config["eval"]["convention"],
-        "agents": config["eval"]["agents"], "scenarios": len(dataset), "model": config["model"]["name"],
+        "agents": scored_agents(config), "scenarios": len(dataset), "model": config["model"]["name"],
     }
 
     def score(selection: torch.Tensor) -> dict[str, float]:

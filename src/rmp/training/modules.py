@@ -23,13 +23,19 @@ from rmp.losses import create_loss
 from rmp.masking import MaskConfig, Masker
 from rmp.metrics import agent_set, motion_metrics
 from rmp.models.autobot import gather_rows
-from rmp.models.registry import create_model
+from rmp.models.registry import create_model, is_joint
 from rmp.scenario import Visibility
 
 
 def build_metrics(k: int, convention: str, joint: bool, miss_threshold: float, prefix: str = "") -> MetricCollection:
     """minADE / minFDE / MR / brier-minFDE (+ scene-level for joint models) as one collection."""
     return MetricCollection(motion_metrics(k, convention, joint, miss_threshold), prefix=prefix)
+
+
+def scored_agents(config: dict[str, Any]) -> str:
+    """The agent set a task model is scored on: ``eval.agents`` (focal / scored / all) for a joint
+    model (scene-level modes), the focal agent for the others (``TaskModule.evaluation_agents``)."""
+    return config["eval"]["agents"] if is_joint(config["model"]["name"]) else "focal"
 
 
 def _mask_config(cfg: dict[str, Any]) -> MaskConfig:
@@ -235,7 +241,7 @@ class TaskModule(_Stage):
         rows = self._predicted_rows(batch, output)
         future_valid = batch["agent_valid"][:, rows, self.history_steps :]
         has_future = future_valid.any(dim=-1) & batch["agent_mask"][:, rows]
-        which = "focal" if not self.is_joint else self.config["eval"]["agents"]
+        which = scored_agents(self.config)
         agents = agent_set(which, batch["scored"][:, rows], has_future)
         if self.config["mask"]["task"] == "conditional" and agents.shape[1] > 1:
             ego = batch["ego_index"]
