@@ -48,15 +48,12 @@ report:
     - {label: "vs scratch (equal wall-clock)", set: {init: scratch_time}}
     - {label: "vs scratch (fine-tuning budget only)", set: {init: scratch_ft}}
 estimate: >
-  24 runs, 9 pretrainings: about 3 h 30 min (per seed 22 min AutoBot-Ego, 28 min AutoBot-Joint,
-  21 min HiVT-64); it can be finished per backbone, e.g. --only 'hivt64-*'.
-  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
-  0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
-  0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
-  cores run other jobs expect up to twice as long.
-  Measured 2026-12-15 (bf16-mixed AutoBots): HiVT-64 seed 0 scratch 10.9 min, RMP 5.0 + 4.0 min, plus
-  about 0.5 min of evaluation each; an AutoBot-Ego pretraining step (every agent and step decoded) took
-  3.4 s against 0.18 s for a task step in rmp demo, so its RMP runs take about 25 min each.
+  27 runs, 9 pretrainings: about 2 h 30 min. Measured 2026-12-15 on this machine (cores otherwise
+  idle, bf16-mixed AutoBots, AutoBot-Ego pretraining on 2 rows a step): AutoBot-Ego about 14 min per
+  seed for its five rows (scratch 4.1 min, RMP 2.9 + 1.3 min, equal wall-clock 4.2 min, fine-tuning
+  budget 1.2 min, fresh decoder 1.3 min, plus about 0.2 min of evaluation each); HiVT-64 (fp32)
+  scratch 9.0 min, RMP 4.9 + 4.0 min; AutoBot-Joint not measured yet (a task step 0.6-0.8 s, so
+  about 25 min per seed). While the cores run other jobs expect up to twice as long.
 quick:
   seeds: [0, 1]
   budget: {pretrain: 2, finetune: 2, validate_every: 2}
