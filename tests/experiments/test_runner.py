@@ -10,9 +10,10 @@ from rmp.experiments import runner
 from rmp.experiments.runner import Layout, write_json
 from rmp.experiments.spec import load_study
 
-# two seeds of AutoBot-Ego, RMP, scratch and scratch for RMP's wall-clock: 2 pretrainings, 2 fine-tunings, 4 scratch runs
+# two seeds of AutoBot-Ego, RMP (transferred and fresh decoder), scratch and scratch for RMP's wall-clock:
+# 2 pretrainings (shared by both RMP rows), 4 fine-tunings, 4 scratch runs
 ONLY = ["--only", "autobot_ego-motion-rmp-*", "autobot_ego-motion-scratch-*", "autobot_ego-motion-scratch_time-*"]
-RUNS = sorted(f"autobot_ego-motion-{init}-seed{seed}" for init in ("rmp", "scratch", "scratch_time") for seed in (0, 1))
+RUNS = sorted(f"autobot_ego-motion-{init}-seed{seed}" for init in ("rmp", "rmp-decoder_fresh", "scratch", "scratch_time") for seed in (0, 1))
 
 
 @pytest.fixture(scope="module")
@@ -81,10 +82,10 @@ def test_a_rerun_skips_runs_whose_json_exists(quick_motion, synthetic_root, monk
 
     monkeypatch.setattr(runner, "execute", refuse)
     assert main(["experiment", "motion", "--quick", "--data", str(synthetic_root), "--out", str(out), *ONLY]) == 0
-    assert "ran 0, skipped 6" in capsys.readouterr().out
+    assert f"ran 0, skipped {len(RUNS)}" in capsys.readouterr().out
     assert {path.name: path.stat().st_mtime_ns for path in folder.glob("*.json")} == before
     assert main(["experiment", "motion", "--quick", "--out", str(out), "--list", *ONLY]) == 0
-    assert capsys.readouterr().out.count("done  autobot_ego") == 6
+    assert capsys.readouterr().out.count("done  autobot_ego") == len(RUNS)
 
 
 def test_quick_results_never_go_into_results(tmp_path):
