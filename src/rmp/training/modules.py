@@ -103,10 +103,13 @@ class _Stage(L.LightningModule):
         losses.pop("posterior", None)
         return losses
 
+    def _training_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The loss terms of one training step on a masked batch."""
+        return self._loss(batch, self(batch))
+
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         batch = self._masked(batch, train=True)
-        output = self(batch)
-        losses = self._loss(batch, output)
+        losses = self._training_losses(batch)
         size = batch["agent_states"].shape[0]
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=size, prog_bar=False)
         self.log("train_loss", losses["total"].detach(), batch_size=size, prog_bar=True, logger=False)
@@ -187,20 +190,12 @@ class PretrainModule(_Stage):
         score = torch.rand(eligible.shape, device=eligible.device) + eligible.to(torch.float32)
         return score.topk(int(rows), dim=1).indices  # [B, R]
 
-    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
-        batch = self._masked(batch, train=True)
+    def _training_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         rows = None if self.is_joint else self.training_rows(batch)
         if rows is None:
-            output = self(batch)
-            losses = self._loss(batch, output)
-        else:
-            output = self.network(batch, steps=self.decode_steps(), agents=rows)
-            chosen = {key: gather_rows(batch[key], rows) for key in ("agent_states", "target_mask")}
-            losses = self._loss(chosen, output)
-        size = batch["agent_states"].shape[0]
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=size, prog_bar=False)
-        self.log("train_loss", losses["total"].detach(), batch_size=size, prog_bar=True, logger=False)
-        return losses["total"]
+            return super()._training_losses(batch)
+        output = self.network(batch, steps=self.decode_steps(), agents=rows)
+        return self._loss({key: gather_rows(batch[key], rows) for key in ("agent_states", "target_mask")}, output)
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         batch = self._masked(batch, train=False)
