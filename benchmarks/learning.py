@@ -9,6 +9,7 @@ and 30 and the mean predicted probability of the best mode.
     rmp data sumo data/sumo
     python benchmarks/learning.py --model autobot_ego --minutes 20 --out reports/learning/ego.json
     python benchmarks/learning.py --model autobot_joint --minutes 20 --out reports/learning/joint.json
+    python benchmarks/learning.py --checkpoint runs/experiments/motion/RUN/checkpoints/last.ckpt   # no training
 
 ``--preset cpu`` (default) merges ``configs/presets/cpu.yaml`` (the CPU-scale network); ``--preset
 paper`` trains the paper-size network. Extra ``key=value`` overrides go to the training config.
@@ -25,8 +26,9 @@ import torch
 
 from rmp.baselines import evaluate_constant_velocity
 from rmp.data.loader import ScenarioDataset
+from rmp.training.checkpoints import load_module
 from rmp.training.commands import evaluate_checkpoint, fit, format_table
-from rmp.training.config import load_config, to_dict
+from rmp.training.config import load_config
 from rmp.training.modules import build_metrics
 
 REPORT_STEPS = (1, 5, 10, 30)
@@ -60,8 +62,23 @@ def horizon_errors(out: dict[str, torch.Tensor]) -> dict[str, float]:
         cells = agents & valid[..., step - 1]
         result[f"best_mode_error_step_{step}"] = float(best_distance[..., step - 1][cells].mean())
     result["best_mode_probability"] = float(probabilities.gather(-1, best[..., None]).squeeze(-1)[agents].mean())
+    if out["probabilities"].ndim == 2:
+        # scene-level modes (joint): the scene's best mode, the one joint minFDE picks (least mean
+        # endpoint error over the scored agents), and the probability the model gave it
+        weight = agents.to(endpoint.dtype)[:, None]  # [B, 1, N]
+        scene_endpoint = (endpoint * weight).sum(-1) / weight.sum(-1).clamp(min=1)  # [B, K]
+        scenes = agents.any(-1)  # [B]
+        scene_best = scene_endpoint.argmin(dim=1)  # [B]
+        chosen = out["probabilities"].gather(-1, scene_best[:, None]).squeeze(-1)  # [B]
+        result["joint_best_mode_probability"] = float(chosen[scenes].mean())
     result["uniform_probability"] = 1.0 / prediction.shape[1]
     return result
+
+
+def checkpoint_summary(checkpoint: Path) -> dict:
+    """What ``fit`` would have said of a finished run, read from its checkpoint (steps; no timing)."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    return {"last": str(checkpoint), "steps": int(state.get("global_step", 0)), "train_seconds": float("nan")}
 
 
 def main() -> None:
@@ -73,22 +90,27 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run-dir", type=Path, default=None, help="default: a temporary folder")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="read this task checkpoint instead of training (e.g. a study run's last.ckpt)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
 
-    files = [f"sumo/{args.model}/scratch.yaml"] + (["presets/cpu.yaml"] if args.preset == "cpu" else [])
-    run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="rmp-learning-"))
-    overrides = [
-        f"data.root={args.data}", f"run_dir={run_dir}", f"seed={args.seed}", f"trainer.max_time={minutes_to_max_time(args.minutes)}",
-        "trainer.val_check_interval=200", "trainer.check_val_every_n_epoch=null", "trainer.limit_val_batches=10",
-        "trainer.enable_progress_bar=false",
-    ] + list(args.overrides)
-    config = load_config(files, overrides)
-    summary = fit(config)
+    if args.checkpoint:
+        summary = checkpoint_summary(args.checkpoint)
+    else:
+        files = [f"sumo/{args.model}/scratch.yaml"] + (["presets/cpu.yaml"] if args.preset == "cpu" else [])
+        run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="rmp-learning-"))
+        overrides = [
+            f"data.root={args.data}", f"run_dir={run_dir}", f"seed={args.seed}", f"trainer.max_time={minutes_to_max_time(args.minutes)}",
+            "trainer.val_check_interval=200", "trainer.check_val_every_n_epoch=null", "trainer.limit_val_batches=10",
+            "trainer.enable_progress_bar=false",
+        ] + list(args.overrides)
+        summary = fit(load_config(files, overrides))
     # the last state: a time-budgeted cosine run ends at its lowest learning rate
     predictions: dict[str, torch.Tensor] = {}
     results = evaluate_checkpoint(summary["last"], args.data, "test", predictions=predictions)
-    config_dict = to_dict(config)
+    config_dict = load_module(summary["last"]).config
+    args.model = results["model"]
     dataset = ScenarioDataset(args.data / "test", config_dict["data"]["max_agents"], config_dict["data"]["max_polylines"])
     joint = bool(results["model"].endswith("joint"))
     cv_metrics = build_metrics(1, "argoverse", joint, 2.0)
@@ -114,7 +136,8 @@ def main() -> None:
     print(json.dumps({"ratios": ratios, "passed": passed, "horizon": horizon}, indent=2))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        report = {"model": args.model, "preset": args.preset, "seed": args.seed, "minutes": args.minutes, "train": summary,
+        report = {"model": args.model, "preset": args.preset, "seed": config_dict.get("seed", args.seed),
+                  "minutes": None if args.checkpoint else args.minutes, "checkpoint": str(args.checkpoint) if args.checkpoint else None, "train": summary,
                   "metrics": model, "constant_velocity": cv, "ratios": ratios, "passed": passed, "horizon": horizon,
                   "config": config_dict}
         args.out.write_text(json.dumps(report, indent=2))

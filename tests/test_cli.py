@@ -47,3 +47,16 @@ def test_threads_option_is_checked_and_applied(tmp_path, capsys, monkeypatch):
     # the threads are set before the checkpoint is read: a missing checkpoint still fails, after that
     assert main(["evaluate", str(tmp_path / "missing.ckpt"), "--data", str(tmp_path), "--threads", "1"]) != 0
     assert seen == [1]
+
+
+def test_evaluate_default_metrics_path_never_collides(tmp_path):
+    from pathlib import Path
+
+    from rmp.training.commands import default_metrics_path
+
+    run = Path("runs/sumo/autobot_ego/finetune/checkpoints/best.ckpt")
+    assert default_metrics_path(run, "test", "motion") == Path("runs/sumo/autobot_ego/finetune/metrics_test_motion.json")
+    a = default_metrics_path(Path("models/sumo/a.ckpt"), "test", "motion")
+    b = default_metrics_path(Path("models/sumo/b.ckpt"), "test", "motion")
+    assert a == Path("models/sumo/a.metrics_test_motion.json") and a != b
+    assert default_metrics_path(Path("models/sumo/a.ckpt"), "val", "occlusion").name == "a.metrics_val_occlusion.json"

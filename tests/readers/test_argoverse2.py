@@ -115,13 +115,26 @@ def test_bad_inputs(root):
 
 def test_bad_maps(root):
     map_path = root / "train/s2/log_map_archive_s2.json"
-    payload = json.loads(map_path.read_text())
+    clean = json.loads(map_path.read_text())
+    payload = json.loads(json.dumps(clean))
     payload["lane_segments"]["4000"]["left_lane_boundary"][0]["x"] = float("nan")
     map_path.write_text(json.dumps(payload))
     with pytest.raises(ReaderError, match="NaN"):
         av2.read_scenario(root / "train/s2")
     map_path.write_text('{"lane_segments": {')
     with pytest.raises(ReaderError, match="not valid map JSON"):
+        av2.read_scenario(root / "train/s2")
+    # containers of the wrong kind and JSON nested beyond any parser's depth: named errors, not a crash
+    for name, value, message in [("pedestrian_crossings", {"7001": "[[[["}, r"pedestrian_crossings\[7001\] is not an object"),
+                                  ("drivable_areas", [1, 2], "drivable_areas is not an object"),
+                                  ("drivable_areas", {"9001": 3}, r"drivable_areas\[9001\] is not an object")]:
+        payload = json.loads(json.dumps(clean))
+        payload[name] = value
+        map_path.write_text(json.dumps(payload))
+        with pytest.raises(ReaderError, match=message):
+            av2.read_scenario(root / "train/s2")
+    map_path.write_text('{"lane_segments": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ReaderError, match="nested too deeply"):
         av2.read_scenario(root / "train/s2")
     map_path.unlink()
     with pytest.raises(ReaderError, match="map file not found"):

@@ -398,6 +398,17 @@ def _set_threads(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
 
 
+def default_metrics_path(checkpoint: Path, split: str, task: str) -> Path:
+    """Where ``rmp evaluate`` writes its JSON without ``--out``: the run folder for a checkpoint of a
+    run (``RUN/checkpoints/best.ckpt`` -> ``RUN/metrics_test_motion.json``); beside any other
+    checkpoint, named after it (``models/sumo/x.ckpt`` -> ``models/sumo/x.metrics_test_motion.json``),
+    so two checkpoints of one folder never overwrite each other's figures."""
+    name = f"metrics_{split}_{task}.json"
+    if checkpoint.parent.name == "checkpoints":
+        return checkpoint.parent.parent / name
+    return checkpoint.with_name(f"{checkpoint.stem}.{name}")
+
+
 def evaluate_run(args: argparse.Namespace) -> int:
     _set_threads(args)
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.task, args.convention, args.agents, args.batch_size)
@@ -406,8 +417,10 @@ def evaluate_run(args: argparse.Namespace) -> int:
         rows = {"occluded agents": results["metrics_occluded_agents"], "all agents": results["metrics_all_agents"]}
     print(f"{results['model']} on {args.data}/{args.split}, task {results['task']}, {results['convention']} convention")
     print(format_table(rows))
-    out = args.out or Path(args.checkpoint).parent.parent / f"metrics_{args.split}_{results['task']}.json"
-    out.write_text(json.dumps(results, indent=2))
+    out = args.out or default_metrics_path(Path(args.checkpoint), args.split, results["task"])
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(out)
     print(f"wrote {out}")
     return 0
 

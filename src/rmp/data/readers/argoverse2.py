@@ -133,6 +133,8 @@ def _load_json(data: bytes, path: Path) -> Any:
         return json.loads(data)
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ReaderError(f"{path}: not valid map JSON: {error}") from error
+    except RecursionError as error:
+        raise ReaderError(f"{path}: not an Argoverse 2 map archive: JSON nested too deeply to read") from error
 
 
 if msgspec is not None:
@@ -422,13 +424,24 @@ def _map_values(payload: dict[str, Any], lanes: dict[str, Any], path: Path) -> t
     left...), then each drivable area, then each crossing's edge1 and edge2, the first bad one raising.
     Returns [P, 3] points back to back and [V] sizes."""
     arrays = [_points(lane.get(side), path, f"lane_segments[{key}].{side}") for key, lane in lanes.items() for side in _SIDES]
-    for key, area in (payload.get("drivable_areas") or {}).items():
+    for key, area in _objects(payload, "drivable_areas", path).items():
         arrays.append(_points(area.get("area_boundary"), path, f"drivable_areas[{key}]"))
-    for key, crossing in (payload.get("pedestrian_crossings") or {}).items():
+    for key, crossing in _objects(payload, "pedestrian_crossings", path).items():
         for edge in ("edge1", "edge2"):
             arrays.append(_points(crossing.get(edge), path, f"pedestrian_crossings[{key}].{edge}"))
     sizes = np.array([len(a) for a in arrays], dtype=np.int64)
     return (np.concatenate(arrays) if arrays else np.zeros((0, 3))), sizes
+
+
+def _objects(payload: dict[str, Any], name: str, path: Path) -> dict[str, dict[str, Any]]:
+    """``payload[name]``, an object of objects (absent or null: none), else a ReaderError naming it."""
+    entries = payload.get(name) or {}
+    if not isinstance(entries, dict):
+        raise ReaderError(f"{path}: {name} is not an object of {{id: {{...}}}}")
+    for key, entry in entries.items():
+        if not isinstance(entry, dict):
+            raise ReaderError(f"{path}: {name}[{key}] is not an object")
+    return entries
 
 
 def read_map(path: str | os.PathLike) -> tuple[list[np.ndarray], list[int]]:
