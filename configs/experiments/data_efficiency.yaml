@@ -11,6 +11,10 @@ description: >
   per seed serves every share. The share is the *first* N windows (`data.limit_train`), and the
   SUMO cache stores one simulation run of one network per 1,000 windows: 5 % is one run of the
   grid network, 10 % two networks, 25 % five; small shares are less varied as well as smaller.
+  Fine-tuning keeps the pretrained encoder and map encoder and starts a fresh decoder: in study 1
+  (motion) the transferred AutoBot-Ego decoder was worse on validation (last check 0.90-0.98 against
+  0.78-0.82 minADE_6, 3 seeds) and on test (0.887 against 0.795), so this study reads the better of
+  the two recipes against scratch; the ablations study compares them.
 data: data/sumo
 seeds: [0, 1, 2]
 budget:                          # steps of 32 scenarios; scratch: 1,200
@@ -23,7 +27,7 @@ models:
 overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
 defaults:
   model: autobot_ego
-  init_decoder: true
+  init_decoder: false            # a fresh decoder: the better recipe of study 1 (see the description)
 runs:
   - fraction: [0.05, 0.1, 0.25, 1.0]
     init: [scratch, rmp]
@@ -36,7 +40,8 @@ report:
   figure_x: fraction
   figure_metric: nuscenes/min_ade
 estimate: >
-  24 runs, 3 pretrainings: about 2 h.
+  24 runs, 3 pretrainings: about 1 h 35 min (about 32 min a seed: pretraining 4.5 min on 2 rows a
+  step, scratch 4 x 4 min, fine-tuning 4 x 2 min, evaluation about 0.3 min a run).
   Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
   0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
   0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the

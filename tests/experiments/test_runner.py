@@ -123,3 +123,31 @@ def test_constant_velocity_is_scored_on_the_models_own_agents(synthetic_root):
         assert figures["agents"] == expected
         counts[name] = figures["argoverse"]["num_agents"]
     assert counts["hivt64"] == counts["autobot_ego"] < counts["autobot_joint"]
+
+
+def test_evaluation_runs_the_network_once_for_both_conventions(quick_motion, synthetic_root, monkeypatch):
+    """The two minADE conventions score the same predictions: one network pass per run, and the
+    figures equal those of a separate pass per convention."""
+    from rmp.training import commands
+
+    out, results = quick_motion
+    checkpoint = next((out / "runs" / "motion").glob("autobot_ego-motion-scratch-seed0/*/checkpoints/last.ckpt"))
+    separate = {c: commands.evaluate_checkpoint(checkpoint, synthetic_root, "test", convention=c)["metrics"]
+                for c in ("argoverse", "nuscenes")}
+    passes = []
+    real = commands.collect_predictions
+    monkeypatch.setattr(commands, "collect_predictions", lambda *a, **k: passes.append(1) or real(*a, **k))
+    study = load_study("motion", quick=True)
+    run = next(r for r in study.runs if r.name == "autobot_ego-motion-scratch-seed0")
+    from rmp.training.checkpoints import load_module
+
+    evaluated = runner.evaluate_run(study, run, str(checkpoint), synthetic_root, load_module(checkpoint).config)
+    assert len(passes) == 1
+    for convention, metrics in separate.items():
+        assert evaluated["metrics"][convention] == pytest.approx(metrics, rel=1e-6)
+    assert evaluated["metrics"]["nuscenes"]["min_ade"] != evaluated["metrics"]["argoverse"]["min_ade"]
+    # predictions of another size than the split are refused, not scored against the wrong truth
+    collected = {}
+    commands.evaluate_checkpoint(checkpoint, synthetic_root, "test", predictions=collected)
+    with pytest.raises(ValueError, match="collected predictions hold 3 scenarios"):
+        commands.evaluate_checkpoint(checkpoint, synthetic_root, "test", collected={k: v[:3] for k, v in collected.items()})

@@ -245,8 +245,10 @@ def scored_selection(checkpoint: str, data_root: Path, split: str, scored: str, 
     return _SELECTIONS[key]
 
 
-def score_on(checkpoint: str, data_root: Path, split: str, convention: str, selection, batch_size: int = 64) -> dict[str, float]:
-    """The metrics of a checkpoint, under its own task mask, on a given agent selection [B, N']."""
+def score_on(checkpoint: str, data_root: Path, split: str, convention: str, selection, batch_size: int = 64,
+             collected: dict | None = None) -> dict[str, float]:
+    """The metrics of a checkpoint, under its own task mask, on a given agent selection [B, N'].
+    ``collected``: its predictions under that mask from an earlier pass (else the network runs)."""
     from rmp.data.loader import ScenarioDataset
     from rmp.training.checkpoints import load_module
     from rmp.training.commands import collect_predictions
@@ -255,7 +257,7 @@ def score_on(checkpoint: str, data_root: Path, split: str, convention: str, sele
     module = load_module(checkpoint, {"eval": {"convention": convention}}).eval()
     config = module.config
     dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
-    out = collect_predictions(module, dataset, batch_size)
+    out = collected if collected is not None else collect_predictions(module, dataset, batch_size)
     chosen = selection & out["has_future"]
     metrics = build_metrics(int(config["model"]["num_modes"]), convention, module.is_joint, float(config["eval"]["miss_threshold"]))
     metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], chosen)
@@ -326,13 +328,18 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
         selection = scored_selection(checkpoint, data_root, evaluation.split, evaluation.scored)
     metrics: dict[str, dict[str, float]] = {}
     details: dict[str, dict[str, Any]] = {}
+    # the network runs once: its outputs do not depend on the convention, only the metrics do
+    predictions: dict[str, Any] = {}
     for convention in CONVENTIONS:
-        result = evaluate_checkpoint(checkpoint, data_root, evaluation.split, task=task, convention=convention)
+        result = evaluate_checkpoint(checkpoint, data_root, evaluation.split, task=task, convention=convention,
+                                     predictions=None if predictions else predictions, collected=predictions or None)
         extra = {key: value for key, value in result.items() if key.startswith("metrics_")}
         if evaluation.scored == "occluded":
             headline = result["metrics_occluded_agents"]
         elif evaluation.scored == "conditional" and run.task != "conditional":
-            headline = score_on(checkpoint, data_root, evaluation.split, convention, selection)
+            # under the run's own mask, which is the mask evaluated above (the study names no task)
+            own = predictions if task == run.task else None
+            headline = score_on(checkpoint, data_root, evaluation.split, convention, selection, collected=own)
         else:
             headline = result["metrics"]
         if headline is not result["metrics"]:

@@ -264,11 +264,15 @@ def evaluate_checkpoint(
     batch_size: int = 64,
     workers: int = 0,
     predictions: dict[str, torch.Tensor] | None = None,
+    collected: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, Any]:
     """Metrics of a task checkpoint on one split. ``task`` may switch the evaluation mask
     (e.g. ``occlusion``: history cells the ego could not see are hidden; metrics also on the
     agents occluded at one or more history steps). ``predictions``: an empty dict receives the
-    tensors of ``collect_predictions``, for a caller that analyses them further."""
+    tensors of ``collect_predictions``, for a caller that analyses them further. ``collected``: the
+    tensors an earlier call gave through ``predictions`` for the same checkpoint, split, task and
+    agents (the network's outputs do not depend on the convention, only the metrics do): scored
+    without running the network again."""
     overrides: dict[str, Any] = {}
     if task:
         overrides.setdefault("mask", {})["task"] = task
@@ -286,7 +290,10 @@ def evaluate_checkpoint(
     if config["mask"]["task"] == "occlusion" and not dataset.cache.has("visibility"):
         raise ValueError(f"{dataset.cache.path}: no occlusion labels; run `rmp label-occlusion {dataset.cache.path}` first")
     module.eval()
-    out = collect_predictions(module, dataset, batch_size, workers)
+    if collected is not None and len(collected["agents"]) != len(dataset):
+        raise ValueError(f"{dataset.cache.path}: the collected predictions hold {len(collected['agents'])} scenarios, "
+                         f"the split {len(dataset)}")
+    out = collected if collected is not None else collect_predictions(module, dataset, batch_size, workers)
     if predictions is not None:
         predictions.update(out)
     k = int(config["model"]["num_modes"])

@@ -1,0 +1,75 @@
+"""The quick mode of every study other than motion (``test_runner`` covers motion) end to end on the
+synthetic root, one seed each: conditional and occlusion (AutoBot-Joint; occlusion on ray-traced
+labels), data efficiency and the ablations (AutoBot-Ego), each with its report."""
+
+import json
+
+import pytest
+
+from rmp.cli import main
+
+
+def _quick(study: str, data, out, *only: str) -> dict[str, dict]:
+    assert main(["experiment", study, "--quick", "--data", str(data), "--out", str(out), "--only", *only]) == 0
+    results = {path.stem: json.loads(path.read_text()) for path in (out / "results" / study).glob("*.json")}
+    assert (out / "report" / f"{study}.md").exists() and (out / "report" / f"{study}.png").exists()
+    for result in results.values():
+        assert result["quick"] is True
+        for convention in ("argoverse", "nuscenes"):
+            metrics = result["metrics"][convention]
+            assert metrics["num_agents"] > 0 and 0 < metrics["min_ade"] < 100
+            # the baseline is scored on exactly the study's agents
+            assert result["constant_velocity"][convention]["num_agents"] == metrics["num_agents"]
+    return results
+
+
+def test_conditional_study_scores_both_tasks_on_the_same_agents(synthetic_root, tmp_path):
+    results = _quick("conditional", synthetic_root, tmp_path, "*-seed0")
+    assert sorted(results) == sorted(f"autobot_joint-{task}-{init}-seed0" for task in ("conditional", "motion")
+                                     for init in ("rmp", "scratch"))
+    counts = {name: r["metrics"]["argoverse"]["num_agents"] for name, r in results.items()}
+    assert len(set(counts.values())) == 1, counts  # conditional and motion runs: the same scored set
+    for result in results.values():
+        assert result["evaluation"]["scored"] == "conditional"
+    # the models differ in what they see, so their figures differ
+    a, b = (results[f"autobot_joint-{task}-scratch-seed0"]["metrics"]["argoverse"]["min_ade"] for task in ("conditional", "motion"))
+    assert a != b
+
+
+def test_occlusion_study_evaluates_every_run_under_the_occlusion_mask(synthetic_root, tmp_path):
+    from rmp.data.cache import ScenarioCache
+
+    # quick mode ray-traces the labels into a copy of the data, never into the data given
+    results = _quick("occlusion", synthetic_root, tmp_path, "*-seed0")
+    assert not ScenarioCache(synthetic_root / "test").has("visibility")
+    assert ScenarioCache(tmp_path / "runs" / "data-labelled" / "test").has("visibility")
+    assert sorted(results) == sorted(f"autobot_joint-{task}-{init}-seed0" for task in ("motion", "occlusion")
+                                     for init in ("rmp", "scratch"))
+    for result in results.values():
+        # the model that never saw an occlusion mask is evaluated under one too, on the occluded agents
+        assert result["evaluation"]["task"] == "occlusion" and result["evaluation"]["scored"] == "occluded"
+    counts = {r["metrics"]["argoverse"]["num_agents"] for r in results.values()}
+    assert len(counts) == 1
+
+
+def test_full_occlusion_study_without_labels_says_how_to_make_them(synthetic_root, tmp_path):
+    from rmp.experiments.runner import Layout, prepare_data
+    from rmp.experiments.spec import load_study
+
+    study = load_study("occlusion")
+    with pytest.raises(ValueError, match=r"needs occlusion labels in .*: run rmp label-occlusion .*train"):
+        prepare_data(study, study.runs, synthetic_root, Layout.for_study(study, tmp_path))
+
+
+@pytest.mark.parametrize(("study", "only", "expected"), [
+    ("data_efficiency", ["*-data25-seed0"], ["autobot_ego-motion-rmp-decoder_fresh-data25-seed0",
+                                             "autobot_ego-motion-scratch-data25-seed0"]),
+    ("ablations", ["autobot_ego-motion-scratch-seed0", "*-time50-seed0"], ["autobot_ego-motion-rmp-time50-seed0",
+                                                                             "autobot_ego-motion-scratch-seed0"]),
+])
+def test_ego_studies_run_end_to_end(synthetic_root, tmp_path, study, only, expected):
+    results = _quick(study, synthetic_root, tmp_path, *only)
+    assert sorted(results) == expected
+    rmp = next(r for name, r in results.items() if "-rmp-" in name)
+    scratch = next(r for name, r in results.items() if "-scratch-" in name)
+    assert scratch["compute"]["total_samples"] == rmp["compute"]["total_samples"]  # equal total budget
