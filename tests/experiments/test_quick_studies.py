@@ -73,3 +73,25 @@ def test_ego_studies_run_end_to_end(synthetic_root, tmp_path, study, only, expec
     rmp = next(r for name, r in results.items() if "-rmp-" in name)
     scratch = next(r for name, r in results.items() if "-scratch-" in name)
     assert scratch["compute"]["total_samples"] == rmp["compute"]["total_samples"]  # equal total budget
+
+
+def test_joint_motion_rows_are_also_read_on_the_focal_agent(synthetic_root, tmp_path):
+    """AutoBot-Joint is scored on every scored agent; its result also holds its figures on the focal
+    agent, the set of AutoBot-Ego and HiVT, with constant velocity on that set, and the report compares
+    every row there."""
+    results = _quick("motion", synthetic_root, tmp_path, "autobot_joint-motion-scratch-seed0", "autobot_ego-motion-scratch-seed0")
+    joint, ego = results["autobot_joint-motion-scratch-seed0"], results["autobot_ego-motion-scratch-seed0"]
+    assert "focal_agent" not in ego and joint["evaluation"]["agents"] == "scored"
+    for convention in ("argoverse", "nuscenes"):
+        focal = joint["focal_agent"]["metrics"][convention]
+        # one agent a scene: the focal one; the same set and baseline as the per-agent model
+        assert focal["num_agents"] == focal["num_scenarios"] == ego["metrics"][convention]["num_agents"]
+        baseline = joint["focal_agent"]["constant_velocity"][convention]
+        assert {k: baseline[k] for k in ego["constant_velocity"][convention]} == pytest.approx(ego["constant_velocity"][convention])
+        assert focal["num_agents"] < joint["metrics"][convention]["num_agents"]
+        # for a single agent the joint metrics are the per-agent ones
+        assert focal["joint_min_fde"] == pytest.approx(focal["min_fde"])
+    report = (tmp_path / "report" / "motion.md").read_text()
+    section = report.split("## Every model on the focal agent")[1].split("##")[0]
+    assert "AutoBot-Joint" in section and "AutoBot-Ego" in section and "constant velocity (K = 1), focal agents" in section
+    assert f"{joint['focal_agent']['metrics']['argoverse']['min_fde']:.3f}" in section

@@ -202,6 +202,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         cells = [f"{values[m]:.3f}" if m in values else "–" for m in metrics]
         lines.append(f"| {label} | – | " + " | ".join(cells) + " | – | – |")
     lines.append("")
+    lines += _focal_section(rows, results, metrics, k)
     by_name = {row.name: row for row in rows}
     for ref_label, changes in study.report.references:
         pairs = []
@@ -235,6 +236,44 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
     if study.notes:
         lines += ["## Notes", "", study.notes, ""]
     return "\n".join(lines)
+
+
+def focal_metric_value(result: dict[str, Any], key: str) -> float | None:
+    """``CONVENTION/NAME`` on the focal agent: a joint model's ``focal_agent`` figures, or the headline
+    of a model scored on the focal agent; None for anything else."""
+    convention, _, name = key.partition("/")
+    if "focal_agent" in result:
+        value = result["focal_agent"]["metrics"].get(convention, {}).get(name)
+    elif result["evaluation"].get("agents") == "focal":
+        value = result["metrics"].get(convention, {}).get(name)
+    else:
+        return None
+    return None if value is None else float(value)
+
+
+def _focal_section(rows: list[Row], results: list[dict[str, Any]], metrics: list[str], k: int) -> list[str]:
+    """Where a joint model is scored on every scored agent next to per-agent models on the focal one:
+    every row again on the focal agent, against one constant-velocity row."""
+    if not any("focal_agent" in r for r in results):
+        return []
+    lines = ["## Every model on the focal agent", "",
+             "The table above reads each backbone on its own agents: a joint model (scene-level modes) on every scored agent, "
+             "the per-agent models on the focal agent, each against constant velocity on that set. Here every row is read on "
+             "the focal agent (a joint model's modes scored for that agent alone) against one baseline, so the backbones compare.",
+             "", "| run | n | " + " | ".join(metric_label(m, k) for m in metrics) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in metrics) + " |"]
+    for row in rows:
+        cells = []
+        for key in metrics:
+            values = [v for v in (focal_metric_value(r, key) for r in row.results) if v is not None and math.isfinite(v)]
+            cells.append(_format(*mean_std(values)) if values else "–")
+        if any(cell != "–" for cell in cells):
+            lines.append(f"| {row.label} | {len(row.results)} | " + " | ".join(cells) + " |")
+    source = next(r["focal_agent"]["constant_velocity"] for r in results if "focal_agent" in r)
+    cells = [f"{source[m.partition('/')[0]][m.partition('/')[2]]:.3f}" if m.partition("/")[2] in source.get(m.partition("/")[0], {})
+             else "–" for m in metrics]
+    lines += [f"| constant velocity (K = 1), focal agents | – | " + " | ".join(cells) + " |", ""]
+    return lines
 
 
 def _scored_text(evaluation: dict[str, Any]) -> str:

@@ -252,19 +252,42 @@ def score_on(checkpoint: str, data_root: Path, split: str, convention: str, sele
     from rmp.data.loader import ScenarioDataset
     from rmp.training.checkpoints import load_module
     from rmp.training.commands import collect_predictions
-    from rmp.training.modules import build_metrics
 
     module = load_module(checkpoint, {"eval": {"convention": convention}}).eval()
     config = module.config
     dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
     out = collected if collected is not None else collect_predictions(module, dataset, batch_size)
+    return score_predictions(out, selection, config, convention)
+
+
+def score_predictions(out: dict, selection, config: dict[str, Any], convention: str) -> dict[str, float]:
+    """The metrics of collected predictions (``collect_predictions``) on the agents ``selection`` [B, N']
+    that have a future."""
+    from rmp.models.registry import is_joint
+    from rmp.training.modules import build_metrics
+
     chosen = selection & out["has_future"]
-    metrics = build_metrics(int(config["model"]["num_modes"]), convention, module.is_joint, float(config["eval"]["miss_threshold"]))
+    metrics = build_metrics(int(config["model"]["num_modes"]), convention, is_joint(config["model"]["name"]),
+                            float(config["eval"]["miss_threshold"]))
     metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], chosen)
     values = {name: float(value) for name, value in metrics.compute().items()}
     values["num_agents"] = int(chosen.sum())
     values["num_scenarios"] = int(chosen.any(dim=1).sum())
     return values
+
+
+def focal_agent_figures(config: dict[str, Any], data_root: Path, split: str, predictions: dict) -> dict[str, Any]:
+    """A joint model scored on every scored agent, read on the focal agent too: the agents and the
+    constant-velocity baseline of the per-agent models (AutoBot-Ego, HiVT), so the rows of a study
+    compare on one set. From the predictions already collected (row 0 is the focal agent)."""
+    import torch
+
+    focal = torch.zeros_like(predictions["has_future"])
+    focal[:, 0] = True
+    as_focal = {**config, "eval": {**config["eval"], "agents": "focal"}}
+    baseline = constant_velocity_figures(as_focal, data_root, split)
+    return {"metrics": {c: score_predictions(predictions, focal, config, c) for c in CONVENTIONS},
+            "constant_velocity": {c: baseline[c] for c in CONVENTIONS}}
 
 
 def constant_velocity_figures(config: dict[str, Any], data_root: Path, split: str, scored: str = "model",
@@ -347,10 +370,13 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
         metrics[convention] = headline
         details[convention] = extra
     agents = result["agents"] if evaluation.scored == "model" else evaluation.scored
-    return {"metrics": metrics, "details": details,
-            "evaluation": {"split": evaluation.split, "task": task, "scored": evaluation.scored, "agents": agents,
-                           "scenarios": result["scenarios"], "checkpoint": "last"},
-            "constant_velocity": constant_velocity_figures(config, data_root, evaluation.split, evaluation.scored, selection)}
+    evaluated = {"metrics": metrics, "details": details,
+                 "evaluation": {"split": evaluation.split, "task": task, "scored": evaluation.scored, "agents": agents,
+                                "scenarios": result["scenarios"], "checkpoint": "last"},
+                 "constant_velocity": constant_velocity_figures(config, data_root, evaluation.split, evaluation.scored, selection)}
+    if evaluation.scored == "model" and agents != "focal" and task == "motion":
+        evaluated["focal_agent"] = focal_agent_figures(config, data_root, evaluation.split, predictions)
+    return evaluated
 
 
 def validation_curve(summary: dict[str, Any], offset_seconds: float = 0.0) -> dict[str, Any]:
