@@ -85,8 +85,8 @@ def run_demo(
     timings["pretrain_s"] = pre["train_seconds"]
     tuned_config = load_config([f"{base}/finetune.yaml", preset_file], common + [
         f"run_dir={out}/finetune", f"trainer.max_time={_minutes(fine_min)}", f"finetune.pretrained={pre['best']}",
-        # a short budget: start from the whole pretrained model, as the authors' code does
-        "finetune.init_decoder=true",
+        # the pretrained encoder and map encoder, a fresh decoder (the configs' default): transferring the
+        # pretraining decoder too was worse in the seeded motion study (docs/results/motion.md)
     ])
     tuned = fit(tuned_config)
     timings["finetune_s"] = tuned["train_seconds"]
