@@ -6,8 +6,11 @@ study: ablations
 title: "Ablations of RMP pretraining on SUMO (AutoBot-Ego, motion prediction)"
 description: >
   Each row changes one thing of the default recipe (75 % pointwise masks, loss on all cells,
-  fine-tuning from the whole pretrained model with the encoder trained), or the mask profile and
-  ratio together. The scratch baseline trains for RMP's pretraining + fine-tuning budget.
+  fine-tuning from the pretrained encoder and map encoder with a fresh decoder, the encoder trained),
+  or the mask profile and ratio together. The default decoder is fresh because the transferred one
+  was worse in study 1 (motion: 0.887 against 0.795 minADE_6 on test, and worse on validation, 3
+  seeds); the row that transfers the decoder too is the ablation. The scratch baseline trains for
+  RMP's pretraining + fine-tuning budget.
 data: data/sumo
 seeds: [0, 1, 2]
 budget:                          # steps of 32 scenarios; scratch: 600
@@ -20,7 +23,7 @@ models:
 overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
 defaults:
   model: autobot_ego
-  init_decoder: true
+  init_decoder: false            # a fresh decoder (see the description); the transferred one is a row
 runs:
   - init: scratch
   - init: rmp
@@ -29,7 +32,7 @@ runs:
   - init: rmp
     freeze_encoder: true
   - init: rmp
-    init_decoder: false
+    init_decoder: true
   - init: rmp
     target_policy: hidden
 evaluate:
@@ -41,8 +44,8 @@ report:
   figure_metric: nuscenes/min_ade
   references:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
-    - label: "vs the default recipe (pointwise 75 %, loss on all cells, whole model transferred, encoder tuned)"
-      set: {init: rmp, profile: pointwise, ratio: 0.75, target_policy: all, init_decoder: true, freeze_encoder: false}
+    - label: "vs the default recipe (pointwise 75 %, loss on all cells, fresh decoder, encoder tuned)"
+      set: {init: rmp, profile: pointwise, ratio: 0.75, target_policy: all, init_decoder: false, freeze_encoder: false}
 estimate: >
   39 runs, 30 pretrainings (10 recipes x 3 seeds): about 3 h 15 min; it can be finished over
   sittings (e.g. --only '*-seed0'): done runs are skipped.

@@ -64,7 +64,7 @@ def test_full_occlusion_study_without_labels_says_how_to_make_them(synthetic_roo
 @pytest.mark.parametrize(("study", "only", "expected"), [
     ("data_efficiency", ["*-data25-seed0"], ["autobot_ego-motion-rmp-decoder_fresh-data25-seed0",
                                              "autobot_ego-motion-scratch-data25-seed0"]),
-    ("ablations", ["autobot_ego-motion-scratch-seed0", "*-time50-seed0"], ["autobot_ego-motion-rmp-time50-seed0",
+    ("ablations", ["autobot_ego-motion-scratch-seed0", "*-time50-*seed0"], ["autobot_ego-motion-rmp-time50-decoder_fresh-seed0",
                                                                              "autobot_ego-motion-scratch-seed0"]),
 ])
 def test_ego_studies_run_end_to_end(synthetic_root, tmp_path, study, only, expected):
