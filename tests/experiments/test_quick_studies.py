@@ -8,18 +8,15 @@ import pytest
 
 from rmp.cli import main
 
+from .checks import assert_quick_result
+
 
 def _quick(study: str, data, out, *only: str) -> dict[str, dict]:
     assert main(["experiment", study, "--quick", "--data", str(data), "--out", str(out), "--only", *only]) == 0
     results = {path.stem: json.loads(path.read_text()) for path in (out / "results" / study).glob("*.json")}
     assert (out / "report" / f"{study}.md").exists() and (out / "report" / f"{study}.png").exists()
     for result in results.values():
-        assert result["quick"] is True
-        for convention in ("argoverse", "nuscenes"):
-            metrics = result["metrics"][convention]
-            assert metrics["num_agents"] > 0 and 0 < metrics["min_ade"] < 100
-            # the baseline is scored on exactly the study's agents
-            assert result["constant_velocity"][convention]["num_agents"] == metrics["num_agents"]
+        assert_quick_result(result)
     return results
 
 

@@ -10,6 +10,8 @@ from rmp.experiments import runner
 from rmp.experiments.runner import Layout, write_json
 from rmp.experiments.spec import load_study
 
+from .checks import assert_quick_result
+
 # two seeds of AutoBot-Ego, RMP (transferred and fresh decoder), scratch and scratch for RMP's wall-clock:
 # 2 pretrainings (shared by both RMP rows), 4 fine-tunings, 4 scratch runs
 ONLY = ["--only", "autobot_ego-motion-rmp-*", "autobot_ego-motion-scratch-*", "autobot_ego-motion-scratch_time-*"]
@@ -28,14 +30,7 @@ def test_quick_study_runs_end_to_end(quick_motion):
     out, results = quick_motion
     assert sorted(results) == RUNS
     for result in results.values():
-        assert result["quick"] is True
-        for convention in ("argoverse", "nuscenes"):
-            metrics = result["metrics"][convention]
-            assert metrics["num_agents"] > 0 and 0 < metrics["min_ade"] < 100
-            assert result["constant_velocity"][convention]["num_agents"] == metrics["num_agents"]
-        # the nuScenes minADE takes the best mode per agent, never worse than the Argoverse one
-        assert result["metrics"]["nuscenes"]["min_ade"] <= result["metrics"]["argoverse"]["min_ade"] + 1e-6
-        assert result["curve"]["points"] and result["wall_seconds"] > 0 and result["code"]["torch"]
+        assert_quick_result(result)
     report = (out / "report" / "motion.md").read_text()
     assert "Quick mode" in report and "AutoBot-Ego, motion, RMP + fine-tune" in report
     assert (out / "report" / "motion.png").exists()
