@@ -33,7 +33,7 @@ runs:
     init: [scratch, rmp]
   - model: autobot_ego             # AutoBot-Ego's pretraining step costs 5 task steps: equal wall-clock too,
     init: [scratch_time, scratch_ft] # and the labelled equal-fine-tuning-budget row
-  - model: autobot_ego             # is it the transferred decoder? the same pretraining, a fresh decoder
+  - model: [autobot_ego, autobot_joint]  # is it the transferred decoder? the same pretraining, a fresh decoder
     init: rmp
     init_decoder: false
 evaluate:
