@@ -36,8 +36,10 @@ report:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
     - {label: "vs the same model without the ego's future", set: {task: motion}}
 estimate: >
-  12 runs, 3 pretrainings: about 2 h 30 min.
-  Measured on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
+  12 runs, 3 pretrainings: about 2 h 10 min (from the motion study's AutoBot-Joint runs, measured
+  2026-12-15: scratch 11.1 min, pretraining 8.0 min, fine-tuning 4.9 min, about 0.5 min of evaluation
+  a run with one network pass for both conventions; about 43 min a seed). Step times
+  measured earlier on this machine with the cores otherwise idle (batch 32, CPU preset): a task step takes
   0.18 s (AutoBot-Ego), 0.80 s (AutoBot-Joint), 0.63 s (HiVT-64); a pretraining step 0.92 s, 1.31 s,
   0.80 s; plus validation and two evaluation passes of the 3,000 test scenarios per run. While the
   cores run other jobs expect up to twice as long.

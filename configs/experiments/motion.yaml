@@ -48,12 +48,14 @@ report:
     - {label: "vs scratch (equal wall-clock)", set: {init: scratch_time}}
     - {label: "vs scratch (fine-tuning budget only)", set: {init: scratch_ft}}
 estimate: >
-  27 runs, 9 pretrainings: about 2 h 30 min. Measured 2026-12-15 on this machine (cores otherwise
-  idle, bf16-mixed AutoBots, AutoBot-Ego pretraining on 2 rows a step): AutoBot-Ego about 14 min per
-  seed for its five rows (scratch 4.1 min, RMP 2.9 + 1.3 min, equal wall-clock 4.2 min, fine-tuning
-  budget 1.2 min, fresh decoder 1.3 min, plus about 0.2 min of evaluation each); HiVT-64 (fp32)
-  scratch 9.0 min, RMP 4.9 + 4.0 min; AutoBot-Joint not measured yet (a task step 0.6-0.8 s, so
-  about 25 min per seed). While the cores run other jobs expect up to twice as long.
+  30 runs, 9 pretrainings: about 3 h. Measured 2026-12-15 on this machine (cores otherwise idle,
+  bf16-mixed AutoBots, AutoBot-Ego pretraining on 2 rows a step): AutoBot-Ego about 14 min per seed
+  for its five rows (scratch 4.1 min, RMP 2.9 + 1.3 min, equal wall-clock 4.2 min, fine-tuning budget
+  1.2 min, fresh decoder 1.3 min, plus about 0.2 min of evaluation each); HiVT-64 (fp32) scratch 9.0
+  min, RMP 4.9 + 4.0 min; AutoBot-Joint about 31 min per seed (scratch 11.1 min, RMP 8.0 + 4.9 min,
+  fresh decoder 4.7 min, about 0.5 min of evaluation each: one network pass scores both
+  conventions). While the cores run other jobs expect up to twice as long (two AutoBot-Joint scratch
+  runs took 15.4 and 16.7 min beside niced test jobs).
 quick:
   seeds: [0, 1]
   budget: {pretrain: 2, finetune: 2, validate_every: 2}

@@ -91,7 +91,8 @@ def test_slim_command(scratch_run, tmp_path, capsys):
     assert "broken.ckpt" in capsys.readouterr().err and not (tmp_path / "t.ckpt").exists()
 
 
-@pytest.mark.parametrize("file,name,rows", [("autobot_ego_scratch_20min.ckpt", "autobot_ego", 1), ("hivt64_motion_scratch_seed2.ckpt", "hivt64", 8)])
+@pytest.mark.parametrize("file,name,rows", [("autobot_ego_scratch_20min.ckpt", "autobot_ego", 1), ("hivt64_motion_scratch_seed2.ckpt", "hivt64", 8),
+                                           ("autobot_joint_motion_scratch_seed0.ckpt", "autobot_joint", 8)])
 def test_the_shipped_sumo_model_loads_and_predicts(synthetic_root, file, name, rows):
     shipped = Path(__file__).resolve().parents[2] / "models" / "sumo" / file
     module = load_module(shipped).eval()  # weights-only read
