@@ -39,8 +39,9 @@ runs:
 evaluate:
   split: test
   scored: model
-report:
-  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+report:                          # joint minADE / minFDE: AutoBot-Joint's scene-level figures (one mode for all agents)
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde, argoverse/joint_min_ade,
+            argoverse/joint_min_fde]
   figure: bars
   figure_metric: nuscenes/min_ade
   references:
