@@ -251,7 +251,7 @@ def score_on(checkpoint: str, data_root: Path, split: str, convention: str, sele
     ``collected``: its predictions under that mask from an earlier pass (else the network runs)."""
     from rmp.data.loader import ScenarioDataset
     from rmp.training.checkpoints import load_module
-    from rmp.training.commands import collect_predictions
+    from rmp.training.commands import collect_predictions, score_predictions
 
     module = load_module(checkpoint, {"eval": {"convention": convention}}).eval()
     config = module.config
@@ -260,27 +260,13 @@ def score_on(checkpoint: str, data_root: Path, split: str, convention: str, sele
     return score_predictions(out, selection, config, convention)
 
 
-def score_predictions(out: dict, selection, config: dict[str, Any], convention: str) -> dict[str, float]:
-    """The metrics of collected predictions (``collect_predictions``) on the agents ``selection`` [B, N']
-    that have a future."""
-    from rmp.models.registry import is_joint
-    from rmp.training.modules import build_metrics
-
-    chosen = selection & out["has_future"]
-    metrics = build_metrics(int(config["model"]["num_modes"]), convention, is_joint(config["model"]["name"]),
-                            float(config["eval"]["miss_threshold"]))
-    metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], chosen)
-    values = {name: float(value) for name, value in metrics.compute().items()}
-    values["num_agents"] = int(chosen.sum())
-    values["num_scenarios"] = int(chosen.any(dim=1).sum())
-    return values
-
-
 def focal_agent_figures(config: dict[str, Any], data_root: Path, split: str, predictions: dict) -> dict[str, Any]:
     """A joint model scored on every scored agent, read on the focal agent too: the agents and the
     constant-velocity baseline of the per-agent models (AutoBot-Ego, HiVT), so the rows of a study
     compare on one set. From the predictions already collected (row 0 is the focal agent)."""
     import torch
+
+    from rmp.training.commands import score_predictions
 
     focal = torch.zeros_like(predictions["has_future"])
     focal[:, 0] = True
@@ -355,7 +341,7 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
     predictions: dict[str, Any] = {}
     for convention in CONVENTIONS:
         result = evaluate_checkpoint(checkpoint, data_root, evaluation.split, task=task, convention=convention,
-                                     predictions=None if predictions else predictions, collected=predictions or None)
+                                     predictions=predictions, collected=predictions or None)
         extra = {key: value for key, value in result.items() if key.startswith("metrics_")}
         if evaluation.scored == "occluded":
             headline = result["metrics_occluded_agents"]

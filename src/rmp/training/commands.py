@@ -31,6 +31,7 @@ from omegaconf import OmegaConf
 
 from rmp.data.cache import count_argument
 from rmp.data.loader import ScenarioDataModule, ScenarioDataset, make_loader
+from rmp.models.registry import is_joint
 from rmp.scenario import Visibility, to_source_frame
 from rmp.training.checkpoints import (
     CheckpointError,
@@ -254,6 +255,19 @@ def collect_predictions(module, dataset: ScenarioDataset, batch_size: int, worke
     return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
 
 
+def score_predictions(out: dict[str, torch.Tensor], selection: torch.Tensor, config: dict[str, Any], convention: str) -> dict[str, float]:
+    """The metrics of collected predictions (``collect_predictions``) on the agents ``selection`` [B, N']
+    that have a future, with the number of agents and scenarios scored."""
+    chosen = selection & out["has_future"]
+    metrics = build_metrics(k=int(config["model"]["num_modes"]), convention=convention, joint=is_joint(config["model"]["name"]),
+                            miss_threshold=float(config["eval"]["miss_threshold"]), prefix="")
+    metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], chosen)
+    values = {name: float(value) for name, value in metrics.compute().items()}
+    values["num_agents"] = int(chosen.sum())
+    values["num_scenarios"] = int(chosen.any(dim=1).sum())
+    return values
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     data_root: str | Path,
@@ -296,20 +310,13 @@ def evaluate_checkpoint(
     out = collected if collected is not None else collect_predictions(module, dataset, batch_size, workers)
     if predictions is not None:
         predictions.update(out)
-    k = int(config["model"]["num_modes"])
     results: dict[str, Any] = {
         "checkpoint": str(checkpoint), "split": split, "task": config["mask"]["task"], "convention": config["eval"]["convention"],
         "agents": scored_agents(config), "scenarios": len(dataset), "model": config["model"]["name"],
     }
 
     def score(selection: torch.Tensor) -> dict[str, float]:
-        metrics = build_metrics(k=k, convention=config["eval"]["convention"], joint=module.is_joint,
-                                miss_threshold=float(config["eval"]["miss_threshold"]), prefix="")
-        metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], selection)
-        values = {name: float(value) for name, value in metrics.compute().items()}
-        values["num_agents"] = int(selection.sum())
-        values["num_scenarios"] = int(selection.any(dim=1).sum())
-        return values
+        return score_predictions(out, selection, config, config["eval"]["convention"])
 
     results["metrics"] = score(out["agents"])
     if config["mask"]["task"] == "occlusion":
