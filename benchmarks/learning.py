@@ -3,8 +3,9 @@
 Trains one backbone for motion prediction on the SUMO benchmark (or any cache root), evaluates it on
 the test split with the Argoverse convention, scores constant velocity on the same agents, and
 prints the ratios the project asks of a model that learns (minFDE_6 <= 0.5 x CV, minADE_6 <= 0.7 x
-CV, MR_6 below CV's, brier-minFDE_6 below CV's FDE), the best mode's error at future steps 1, 5, 10
-and 30 and the mean predicted probability of the best mode.
+CV, MR_6 below CV's, brier-minFDE_6 below CV's FDE; a joint model is read on the scene-level joint
+metrics, all four), the best mode's error at future steps 1, 5, 10 and 30 and the mean predicted
+probability of the best mode.
 
     rmp data sumo data/sumo
     python benchmarks/learning.py --model autobot_ego --minutes 20 --out reports/learning/ego.json
@@ -121,8 +122,8 @@ def main() -> None:
     ratios = {
         "min_fde_over_cv": model[f"{prefix}min_fde"] / cv[f"{prefix}min_fde"],
         "min_ade_over_cv": model[f"{prefix}min_ade"] / cv[f"{prefix}min_ade"],
-        "mr_minus_cv": model["mr"] - cv["mr"],
-        "brier_min_fde_minus_cv_fde": model["brier_min_fde"] - cv["min_fde"],
+        "mr_minus_cv": model[f"{prefix}mr"] - cv[f"{prefix}mr"],
+        "brier_min_fde_minus_cv_fde": model[f"{prefix}brier_min_fde"] - cv[f"{prefix}min_fde"],
     }
     passed = {
         "min_fde": ratios["min_fde_over_cv"] <= 0.5,
@@ -130,7 +131,8 @@ def main() -> None:
         "mr": ratios["mr_minus_cv"] < 0,
         "brier": ratios["brier_min_fde_minus_cv_fde"] < 0,
     }
-    keys = [k for k in ("min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents") if k in model]
+    keys = [k for k in ("min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "joint_mr",
+                          "joint_brier_min_fde", "num_agents") if k in model]
     print(f"{args.model} ({args.preset}), {summary['steps']} steps in {summary['train_seconds'] / 60:.1f} min, test split of {args.data}")
     print(format_table({args.model: model, "constant velocity (K=1)": cv}, keys))
     print(json.dumps({"ratios": ratios, "passed": passed, "horizon": horizon}, indent=2))

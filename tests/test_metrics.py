@@ -10,6 +10,10 @@ agent with a full future:
   miss = minFDE > 2.0, brier-minFDE = minFDE + (1 - p_best)^2.
 * nuScenes: sort modes by probability, ADE / FDE / (max_t error >= 2.0) per mode, then the running
   min over the sorted modes, read at K: minADE_K = min ADE, minFDE_K = min FDE, MR_K = all K miss.
+* av2 multi-world (``datasets/motion_forecasting/eval/metrics``: ``compute_world_fde``,
+  ``compute_world_misses``, ``compute_world_brier_fde``) for one scene of M actors and K worlds:
+  world FDE = mean over actors, misses per (actor, world), brier = mean over actors of
+  FDE + (1 - p_world)^2; the scene's best world is the least world FDE.
 """
 
 from __future__ import annotations
@@ -22,8 +26,10 @@ import torch
 
 from rmp.metrics import (
     BrierMinFDE,
+    JointBrierMinFDE,
     JointMinADE,
     JointMinFDE,
+    JointMissRate,
     MinADE,
     MinFDE,
     MissRate,
@@ -133,6 +139,68 @@ def test_joint_metrics() -> None:
         JointMinADE(2).update(prediction, probability[:, None].expand(1, 2, 2), truth, valid)
     with pytest.raises(ValueError, match="a prediction for every agent: prediction has 1 agents, target 2"):
         JointMinFDE(2).update(prediction[:, :, :1], probability, truth, valid)  # one agent's modes, never broadcast
+
+
+def world_reference(trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
+    """One scene: ``trajectories`` [M, K, T, 2], ``probabilities`` [K], ``truth`` [M, T, 2] (the actors
+    scored), as av2's world functions take them."""
+    actor_fde = np.stack([np.linalg.norm(t[:, -1] - g[-1], axis=-1) for t, g in zip(trajectories, truth)])  # [M, K]
+    world_fde = actor_fde.mean(axis=0)  # [K]
+    world_brier = np.stack([fde + (1 - probabilities) ** 2 for fde in actor_fde]).mean(axis=0)  # [K]
+    best = int(np.argmin(world_fde))
+    return {"min_fde": world_fde[best], "brier_min_fde": world_brier[best], "misses": actor_fde[:, best] > 2.0}
+
+
+def test_joint_miss_rate_and_brier() -> None:
+    args = _hand_case()
+    # best world A (mean FDE 0.25, p 0.6): no agent misses by 2 m at its endpoint or anywhere beyond 3 m
+    assert _compute(JointMissRate(2, "argoverse"), *args) == 0.0
+    assert _compute(JointBrierMinFDE(2, "argoverse"), *args) == pytest.approx(0.25 + 0.4**2)
+    # nuScenes' miss test on world A: both agents stray 3 m at step 1
+    assert _compute(JointMissRate(2, "nuscenes"), *args) == 1.0
+    prediction, probability, truth, valid = args
+    swapped = prediction.clone()
+    swapped[0, 1, :, -1] = truth[0, :, -1]  # world B ends on the truth (mean FDE 0, p 0.4): it is the best
+    assert _compute(JointBrierMinFDE(2, "argoverse"), swapped, probability, truth, valid) == pytest.approx(0.6**2)
+    assert _compute(JointMissRate(2, "argoverse"), swapped, probability, truth, valid) == 0.0
+    # world B, nuScenes: agent 1 is 2.5 m off at steps 0-1, agent 0 at most 1 m
+    assert _compute(JointMissRate(2, "nuscenes"), swapped, probability, truth, valid) == 0.5
+    # a scene with one scored agent weighs half as much as one with two (actorMR counts agents)
+    far = prediction.clone()
+    far[..., 0] += 5.0  # every mode 5 m off: both agents miss
+    both = (torch.cat([prediction, far]), torch.cat([probability, probability]), torch.cat([truth, truth]), torch.cat([valid, valid]))
+    selected = torch.tensor([[True, True], [True, False]])
+    assert _compute(JointMissRate(2, "argoverse"), *both, agent_mask=selected) == pytest.approx(1 / 3)
+
+
+def test_joint_metrics_match_av2_world_functions() -> None:
+    generator = torch.Generator().manual_seed(3)
+    batch, modes, agents, steps = 30, 6, 5, 8
+    truth = torch.cumsum(torch.randn(batch, agents, steps, 2, generator=generator), dim=2)
+    prediction = truth[:, None] + torch.randn(batch, modes, agents, steps, 2, generator=generator) * 1.5
+    probability = torch.softmax(torch.randn(batch, modes, generator=generator), dim=-1)
+    valid = torch.ones(batch, agents, steps, dtype=torch.bool)
+    selected = torch.rand(batch, agents, generator=generator) < 0.6
+    selected[:, 0] = True
+    metrics = motion_metrics(modes, "argoverse", joint=True, official=False)
+    metrics_split = motion_metrics(modes, "argoverse", joint=True, official=False)
+    fde = brier = 0.0
+    misses: list[np.ndarray] = []
+    for b in range(batch):
+        rows = selected[b].numpy()
+        world = world_reference(
+            prediction[b].permute(1, 0, 2, 3)[rows].double().numpy(), probability[b].double().numpy(), truth[b][rows].double().numpy()
+        )
+        fde, brier = fde + world["min_fde"] / batch, brier + world["brier_min_fde"] / batch
+        misses.append(world["misses"])
+    expected = {"joint_min_fde": fde, "joint_brier_min_fde": brier, "joint_mr": float(np.concatenate(misses).mean())}
+    for name, value in expected.items():
+        metrics[name].update(prediction, probability, truth, valid, selected)
+        half = batch // 2
+        metrics_split[name].update(prediction[:half], probability[:half], truth[:half], valid[:half], selected[:half])
+        metrics_split[name].update(prediction[half:], probability[half:], truth[half:], valid[half:], selected[half:])
+        assert metrics[name].compute().item() == pytest.approx(value, rel=1e-5), name
+        assert metrics_split[name].compute().item() == pytest.approx(value, rel=1e-5), name
 
 
 @pytest.mark.parametrize("k", [1, 3, 6, 10])

@@ -1,5 +1,6 @@
 """Motion-prediction metrics as torchmetrics: minADE_K, minFDE_K, MR_K, brier-minFDE_K, and the
-scene-level (joint) minADE / minFDE where one mode is chosen for all agents of a scene.
+scene-level (joint) minADE / minFDE / MR / brier-minFDE where one mode is chosen for all agents of a
+scene (Argoverse 2's multi-world metrics).
 
 Inputs to every ``update``: ``prediction`` [B, K, N, Tf, 2] (future steps, metres), ``probability``
 [B, K] (one distribution per scene) or [B, N, K] (per agent) or None (modes in given order,
@@ -233,10 +234,12 @@ class BrierMinFDE(_DisplacementMetric):
 
 
 class _JointDisplacementMetric(_DisplacementMetric):
-    """Scene-level: one mode for all scored agents of a scene; averages over scenes with a scored agent.
+    """Scene-level: one mode (a "world") for all scored agents of a scene.
 
-    Per mode, ADE_k and FDE_k are the means over the scene's scored agents (Argoverse 2 multi-world
-    avgMinADE / avgMinFDE). ``probability`` must be one distribution per scene [B, K].
+    Per mode, ADE_k and FDE_k are the means over the scene's scored agents (av2's ``compute_world_ade``
+    / ``compute_world_fde``); the scene's best world is the one with the least mean FDE.
+    ``probability`` must be one distribution per scene [B, K]. Subclasses say what the value is and
+    what it is averaged over (scenes with a scored agent, or the scored agents themselves).
     """
 
     def update(
@@ -252,36 +255,65 @@ class _JointDisplacementMetric(_DisplacementMetric):
         if prediction.shape[2] != target.shape[1]:  # no broadcasting of one agent's modes over the scene
             raise ValueError(f"joint metrics need a prediction for every agent: prediction has {prediction.shape[2]} agents, "
                              f"target {target.shape[1]}")
-        prediction, _ = top_k_modes(prediction, probability, self.k, self.ties)  # [B, k, N, T, 2]
-        ade, fde, _, has_valid = displacement_errors(prediction, target, valid)  # [B, k, N]
+        prediction, probability = top_k_modes(prediction, probability, self.k, self.ties)  # [B, k, N, T, 2], [B, N, k]
+        ade, fde, max_error, has_valid = displacement_errors(prediction, target, valid)  # [B, k, N]
         scored = selected_agents(has_valid, agent_mask)  # [B, N]
         weight = scored[:, None].to(ade.dtype)  # [B, 1, N]
         agents = weight.sum(-1).clamp(min=1)  # [B, 1]
         scene_ade = (ade * weight).sum(-1) / agents  # [B, k]
         scene_fde = (fde * weight).sum(-1) / agents  # [B, k]
-        value = self._scene_value(scene_ade, scene_fde)  # [B]
-        scenes = scored.any(-1)  # [B]
-        self.total += value[scenes].double().sum()
-        self.count += scenes.sum()
+        world = scene_fde.argmin(dim=1, keepdim=True)  # [B, 1], first minimum in probability order
+        value, counted = self._joint_values(scene_ade, scene_fde, world, fde, max_error, probability[:, 0], scored)
+        self.total += value[counted].double().sum()
+        self.count += counted.sum()
 
-    def _scene_value(self, scene_ade: torch.Tensor, scene_fde: torch.Tensor) -> torch.Tensor:
+    def _joint_values(
+        self, scene_ade: torch.Tensor, scene_fde: torch.Tensor, world: torch.Tensor, fde: torch.Tensor,
+        max_error: torch.Tensor, probability: torch.Tensor, scored: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``scene_ade`` / ``scene_fde`` [B, k], ``world`` [B, 1] (the least mean FDE), ``fde`` /
+        ``max_error`` [B, k, N], ``probability`` [B, k] (renormalised top-k), ``scored`` [B, N] ->
+        (value, which values count), both [B] (per scene) or [B, N] (per agent)."""
         raise NotImplementedError
 
 
 class JointMinADE(_JointDisplacementMetric):
     """Scene-level minADE_K: argoverse - the mean ADE of the mode with least mean FDE; nuscenes - min over modes."""
 
-    def _scene_value(self, scene_ade: torch.Tensor, scene_fde: torch.Tensor) -> torch.Tensor:
+    def _joint_values(self, scene_ade, scene_fde, world, fde, max_error, probability, scored):
         if self.convention == "argoverse":
-            return scene_ade.gather(1, scene_fde.argmin(dim=1, keepdim=True)).squeeze(1)
-        return scene_ade.amin(dim=1)
+            return scene_ade.gather(1, world).squeeze(1), scored.any(-1)
+        return scene_ade.amin(dim=1), scored.any(-1)
 
 
 class JointMinFDE(_JointDisplacementMetric):
     """Scene-level minFDE_K: min over modes of the mean FDE of the scene's scored agents."""
 
-    def _scene_value(self, scene_ade: torch.Tensor, scene_fde: torch.Tensor) -> torch.Tensor:
-        return scene_fde.amin(dim=1)
+    def _joint_values(self, scene_ade, scene_fde, world, fde, max_error, probability, scored):
+        return scene_fde.amin(dim=1), scored.any(-1)
+
+
+class JointMissRate(_JointDisplacementMetric):
+    """Scene-level MR_K, per agent (av2 multi-world ``actorMR``, from ``compute_world_misses``): the
+    share of all scored agents that miss in their scene's best world (least mean FDE). A miss is the
+    convention's test on that world: argoverse FDE > threshold, nuscenes max error >= threshold."""
+
+    def _joint_values(self, scene_ade, scene_fde, world, fde, max_error, probability, scored):
+        index = world[..., None].expand(-1, 1, fde.shape[-1])  # [B, 1, N]
+        if self.convention == "argoverse":
+            missed = fde.gather(1, index).squeeze(1) > self.miss_threshold
+        else:
+            missed = max_error.gather(1, index).squeeze(1) >= self.miss_threshold
+        return missed.double(), scored  # [B, N]
+
+
+class JointBrierMinFDE(_JointDisplacementMetric):
+    """Scene-level brier-minFDE_K (av2 ``compute_world_brier_fde`` of the best world): the best
+    world's mean FDE + (1 - p)^2, p its renormalised top-K probability; the mean over scenes."""
+
+    def _joint_values(self, scene_ade, scene_fde, world, fde, max_error, probability, scored):
+        value = scene_fde.gather(1, world).squeeze(1) + (1.0 - probability.gather(1, world).squeeze(1)) ** 2
+        return value, scored.any(-1)
 
 
 OFFICIAL: dict[str, tuple[tuple[str, type, int], ...]] = {
@@ -306,7 +338,8 @@ def motion_metrics(
     *, official: bool = True,
 ) -> dict[str, Metric]:
     """The usual set at the model's K, named ``min_ade``, ``min_fde``, ``mr``, ``brier_min_fde``
-    (+ ``joint_min_ade`` / ``joint_min_fde``), and with ``official`` the benchmark's own set beside it."""
+    (+ ``joint_min_ade``, ``joint_min_fde``, ``joint_mr``, ``joint_brier_min_fde`` with ``joint``), and
+    with ``official`` the benchmark's own set beside it."""
     metrics: dict[str, Metric] = {
         "min_ade": MinADE(k, convention, miss_threshold),
         "min_fde": MinFDE(k, convention, miss_threshold),
@@ -316,6 +349,8 @@ def motion_metrics(
     if joint:
         metrics["joint_min_ade"] = JointMinADE(k, convention, miss_threshold)
         metrics["joint_min_fde"] = JointMinFDE(k, convention, miss_threshold)
+        metrics["joint_mr"] = JointMissRate(k, convention, miss_threshold)
+        metrics["joint_brier_min_fde"] = JointBrierMinFDE(k, convention, miss_threshold)
     if official:
         metrics.update(official_metrics(convention, miss_threshold))
     return metrics

@@ -22,7 +22,8 @@ from rmp.experiments.spec import INIT_LABELS, Study, group_label, group_name, re
 
 METRIC_LABELS = {
     "min_ade": "minADE_{k}", "min_fde": "minFDE_{k}", "mr": "MR_{k}", "brier_min_fde": "brier-minFDE_{k}",
-    "joint_min_ade": "joint minADE_{k}", "joint_min_fde": "joint minFDE_{k}",
+    "joint_min_ade": "joint minADE_{k}", "joint_min_fde": "joint minFDE_{k}", "joint_mr": "joint MR_{k}",
+    "joint_brier_min_fde": "joint brier-minFDE_{k}",
 }
 CONVENTION_LABELS = {"argoverse": "AV", "nuscenes": "nuSc"}
 INIT_COLOURS = {"rmp": "tab:blue", "scratch": "tab:orange", "scratch_time": "tab:red", "scratch_ft": "tab:gray"}

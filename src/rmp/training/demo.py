@@ -101,7 +101,8 @@ def run_demo(
         results[name] = evaluate_checkpoint(run["last"], data, "test")
     table_rows = {name: {**r["metrics"]} for name, r in results.items()}
     table_rows["constant velocity (K=1)"] = _constant_velocity_row(to_dict(tuned_config), data)
-    keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "num_agents"]
+    keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "joint_mr", "joint_brier_min_fde",
+            "num_agents"]
     keys = [k for k in keys if any(k in row for row in table_rows.values())]
     table = format_table(table_rows, keys)
     report = {
