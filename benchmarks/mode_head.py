@@ -60,7 +60,7 @@ def collect(module, root: str, split: str, count: int, batch_size: int = 64) -> 
                 masked_target = torch.where(target_mask[:, None, ..., None], target[:, None], loc)
                 parts.append({"scene": scene, "scene_mask": scene_mask, "map": map_features, "map_mask": map_mask,
                               "posterior": posterior, "endpoint_best": endpoint.argmin(1),
-                              "ade_fde_best": _mode_ade_fde(loc, masked_target, target_mask).argmin(1),
+                              "ade_fde_best": sum(_mode_ade_fde(loc, masked_target, target_mask)).argmin(1),
                               "logits": output["mode_logits"]})
     finally:
         for hook in hooks:

@@ -135,7 +135,10 @@ def check_unshown_cells_do_not_change_the_outputs(model: torch.nn.Module, name: 
         for key in ("loc", "scale"):
             one, two = first[key].transpose(1, 2)[known], second[key].transpose(1, 2)[known]  # [agents, K, T', ...]
             assert one.numel() and torch.allclose(one, two, atol=1e-5), f"{name} {task}/{profile}: {key} changed"
-        assert torch.allclose(first["mode_logits"], second["mode_logits"], atol=1e-5), f"{name} {task}/{profile}: mode_logits changed"
+        one, two = first["mode_logits"], second["mode_logits"]  # [B, K] scene-level, or per agent [B, N', K]
+        if one.ndim == 3:  # per-agent modes: the rows of known agents (the others are padding)
+            one, two = one[known], two[known]
+        assert torch.allclose(one, two, atol=1e-5), f"{name} {task}/{profile}: mode_logits changed"
 
 
 def test_scene_frame_moves_to_a_shown_cell() -> None:
@@ -167,7 +170,8 @@ def test_agents_seen_only_in_the_future_do_not_exist_for_the_model() -> None:
 HIDDEN_KEYS = dict(TINY["autobot"], num_encoder_blocks=2, hidden_keys=True)
 # AutoBot options that change what the network reads or how it places its outputs
 OPTIONS = {"hidden_keys": HIDDEN_KEYS, "agent_frame_outputs": dict(TINY["autobot"], agent_frame_outputs=True),
-           "agent_frame_inputs": dict(TINY["autobot"], agent_frame_inputs=True)}
+           "agent_frame_inputs": dict(TINY["autobot"], agent_frame_inputs=True),
+           "score_head": dict(TINY["autobot"], score_head=True)}
 
 
 @pytest.mark.parametrize("option", sorted(OPTIONS))

@@ -79,6 +79,30 @@ def test_best_mode_target_is_the_cross_entropy_of_the_least_ade_fde_mode() -> No
         AutoBotLoss(mode_target="winner")
 
 
+def test_score_term_is_the_cross_entropy_of_the_least_fde_mode() -> None:
+    """A model with a separate scorer (prior_logits beside mode_logits): the posterior, KL and the
+    other terms use the prior; the score term is -log p_score of the mode with the least FDE, which
+    need not be the mode with the least ADE + FDE."""
+    prediction, target, mask = _tiny_case()
+    target = torch.tensor([[[[0.0, 0.0], [1.0, 0.0]]]])
+    # mode 0 errors (0, 0.9): ADE + FDE 1.35, FDE 0.9; mode 1 errors (1.5, 0.5): 1.5, FDE 0.5
+    prediction["loc"] = torch.tensor([[[[[0.0, 0.0], [1.0, 0.9]]], [[[1.5, 0.0], [1.0, 0.5]]]]])
+    reference = AutoBotLoss()(prediction, target, mask)
+    scored = dict(prediction, prior_logits=prediction["mode_logits"],
+                  mode_logits=torch.tensor([[math.log(2.0), 0.0]], requires_grad=True))  # p_score (2/3, 1/3)
+    for weight in (1.0, 0.5):
+        terms = AutoBotLoss(score_weight=weight)(scored, target, mask)
+        assert terms["score"].item() == pytest.approx(-math.log(1 / 3), rel=1e-6)
+        for name in ("nll", "kl", "entropy", "ade_fde"):
+            assert terms[name].item() == pytest.approx(reference[name].item(), rel=1e-6), name
+        assert terms["total"].item() == pytest.approx(reference["total"].item() + weight * -math.log(1 / 3), rel=1e-6)
+    assert AutoBotLoss(mode_target="best")(prediction, target, mask)["kl"].item() == pytest.approx(-math.log(0.25), rel=1e-6)
+    # the reported logits enter the total through the score term only: weight x (softmax - one-hot)
+    (gradient,) = torch.autograd.grad(terms["total"], scored["mode_logits"])
+    torch.testing.assert_close(gradient, 0.5 * torch.tensor([[2 / 3, 1 / 3 - 1.0]]))
+    assert "score" not in reference
+
+
 def test_joint_nll_averages_over_the_agents_active_at_each_step() -> None:
     """Joint: per step, the NLL summed over the agents with a target there, divided by their count."""
     loc = torch.zeros(1, 1, 2, 2, 2)  # one mode, two agents, two steps

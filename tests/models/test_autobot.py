@@ -410,3 +410,33 @@ def test_probability_queries_from_the_decoder(name: str) -> None:
         torch.testing.assert_close(seeds(batch)["mode_logits"], base)  # AutoBots' queries ignore the trajectories
     with pytest.raises(ValueError, match="probability_queries"):
         create_model(name, probability_queries="decoded", **TINY)
+
+
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+def test_score_head_reports_its_own_probabilities_and_leaves_the_trajectories(name: str) -> None:
+    """score_head: the reported mode_logits are the ModeScorer's, the AutoBots prior comes back as
+    prior_logits, the trajectories are those of the same weights without it, and the loss's score
+    term trains the scorer alone (it reads detached features)."""
+    torch.manual_seed(0)
+    model = create_model(name, score_head=True, **TINY).train()
+    plain = create_model(name, **TINY).train()
+    missing, unexpected = plain.load_state_dict(model.state_dict(), strict=False)
+    assert not missing and unexpected and all(key.startswith("decoder.scorer.") for key in unexpected)
+    torch.nn.init.normal_(model.decoder.output[-1].weight, std=0.1)  # off the anchors, so the modes differ
+    plain.decoder.output[-1].weight.data.copy_(model.decoder.output[-1].weight)
+    batch = make_batch(batch_size=2, num_agents=4)
+    output, reference = model(batch), plain(batch)
+    assert output["prior_logits"].shape == output["mode_logits"].shape == reference["mode_logits"].shape
+    for key in ("loc", "scale", "rho"):
+        torch.testing.assert_close(output[key], reference[key])
+    torch.testing.assert_close(output["prior_logits"], reference["mode_logits"])
+    assert not torch.allclose(output["mode_logits"], output["prior_logits"])
+    target_mask = batch["agent_valid"] & ~batch["shown"]
+    terms = AutoBotLoss()(output, batch["agent_states"][..., :2], target_mask)
+    terms["score"].backward()
+    for key, parameter in model.named_parameters():
+        touched = parameter.grad is not None and bool(parameter.grad.abs().sum() > 0)
+        if key.startswith("decoder.scorer."):
+            continue
+        assert not touched, key  # the score term reaches nothing but the scorer
+    assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in model.decoder.scorer.parameters())

@@ -28,12 +28,13 @@ def test_every_model_and_loss_option_is_accepted_and_a_misspelt_one_is_named():
     from rmp.models.registry import model_options
 
     defaults = {"kl_weight": 1.0, "entropy_weight": 2.0, "ade_fde_weight": 3.0, "entropy_target": "modes",
-                "likelihood": "laplace", "agent_reduction": "sum", "mode_target": "best", "reduction": "mean"}
+                "likelihood": "laplace", "agent_reduction": "sum", "mode_target": "best", "score_weight": 0.5, "reduction": "mean"}
     assert set(defaults) == loss_options("autobot")
     config = load_config(["sumo/autobot_joint/scratch.yaml"], [f"loss.{k}={v}" for k, v in defaults.items()])
     assert config.loss.likelihood == "laplace" and config.loss.ade_fde_weight == 3.0 and config.loss.mode_target == "best"
     model_values = {"temporal_layers": 1, "time_encoding_every_layer": False, "decoder_seeds": "mode_sinusoid", "seed_steps": 64,
-                    "causal_decoder": False, "probability_attends_map": False, "step_scale": 0.3, "map_in_every_block": True}
+                    "causal_decoder": False, "probability_attends_map": False, "step_scale": 0.3, "map_in_every_block": True,
+                    "score_head": True}
     assert set(model_values) <= model_options("autobot_joint")
     config = load_config(["sumo/autobot_joint/scratch.yaml"], [f"model.{k}={v}" for k, v in model_values.items()])
     assert config.model.decoder_seeds == "mode_sinusoid"

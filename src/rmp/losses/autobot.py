@@ -25,8 +25,15 @@ distribution of mode k (``likelihood='gaussian'``: bivariate Gaussian ``loc, sca
 * ``ade_fde``  min over modes of (ADE + FDE) on the target cells, ADE the mean L2 error over each
                agent's target cells and FDE the error at its last one, averaged over the agents with
                a target cell; gradient through the best mode only. Weight 100, as the reference.
+* ``score``    only for a model with a separate mode scorer (its output has ``prior_logits``, the
+               AutoBots prior, beside the reported ``mode_logits``; AutoBot ``score_head``): the
+               cross-entropy of ``mode_logits`` on the mode with the least FDE (the mean over the
+               agents with a target cell of the error at each one's last target cell: the mode
+               minFDE, MR and brier-minFDE pick), weight ``score_weight``. The other terms then use
+               ``prior_logits`` as the prior, so they are the reference's.
 
-``total = nll + kl_weight * kl +/- entropy_weight * entropy + ade_fde_weight * ade_fde``.
+``total = nll + kl_weight * kl +/- entropy_weight * entropy + ade_fde_weight * ade_fde
+[+ score_weight * score]``.
 A sample with no target cell contributes zero to every term and is left out of the mean.
 """
 
@@ -104,7 +111,9 @@ def fold_agent_modes(
         for key in ("loc", "scale", "rho")
         if key in prediction
     }
-    folded["mode_logits"] = prediction["mode_logits"].reshape(batch * agents, modes)
+    for key in ("mode_logits", "prior_logits"):
+        if key in prediction:
+            folded[key] = prediction[key].reshape(batch * agents, modes)
     return folded, target.reshape(batch * agents, 1, steps, -1), target_mask.reshape(batch * agents, 1, steps)
 
 
@@ -114,7 +123,7 @@ class AutoBotLoss(nn.Module):
     ``forward(prediction, target [B, N, T, 2], target_mask [B, N, T])``: ``prediction`` is the
     model output (``loc``, ``scale`` [B, K, N', T, 2], ``rho`` [B, K, N', T] for Gaussians,
     ``mode_logits`` [B, K] or per agent [B, N', K]); with N' = 1 (ego) the focal row 0 of the
-    targets is used. Returns a dict of ``total``, ``nll``, ``kl``, ``entropy``, ``ade_fde`` (each
+    targets is used. Returns a dict of ``total``, ``nll``, ``kl``, ``entropy``, ``ade_fde`` (+ ``score``; each
     reduced by ``reduction``; ``'none'`` gives [B], or [B * N] with per-agent modes) and the detached
     ``posterior``.
     """
@@ -128,6 +137,7 @@ class AutoBotLoss(nn.Module):
         likelihood: Literal["gaussian", "laplace"] = "gaussian",
         agent_reduction: Literal["mean", "sum"] = "mean",
         mode_target: Literal["posterior", "best"] = "posterior",
+        score_weight: float = 1.0,
         reduction: Reduction = "mean",
     ):
         super().__init__()
@@ -142,6 +152,7 @@ class AutoBotLoss(nn.Module):
         if mode_target not in ("posterior", "best"):
             raise ValueError(f"mode_target must be 'posterior' or 'best', got {mode_target!r}")
         self.mode_target = mode_target
+        self.score_weight = score_weight
         self.kl_weight = kl_weight
         self.entropy_weight = entropy_weight
         self.ade_fde_weight = ade_fde_weight
@@ -159,7 +170,8 @@ class AutoBotLoss(nn.Module):
         loc = prediction["loc"].float()  # [B, K, N, T, 2]
         scale = prediction["scale"].float()
         rho = prediction["rho"].float() if "rho" in prediction else torch.zeros_like(scale[..., 0])  # [B, K, N, T]
-        log_prior = F.log_softmax(prediction["mode_logits"].float(), dim=-1)  # [B, K]
+        scored = "prior_logits" in prediction  # a separate scorer reports mode_logits (see ``score``)
+        log_prior = F.log_softmax(prediction["prior_logits" if scored else "mode_logits"].float(), dim=-1)  # [B, K]
         target = target[:, None, ..., :2].float()  # [B, 1, N, T, 2]
         cells = target_mask[:, None].to(loc.dtype)  # [B, 1, N, T]
         # cells outside the target get the mean as target: finite, then zeroed by the mask
@@ -178,7 +190,8 @@ class AutoBotLoss(nn.Module):
             log_posterior = F.log_softmax(log_prior - mode_nll, dim=-1)  # [B, K]
             posterior = log_posterior.exp()
         nll = (posterior * mode_nll).sum(-1)  # [B]
-        per_mode_error = _mode_ade_fde(loc, target, target_mask)  # [B, K]
+        mode_ade, mode_fde = _mode_ade_fde(loc, target, target_mask)  # [B, K] each
+        per_mode_error = mode_ade + mode_fde
         if self.mode_target == "best":  # -log p of the mode with the least ADE + FDE
             kl = -log_prior.gather(-1, per_mode_error.detach().argmin(dim=-1, keepdim=True)).squeeze(-1)  # [B]
         else:
@@ -207,13 +220,18 @@ class AutoBotLoss(nn.Module):
             + entropy_sign * self.entropy_weight * terms["entropy"]
             + self.ade_fde_weight * terms["ade_fde"]
         )
+        if scored:
+            best = mode_fde.detach().argmin(dim=-1)  # [B]
+            score = F.cross_entropy(prediction["mode_logits"].float(), best, reduction="none")  # [B]
+            terms["score"] = _reduce(score, has_target, self.reduction)
+            terms["total"] = terms["total"] + self.score_weight * terms["score"]
         terms["posterior"] = posterior
         return terms
 
 
-def _mode_ade_fde(loc: torch.Tensor, target: torch.Tensor, target_mask: torch.Tensor) -> torch.Tensor:
-    """ADE + FDE of each mode on the target cells, the mean over the agents with a target cell:
-    loc [B, K, N, T, 2], target [B, 1, N, T, 2] -> [B, K]."""
+def _mode_ade_fde(loc: torch.Tensor, target: torch.Tensor, target_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """ADE and FDE of each mode on the target cells, each the mean over the agents with a target cell:
+    loc [B, K, N, T, 2], target [B, 1, N, T, 2] -> ([B, K], [B, K])."""
     distance = torch.linalg.vector_norm(loc - target, dim=-1)  # [B, K, N, T]
     cells = target_mask.to(loc.dtype)  # [B, N, T]
     counts = cells.sum(-1)  # [B, N]
@@ -223,4 +241,5 @@ def _mode_ade_fde(loc: torch.Tensor, target: torch.Tensor, target_mask: torch.Te
     last = torch.where(target_mask, steps, -1).amax(-1).clamp(min=0)  # [B, N], last target step
     fde = distance.gather(-1, last[:, None, :, None].expand(-1, distance.shape[1], -1, 1)).squeeze(-1)  # [B, K, N]
     agents = has_cells.to(loc.dtype)[:, None]  # [B, 1, N]
-    return ((ade + fde) * agents).sum(-1) / agents.sum(-1).clamp(min=1)  # [B, K]
+    count = agents.sum(-1).clamp(min=1)  # [B, 1]
+    return (ade * agents).sum(-1) / count, (fde * agents).sum(-1) / count  # [B, K], [B, K]

@@ -266,6 +266,52 @@ class DecoderBlock(nn.Module):
         return y.view(batch, modes, steps, agents, dim).permute(0, 3, 1, 2, 4)  # [B, N, K, T, D]
 
 
+class ModeScorer(nn.Module):
+    """A second mode head that scores the K decoded hypotheses (``score_head``).
+
+    AutoBots trains its mode probabilities towards the E-step posterior, and for scene-level modes
+    that posterior often favours another mode than the one a scene's agents end nearest to (the one
+    joint minFDE, MR and brier-minFDE pick), so the prior learns little more than each mode's
+    frequency. This head is trained on that mode instead (``AutoBotLoss``'s ``score`` term) and its
+    logits are the model's reported ``mode_logits``; the AutoBots prior stays for the posterior as
+    ``prior_logits``. It reads *detached* features, so it cannot change the trajectories: per mode, a
+    learned seed plus the mode's decoded features pooled over steps and agents; then attention over
+    that mode's per-agent features (scene-level modes), over the scene memory and (optionally) the map.
+    """
+
+    def __init__(self, hidden_dim: int, num_heads: int, feedforward_dim: int, dropout: float, num_modes: int, attends_map: bool):
+        super().__init__()
+        self.seeds = nn.Parameter(torch.randn(num_modes, hidden_dim))  # [K, D]
+        self.pool = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, hidden_dim))
+        self.agents = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.scene = CrossAttentionLayer(hidden_dim, num_heads, dropout)
+        self.map = CrossAttentionLayer(hidden_dim, num_heads, dropout) if attends_map else None
+        self.feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
+        self.output = nn.Linear(hidden_dim, 1)
+
+    def forward(
+        self, x: torch.Tensor, agent_mask: torch.Tensor, scene: torch.Tensor, scene_mask: torch.Tensor,
+        map_features: torch.Tensor, map_mask: torch.Tensor, per_agent_modes: bool,
+    ) -> torch.Tensor:
+        """``x`` [B, N, K, T', D] decoder features; ``scene`` [B | B * N, M, D]. Returns logits [B, K] or [B, N, K]."""
+        x, scene, map_features = x.detach(), scene.detach(), map_features.detach()
+        batch, agents, modes, _, dim = x.shape
+        per_mode = x.mean(dim=3)  # [B, N, K, D]
+        queries = self.seeds + self.pool(AutoBotDecoder.pooled_modes(x, agent_mask, per_agent_modes))  # [B | B * N, K, D]
+        if not per_agent_modes:  # each scene-level mode reads what each of its agents does
+            memory = per_mode.permute(0, 2, 1, 3).reshape(batch * modes, agents, dim)  # [B * K, N, D]
+            mask = agent_mask[:, None].expand(-1, modes, -1).reshape(batch * modes, agents)  # [B * K, N]
+            queries = self.agents(queries.reshape(batch * modes, 1, dim), memory, mask).view(batch, modes, dim)
+        queries = self.scene(queries, scene, scene_mask)
+        if self.map is not None:
+            if per_agent_modes:
+                map_features = map_features[:, None].expand(-1, agents, -1, -1).flatten(0, 1)
+                map_mask = map_mask[:, None].expand(-1, agents, -1).flatten(0, 1)
+            queries = self.map(queries, map_features, map_mask)
+        logits = _full_precision(self.output, self.feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
+        return logits.view(batch, agents, modes) if per_agent_modes else logits
+
+
 class AutoBotDecoder(nn.Module):
     """K mode seeds -> per-step bivariate Gaussians for every decoded agent, and K mode logits.
 
@@ -283,6 +329,9 @@ class AutoBotDecoder(nn.Module):
     ``probability_attends_map``); with ``probability_queries="decoder"`` each query also carries its
     mode's decoded features pooled over steps and agents, so the head scores the hypotheses it sees
     (AutoBots: ``"seeds"``, the queries know nothing of the trajectories).
+
+    ``score_head``: the reported ``mode_logits`` come from a ``ModeScorer`` trained on the mode that
+    ends nearest the truth, and the AutoBots prior is returned as ``prior_logits`` (for the loss).
 
     Decoder queries: ``seeds="step_mode"`` learns one seed per (step, mode), as AutoBots does;
     ``"mode_sinusoid"`` adds a learned seed per mode to the sinusoidal encoding of the step.
@@ -311,6 +360,7 @@ class AutoBotDecoder(nn.Module):
         probability_attends_map: bool = True,
         step_scale: float = 0.5,
         probability_queries: str = "seeds",
+        score_head: bool = False,
     ):
         super().__init__()
         self.step_scale = step_scale
@@ -350,6 +400,9 @@ class AutoBotDecoder(nn.Module):
         self.probability_map = CrossAttentionLayer(hidden_dim, num_heads, dropout) if probability_attends_map else None
         self.probability_feed_forward = FeedForwardLayer(hidden_dim, feedforward_dim, dropout)
         self.probability_output = nn.Linear(hidden_dim, 1)
+        self.scorer = (
+            ModeScorer(hidden_dim, num_heads, feedforward_dim, dropout, num_modes, probability_attends_map) if score_head else None
+        )
 
     def queries(self, steps: torch.Tensor) -> torch.Tensor:
         """The decoder's input per (mode, step): [K, T', D]."""
@@ -415,6 +468,9 @@ class AutoBotDecoder(nn.Module):
         mode_logits = _full_precision(self.probability_output, self.probability_feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
         if per_agent_modes:
             mode_logits = mode_logits.view(batch, agents, modes)  # [B, N, K]
+        if self.scorer is not None:
+            scores = self.scorer(x, agent_mask, scene, scene_mask, map_features, map_mask, per_agent_modes)
+            return {"loc": loc, "scale": scale, "rho": rho, "mode_logits": scores, "prior_logits": mode_logits}
         return {"loc": loc, "scale": scale, "rho": rho, "mode_logits": mode_logits}
 
     @staticmethod
@@ -441,6 +497,8 @@ class AutoBot(nn.Module):
     * ``rho``   [B, K, N', T']     correlations in (-max_correlation, max_correlation)
     * ``mode_logits`` [B, K]       unnormalised mode log-probabilities (scene-level for joint), or
                                    [B, N', K] when each agent has its own modes
+    * ``prior_logits``             (``score_head`` only) the AutoBots prior, same shape; the
+                                   reported ``mode_logits`` are then the ``ModeScorer``'s
     * ``steps`` [T'] int64         the decoded step indices
 
     ``forward(batch, steps, agents)``: ``steps`` [T'] are the step indices to decode (e.g. the future
@@ -465,6 +523,9 @@ class AutoBot(nn.Module):
     so "keep going, slow down, turn left" reads the same for every agent whatever its direction in
     the scene frame; without it the offsets are scene-frame, which suits the focal agent (the frame
     is its own) and no other.
+
+    ``score_head`` (off by default; ``ModeScorer``): mode probabilities from a head trained on the
+    mode that ends nearest the truth, on detached features.
 
     ``hidden_keys`` (off by default; ``AgentEncoder``): after the first encoder block the hidden cells
     of real agents are keys too, and the decoder reads them as context; still a function of the
@@ -504,6 +565,7 @@ class AutoBot(nn.Module):
         hidden_keys: bool = False,
         agent_frame_outputs: bool = False,
         agent_frame_inputs: bool = False,
+        score_head: bool = False,
     ):
         super().__init__()
         self.joint = joint
@@ -520,7 +582,7 @@ class AutoBot(nn.Module):
         self.decoder = AutoBotDecoder(
             hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
             max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block, decoder_seeds,
-            seed_steps, causal_decoder, probability_attends_map, step_scale, probability_queries,
+            seed_steps, causal_decoder, probability_attends_map, step_scale, probability_queries, score_head,
         )  # fmt: skip
 
     def forward(
@@ -666,6 +728,8 @@ def full_precision_heads(network: nn.Module) -> list[nn.Module]:
             heads.append(module.point_mlp[0])
         elif isinstance(module, AutoBotDecoder):
             heads += [module.output, module.probability_output]
+        elif isinstance(module, ModeScorer):
+            heads.append(module.output)
     return heads
 
 
