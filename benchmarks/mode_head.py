@@ -61,7 +61,7 @@ def collect(module, root: str, split: str, count: int, batch_size: int = 64) -> 
                 parts.append({"scene": scene, "scene_mask": scene_mask, "map": map_features, "map_mask": map_mask,
                               "posterior": posterior, "endpoint_best": endpoint.argmin(1),
                               "ade_fde_best": sum(_mode_ade_fde(loc, masked_target, target_mask)).argmin(1),
-                              "logits": output["mode_logits"]})
+                              "logits": output.get("prior_logits", output["mode_logits"])})  # the AutoBots prior head
     finally:
         for hook in hooks:
             hook.remove()
