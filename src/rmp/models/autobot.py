@@ -266,6 +266,16 @@ class DecoderBlock(nn.Module):
         return y.view(batch, modes, steps, agents, dim).permute(0, 3, 1, 2, 4)  # [B, N, K, T, D]
 
 
+def map_memory(
+    map_features: torch.Tensor, map_mask: torch.Tensor, agents: int, per_agent_modes: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The map a mode head attends to: [B, S, D] / [B, S] as they are for scene-level modes, repeated
+    per decoded agent ([B * N, S, D] / [B * N, S]) when each agent has its own modes."""
+    if not per_agent_modes:
+        return map_features, map_mask
+    return map_features[:, None].expand(-1, agents, -1, -1).flatten(0, 1), map_mask[:, None].expand(-1, agents, -1).flatten(0, 1)
+
+
 class ModeScorer(nn.Module):
     """A second mode head that scores the K decoded hypotheses (``score_head``).
 
@@ -304,10 +314,7 @@ class ModeScorer(nn.Module):
             queries = self.agents(queries.reshape(batch * modes, 1, dim), memory, mask).view(batch, modes, dim)
         queries = self.scene(queries, scene, scene_mask)
         if self.map is not None:
-            if per_agent_modes:
-                map_features = map_features[:, None].expand(-1, agents, -1, -1).flatten(0, 1)
-                map_mask = map_mask[:, None].expand(-1, agents, -1).flatten(0, 1)
-            queries = self.map(queries, map_features, map_mask)
+            queries = self.map(queries, *map_memory(map_features, map_mask, agents, per_agent_modes))
         logits = _full_precision(self.output, self.feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
         return logits.view(batch, agents, modes) if per_agent_modes else logits
 
@@ -459,12 +466,7 @@ class AutoBotDecoder(nn.Module):
             queries = queries + self.probability_pool(self.pooled_modes(x, agent_mask, per_agent_modes))
         queries = self.probability_attention(queries, scene, scene_mask)
         if self.probability_map is not None:
-            if per_agent_modes:
-                features = map_features[:, None].expand(-1, agents, -1, -1).reshape(memory, *map_features.shape[1:])
-                mask = map_mask[:, None].expand(-1, agents, -1).reshape(memory, -1)
-            else:
-                features, mask = map_features, map_mask
-            queries = self.probability_map(queries, features, mask)
+            queries = self.probability_map(queries, *map_memory(map_features, map_mask, agents, per_agent_modes))
         mode_logits = _full_precision(self.probability_output, self.probability_feed_forward(queries)).squeeze(-1)  # [B | B * N, K]
         if per_agent_modes:
             mode_logits = mode_logits.view(batch, agents, modes)  # [B, N, K]
