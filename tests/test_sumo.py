@@ -244,12 +244,15 @@ def test_generate_benchmark_end_to_end(tmp_path: Path):
     assert all(summary.resumed_shards == summary.shards for summary in again.values())
 
 
-def test_rmp_data_sumo_command_end_to_end(tmp_path, capsys):
+def test_rmp_data_sumo_command_end_to_end(tmp_path, capsys, monkeypatch):
     from rmp.cli import main
     from rmp.data.cache import ScenarioCache
 
+    # a relative output folder, as the README's command gives it (the SUMO tools run in their own
+    # working folder, so every path they are handed must be absolute)
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "sumo"
-    argv = ["data", "sumo", str(out), "--train-windows", "30", "--val-windows", "10", "--test-windows", "10",
+    argv = ["data", "sumo", "sumo", "--train-windows", "30", "--val-windows", "10", "--test-windows", "10",
             "--workers", "1", "--networks", "grid", "--max-agents", "12", "--no-progress"]
     assert main(argv) == 0
     for split, count in (("train", 30), ("val", 10), ("test", 10)):

@@ -710,9 +710,13 @@ def simulate(run: SimulationRun, workdir: Path | None = None, scratch: str | os.
     """
     if workdir is None:
         if scratch is not None:
-            Path(scratch).mkdir(parents=True, exist_ok=True)
+            scratch = Path(scratch).absolute()
+            scratch.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix="rmp-sumo-", dir=scratch) as folder:
             return simulate(run, Path(folder))
+    # the tools run with ``workdir`` as their working folder, so a relative path would be read from
+    # inside it (``rmp data sumo data/sumo`` wrote to data/sumo/.work/.../data/sumo/.work/...)
+    workdir = Path(workdir).absolute()
     network = build_network(run.network, run.seed, workdir)
     road = read_network(network, run.network.name)
     vtypes = workdir / "vtypes.add.xml"
