@@ -49,6 +49,7 @@ from rmp.masking import apply_mask, loss_target, motion_mask
 from rmp.models import create_model
 from rmp.models.autobot import body_to, gather_rows
 from rmp.scenario import normalize
+from rmp.training.config import native_bf16
 
 THREADS = 2  # default; --threads
 TARGET_LATENCY_MS = 25.0
@@ -288,8 +289,23 @@ def main() -> None:
             json.dump(results, handle, indent=2)
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), so figures say which machine made them."""
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
 def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context: Any, before: dict) -> list[dict[str, Any]]:
     results: list[dict[str, Any]] = []
+    print(f"CPU: {cpu_name()}; bf16 matrix units (AMX): {'yes' if native_bf16('cpu') else 'no (bf16 is emulated: slow)'}", flush=True)
     print(
         f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())} ({os.cpu_count()} CPUs, {args.threads} threads,"
         f" {args.load} busy competitors); {args.preset} preset; best of {args.repeats}",
@@ -313,7 +329,8 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
             process.join()
             if "error" in result:
                 raise RuntimeError(f"{dtype} {mode} failed: {result['error']}")
-            result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load, decode_rows=args.decode_rows)
+            result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load, decode_rows=args.decode_rows,
+                          cpu=cpu_name(), native_bf16=native_bf16("cpu"))
             results.append(result)
             if mode == "train":
                 line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"

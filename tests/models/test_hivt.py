@@ -330,18 +330,22 @@ def test_tiny_batch_overfits(anchor: str) -> None:
     target_mask = batch["agent_valid"][:, :, 5:] & batch["agent_mask"][:, :, None]
     loss_fn = HiVTLoss()
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    # decayed to zero: at a constant 3e-3 the last steps oscillate, and where they end depended on
+    # the float rounding (0.010 with 2 threads, 0.035 with 1 on the same AVX2 machine)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, 200)
     first = loss_fn(model(batch, steps=steps), target, target_mask)["ade"].item()
     for _ in range(200):
         terms = loss_fn(model(batch, steps=steps), target, target_mask)
         optimizer.zero_grad()
         terms["total"].backward()
         optimizer.step()
+        schedule.step()
     with torch.no_grad():
         final = loss_fn(model.eval()(batch, steps=steps), target, target_mask)["ade"].item()
     if anchor == "last":  # from the frame origin: metres to learn
         assert final < 0.1 * first and final < 0.3, (first, final)
     else:  # the constant-velocity anchor starts within centimetres of these constant-turn tracks
-        assert final < 0.3 * first and final < 0.02, (first, final)
+        assert final < 0.1 * first and final < 0.005, (first, final)
 
 
 def test_bad_inputs_raise_clear_errors() -> None:

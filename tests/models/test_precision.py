@@ -131,7 +131,8 @@ def test_dropout_matches_the_reference_statistics_of_f_dropout() -> None:
     assert abs(ours.std() - reference.std()) < 1e-2
 
 
-def test_inference_precision_casts_autobots_and_refuses_other_networks() -> None:
+def test_inference_precision_casts_autobots_and_refuses_other_networks(monkeypatch) -> None:
+    import warnings
     from types import SimpleNamespace
 
     from rmp.training.commands import set_inference_precision
@@ -139,7 +140,14 @@ def test_inference_precision_casts_autobots_and_refuses_other_networks() -> None
     module = SimpleNamespace(network=create_model("autobot_ego", **SMALL))
     set_inference_precision(module, "fp32", "x.ckpt")
     assert module.network.decoder.blocks[0].feed_forward.norm.weight.dtype == torch.float32
-    set_inference_precision(module, "bf16", "x.ckpt")
+    # a CPU without bf16 matrix units is told that bf16 is the slow choice there; one with them is not
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    with pytest.warns(UserWarning, match="no bf16 matrix units"):
+        set_inference_precision(SimpleNamespace(network=create_model("autobot_ego", **SMALL)), "bf16", "x.ckpt")
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        set_inference_precision(module, "bf16", "x.ckpt")
     assert module.network.decoder.blocks[0].feed_forward.norm.weight.dtype == torch.bfloat16
     assert module.network.decoder.output[-1].weight.dtype == torch.float32
     with pytest.raises(ValueError, match=r"x\.ckpt: --precision bf16 is for AutoBot networks; Linear runs in fp32"):

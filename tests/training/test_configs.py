@@ -46,3 +46,25 @@ def test_every_model_and_loss_option_is_accepted_and_a_misspelt_one_is_named():
         load_config(["sumo/autobot_joint/scratch.yaml"], ["model.name=bogus"])
     with pytest.raises(ValueError, match="unknown keys in 'trainer'"):
         load_config(["sumo/autobot_joint/scratch.yaml"], ["trainer.max_epoch=3"])
+
+
+def test_precision_auto_takes_bf16_only_where_the_hardware_runs_it(monkeypatch):
+    import torch
+
+    from rmp.training.config import resolve_precision
+
+    # the SUMO AutoBot configs leave it to the machine
+    assert load_config(["sumo/autobot_joint/scratch.yaml"]).trainer.precision == "auto"
+    assert load_config(["sumo/autobot_ego/pretrain.yaml"]).trainer.precision == "auto"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert resolve_precision("auto") == "bf16-mixed" and resolve_precision("auto", "auto") == "bf16-mixed"
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)  # an AVX2 CPU: bf16 is emulated
+    assert resolve_precision("auto") == "32-true" and resolve_precision("auto", "auto") == "32-true"
+    # an explicit choice is kept, whatever the machine
+    assert resolve_precision("bf16-mixed") == "bf16-mixed" and resolve_precision("32-true") == "32-true"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)
+    assert resolve_precision("auto", "gpu") == "32-true"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)
+    assert resolve_precision("auto", "gpu") == "bf16-mixed" and resolve_precision("auto", "auto") == "bf16-mixed"

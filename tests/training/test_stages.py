@@ -106,6 +106,9 @@ def test_resume_continues_the_same_run(synthetic_root, tmp_path):
 
 def test_evaluate_and_predict_commands(synthetic_root, tmp_path, capsys):
     run = fit(load_config(["sumo/autobot_joint/scratch.yaml"], tiny(synthetic_root, tmp_path / "s", "trainer.max_epochs=1")))
+    from rmp.training.config import resolve_precision
+
+    assert run["precision"] == resolve_precision("auto")  # the config's trainer.precision=auto, resolved for this machine
     out = tmp_path / "metrics.json"
     assert main(["evaluate", run["best"], "--data", str(synthetic_root), "--out", str(out)]) == 0
     printed = capsys.readouterr().out

@@ -18,6 +18,7 @@ import logging
 import math
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +43,7 @@ from rmp.training.checkpoints import (
     remove_temporary,
     transfer_pretrained,
 )
-from rmp.training.config import load_config, to_dict
+from rmp.training.config import load_config, resolve_precision, to_dict
 from rmp.training.modules import STAGES, build_metrics, scored_agents
 
 log = logging.getLogger(__name__)
@@ -144,6 +145,7 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     # trainer.max_time, and the training time of the run: Lightning's Timer keeps it in the checkpoint,
     # so a resumed run's time counts every start, not the last one only
     timer = Timer(duration=tcfg.pop("max_time"), interval="step", verbose=False)
+    tcfg["precision"] = resolve_precision(tcfg.get("precision"), str(tcfg.get("accelerator") or "auto"))
     return L.Trainer(
         default_root_dir=run_dir,
         max_epochs=tcfg.pop("max_epochs"),
@@ -242,7 +244,8 @@ def fit(config_node, resume: bool = False, allow_change: list[str] = ()) -> dict
     if not Path(best).exists():
         raise RuntimeError(f"{run_dir}: training ended before the first validation; no checkpoint was written")
     summary = {"run_dir": str(run_dir), "best": best, "last": str(last), "train_seconds": seconds, "epochs": trainer.current_epoch,
-               "steps": trainer.global_step, "this_start_seconds": this_start}
+               "steps": trainer.global_step, "this_start_seconds": this_start,
+               "precision": str(trainer.precision)}  # trainer.precision=auto resolved (resolve_precision)
     summary["global_rank"] = trainer.global_rank
     if trainer.is_global_zero:
         (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
@@ -435,6 +438,13 @@ def set_inference_precision(module, precision: str, checkpoint: str | Path) -> N
     if not isinstance(module.network, AutoBot):
         raise ValueError(f"{checkpoint}: --precision {precision} is for AutoBot networks; "
                          f"{type(module.network).__name__} runs in fp32")
+    from rmp.training.config import native_bf16
+
+    device = next(module.network.parameters()).device.type
+    if not native_bf16(device):
+        warnings.warn(f"--precision {precision}: this {device.upper()} has no bf16 matrix units (AMX), so PyTorch "
+                      "emulates bf16 and inference is several times slower than fp32 (5x measured on an AVX2 CPU); "
+                      "--precision fp32 is the fast choice here", stacklevel=2)
     body_to(module.network, torch.bfloat16)
 
 

@@ -55,7 +55,7 @@ DEFAULTS: dict[str, Any] = {
     "trainer": {
         "max_epochs": 20,
         "max_time": None,  # "DD:HH:MM:SS" wall-clock budget
-        "precision": "32-true",  # the AutoBot configs set bf16-mixed (benchmarks/autobot_speed.py); evaluation runs in fp32
+        "precision": "32-true",  # the AutoBot configs set auto (resolve_precision); evaluation runs in fp32
         "accelerator": "cpu",
         "devices": 1,
         "num_nodes": 1,
@@ -169,6 +169,27 @@ def _check_constructor_keys(config: DictConfig) -> None:
     extra = set(config.trainer.keys()) - allowed - set(DEFAULTS["trainer"])
     if extra:
         raise ValueError(f"unknown keys in 'trainer': {sorted(extra)}; see lightning.Trainer for the valid ones")
+
+
+def native_bf16(accelerator: str = "cpu") -> bool:
+    """Whether bf16 matrix products run on hardware units here: a CUDA device that supports bf16, or
+    a CPU with AMX tiles (Intel Sapphire Rapids and later). Elsewhere (AVX2 CPUs: AMD Zen 3, older
+    Intel) PyTorch emulates bf16 and a bf16-mixed training step of the AutoBots is several times
+    slower than fp32 (benchmarks/autobot_speed.py)."""
+    import torch
+
+    if accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available()):
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return bool(torch.cpu._is_amx_tile_supported())
+
+
+def resolve_precision(precision: Any, accelerator: str = "cpu") -> Any:
+    """``trainer.precision``: ``"auto"`` -> ``"bf16-mixed"`` where bf16 matrix products are native
+    (``native_bf16``), else ``"32-true"``; any other value as it is. The SUMO AutoBot configs use
+    ``auto``: bf16-mixed was 1.2-1.45x faster on an AMX CPU and is 10x slower or worse on an AVX2 one."""
+    if precision != "auto":
+        return precision
+    return "bf16-mixed" if native_bf16(accelerator) else "32-true"
 
 
 def to_dict(config: DictConfig) -> dict[str, Any]:
