@@ -312,7 +312,10 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
         flush=True,
     )
     for dtype in args.dtypes:
-        peak = matmul_peak("bf16" if dtype.startswith("bf16") else dtype, threads=args.threads)
+        # emulated bf16 (no AMX) runs a 2048^3 product at ~0.3 GFLOP/s (a minute each): measure it smaller
+        emulated = dtype.startswith("bf16") and not native_bf16("cpu")
+        peak = matmul_peak("bf16" if dtype.startswith("bf16") else dtype, size=512 if emulated else 2048,
+                           repeats=2 if emulated else 10, threads=args.threads)
         modes = [mode for mode in args.modes if not (dtype == "bf16-body" and mode == "train")]  # inference only
         runs = [(mode, inputs, False) for mode in modes for inputs in args.inputs]
         if args.export and dtype == "fp32" and "infer" in args.modes and "motion" in args.inputs:

@@ -33,6 +33,6 @@ optim:
   min_lr_ratio: 0.01
 trainer:
   max_epochs: 25
-  precision: auto  # bf16-mixed on an AMX CPU (1.25-1.45x there), 32-true on AVX2 CPUs (bf16 emulated there, several times slower); rmp.training.config.resolve_precision
+  precision: auto  # bf16-mixed on an AMX CPU (1.25-1.45x there), 32-true on AVX2 CPUs (bf16 emulated there: a training step 5x slower); rmp.training.config.resolve_precision
 eval:
   agents: focal
