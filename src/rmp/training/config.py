@@ -180,13 +180,14 @@ def native_bf16(accelerator: str = "cpu") -> bool:
 
     if accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available()):
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    return bool(torch.cpu._is_amx_tile_supported())
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private; absent from older PyTorch releases
+    return bool(amx()) if amx is not None else False
 
 
 def resolve_precision(precision: Any, accelerator: str = "cpu") -> Any:
     """``trainer.precision``: ``"auto"`` -> ``"bf16-mixed"`` where bf16 matrix products are native
     (``native_bf16``), else ``"32-true"``; any other value as it is. The SUMO AutoBot configs use
-    ``auto``: bf16-mixed was 1.2-1.45x faster on an AMX CPU and is 10x slower or worse on an AVX2 one."""
+    ``auto``: bf16-mixed was 1.2-1.45x faster on an AMX CPU, and a training step 5x slower on an AVX2 one."""
     if precision != "auto":
         return precision
     return "bf16-mixed" if native_bf16(accelerator) else "32-true"
