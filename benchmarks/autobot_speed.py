@@ -305,7 +305,8 @@ def cpu_name() -> str:
 
 def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context: Any, before: dict) -> list[dict[str, Any]]:
     results: list[dict[str, Any]] = []
-    print(f"CPU: {cpu_name()}; bf16 matrix units (AMX): {'yes' if native_bf16('cpu') else 'no (bf16 is emulated: slow)'}", flush=True)
+    machine = {"cpu": cpu_name(), "native_bf16": native_bf16("cpu")}
+    print(f"CPU: {machine['cpu']}; bf16 matrix units (AMX): {'yes' if machine['native_bf16'] else 'no (bf16 is emulated: slow)'}", flush=True)
     print(
         f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())} ({os.cpu_count()} CPUs, {args.threads} threads,"
         f" {args.load} busy competitors); {args.preset} preset; best of {args.repeats}",
@@ -313,7 +314,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
     )
     for dtype in args.dtypes:
         # emulated bf16 (no AMX) runs a 2048^3 product at ~0.3 GFLOP/s (a minute each): measure it smaller
-        emulated = dtype.startswith("bf16") and not native_bf16("cpu")
+        emulated = dtype.startswith("bf16") and not machine["native_bf16"]
         peak = matmul_peak("bf16" if dtype.startswith("bf16") else dtype, size=512 if emulated else 2048,
                            repeats=2 if emulated else 10, threads=args.threads)
         modes = [mode for mode in args.modes if not (dtype == "bf16-body" and mode == "train")]  # inference only
@@ -333,7 +334,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
             if "error" in result:
                 raise RuntimeError(f"{dtype} {mode} failed: {result['error']}")
             result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load, decode_rows=args.decode_rows,
-                          cpu=cpu_name(), native_bf16=native_bf16("cpu"))
+                          **machine)
             results.append(result)
             if mode == "train":
                 line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"

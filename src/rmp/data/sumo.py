@@ -710,8 +710,7 @@ def simulate(run: SimulationRun, workdir: Path | None = None, scratch: str | os.
     """
     if workdir is None:
         if scratch is not None:
-            scratch = Path(scratch).absolute()
-            scratch.mkdir(parents=True, exist_ok=True)
+            Path(scratch).mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix="rmp-sumo-", dir=scratch) as folder:
             return simulate(run, Path(folder))
     # the tools run with ``workdir`` as their working folder, so a relative path would be read from
