@@ -202,6 +202,21 @@ def test_hivt_pretrains_transfers_and_evaluates_through_the_same_stages(syntheti
     assert main(["evaluate", tuned["best"], "--data", str(synthetic_root), "--out", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())["metrics"]
     assert metrics["num_agents"] > 0 and np.isfinite(metrics["min_fde"])
+    # --scene-modes: every scored agent decoded, its modes combined into scene hypotheses, joint metrics
+    assert main(["evaluate", tuned["best"], "--data", str(synthetic_root), "--scene-modes", "--out", str(tmp_path / "j.json")]) == 0
+    joint = json.loads((tmp_path / "j.json").read_text())
+    assert joint["agents"] == "scored" and joint["scene_modes"] == "combined"
+    scene, marginal = joint["metrics"], joint["metrics_per_agent"]
+    assert scene["num_agents"] == marginal["num_agents"] > metrics["num_agents"] == scene["num_scenarios"]
+    assert np.isfinite(scene["joint_min_fde"]) and 0 <= scene["joint_mr"] <= 1 and "joint_min_fde" not in marginal
+    assert "scene modes (combined)" in capsys.readouterr().out
+    from pathlib import Path
+
+    from rmp.training.commands import evaluate_checkpoint
+
+    shipped_joint = Path(__file__).parents[2] / "models" / "sumo" / "autobot_joint_motion_scratch_seed0.ckpt"
+    with pytest.raises(ValueError, match="scene-level modes already"):
+        evaluate_checkpoint(shipped_joint, synthetic_root, "test", scene_modes=True)
 
 
 def test_ego_pretraining_on_a_row_subset(synthetic_root, tmp_path):

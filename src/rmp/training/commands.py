@@ -274,11 +274,15 @@ def collect_predictions(module, dataset: ScenarioDataset, batch_size: int, worke
     return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
 
 
-def score_predictions(out: dict[str, torch.Tensor], selection: torch.Tensor, config: dict[str, Any], convention: str) -> dict[str, float]:
+def score_predictions(
+    out: dict[str, torch.Tensor], selection: torch.Tensor, config: dict[str, Any], convention: str, joint: bool | None = None
+) -> dict[str, float]:
     """The metrics of collected predictions (``collect_predictions``) on the agents ``selection`` [B, N']
-    that have a future, with the number of agents and scenarios scored."""
+    that have a future, with the number of agents and scenarios scored; ``joint`` (default: the
+    model's kind) adds the scene-level metrics, for scene-level probabilities [B, K]."""
     chosen = selection & out["has_future"]
-    metrics = build_metrics(k=int(config["model"]["num_modes"]), convention=convention, joint=is_joint(config["model"]["name"]),
+    joint = is_joint(config["model"]["name"]) if joint is None else joint
+    metrics = build_metrics(k=int(config["model"]["num_modes"]), convention=convention, joint=joint,
                             miss_threshold=float(config["eval"]["miss_threshold"]), prefix="")
     metrics.update(out["prediction"], out["probabilities"], out["truth"], out["valid"], chosen)
     values = {name: float(value) for name, value in metrics.compute().items()}
@@ -299,6 +303,7 @@ def evaluate_checkpoint(
     predictions: dict[str, torch.Tensor] | None = None,
     collected: dict[str, torch.Tensor] | None = None,
     precision: str = "fp32",
+    scene_modes: bool = False,
 ) -> dict[str, Any]:
     """Metrics of a task checkpoint on one split. ``task`` may switch the evaluation mask
     (e.g. ``occlusion``: history cells the ego could not see are hidden; metrics also on the
@@ -307,7 +312,10 @@ def evaluate_checkpoint(
     tensors an earlier call gave through ``predictions`` for the same checkpoint, split, task and
     agents (the network's outputs do not depend on the convention, only the metrics do): scored
     without running the network again. ``precision``: ``"bf16"`` runs an AutoBot's body in bf16
-    (``set_inference_precision``)."""
+    (``set_inference_precision``). ``scene_modes``: a marginal model (per-agent modes: HiVT,
+    AutoBot-Ego) decodes every row, its modes are combined into K scene-level hypotheses
+    (``rmp.scene_modes.combine_marginals``, chosen for the ``agents`` set, default scored) and the
+    metrics are the joint ones; ``metrics_per_agent`` keeps the marginal figures of the same agents."""
     overrides: dict[str, Any] = {}
     if task:
         overrides.setdefault("mask", {})["task"] = task
@@ -318,6 +326,11 @@ def evaluate_checkpoint(
     module = load_module(checkpoint, overrides)
     if module.config["stage"] == "pretrain":
         raise ValueError(f"{checkpoint}: a pretraining checkpoint; evaluate a finetune or scratch run")
+    if scene_modes:
+        if module.is_joint:
+            raise ValueError(f"{checkpoint}: {module.config['model']['name']} predicts scene-level modes already; "
+                             "scene_modes is for a marginal model")
+        module.decode_agents = "all"  # every row with its own modes, scored on eval.agents
     config = module.config
     dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
     if len(dataset) == 0:
@@ -334,12 +347,20 @@ def evaluate_checkpoint(
         predictions.update(out)
     results: dict[str, Any] = {
         "checkpoint": str(checkpoint), "split": split, "task": config["mask"]["task"], "convention": config["eval"]["convention"],
-        "agents": scored_agents(config), "scenarios": len(dataset), "model": config["model"]["name"],
-        "precision": precision,
+        "agents": config["eval"]["agents"] if scene_modes else scored_agents(config), "scenarios": len(dataset),
+        "model": config["model"]["name"], "precision": precision,
     }
+    if scene_modes:
+        from rmp.scene_modes import combine_marginals
+
+        results["scene_modes"] = "combined"
+        results["metrics_per_agent"] = score_predictions(out, out["agents"], config, config["eval"]["convention"])
+        generator = torch.Generator().manual_seed(int(config["seed"]))
+        combined = combine_marginals(out["prediction"], out["probabilities"], out["agents"] & out["has_future"], generator=generator)
+        out = {**out, "prediction": combined["loc"], "probabilities": combined["probabilities"]}
 
     def score(selection: torch.Tensor) -> dict[str, float]:
-        return score_predictions(out, selection, config, config["eval"]["convention"])
+        return score_predictions(out, selection, config, config["eval"]["convention"], joint=scene_modes or None)
 
     results["metrics"] = score(out["agents"])
     if config["mask"]["task"] == "occlusion":
@@ -421,6 +442,9 @@ def evaluate_add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--convention", choices=["argoverse", "nuscenes"], default=None)
     parser.add_argument("--agents", choices=["focal", "scored", "all"], default=None)
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--scene-modes", action="store_true",
+                        help="a marginal model (HiVT, AutoBot-Ego) on the scene-level metrics: every agent decoded, its modes "
+                             "combined into K scene hypotheses (rmp.scene_modes), scored on --agents (default scored)")
     parser.add_argument("--out", type=Path, default=None, help="metrics JSON (default: next to the checkpoint)")
     _inference_arguments(parser)
 
@@ -477,8 +501,10 @@ def default_metrics_path(checkpoint: Path, split: str, task: str) -> Path:
 def evaluate_run(args: argparse.Namespace) -> int:
     _set_threads(args)
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.task, args.convention, args.agents, args.batch_size,
-                                  precision=args.precision)
+                                  precision=args.precision, scene_modes=args.scene_modes)
     rows = {"all selected agents": results["metrics"]}
+    if "metrics_per_agent" in results:
+        rows = {"scene modes (combined)": results["metrics"], "per-agent modes": results["metrics_per_agent"]}
     if "metrics_occluded_agents" in results:
         rows = {"occluded agents": results["metrics_occluded_agents"], "all agents": results["metrics_all_agents"]}
     print(f"{results['model']} on {args.data}/{args.split}, task {results['task']}, {results['convention']} convention")

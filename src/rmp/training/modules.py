@@ -250,7 +250,8 @@ class TaskModule(_Stage):
         rows = self._predicted_rows(batch, output)
         future_valid = batch["agent_valid"][:, rows, self.history_steps :]
         has_future = future_valid.any(dim=-1) & batch["agent_mask"][:, rows]
-        which = scored_agents(self.config)
+        # a marginal model told to decode every row (``decode_agents``) is scored on eval.agents too
+        which = scored_agents(self.config) if self.decode_agents is None else self.config["eval"]["agents"]
         agents = agent_set(which, batch["scored"][:, rows], has_future)
         if self.config["mask"]["task"] == "conditional" and agents.shape[1] > 1:
             ego = batch["ego_index"]
