@@ -210,6 +210,12 @@ def test_hivt_pretrains_transfers_and_evaluates_through_the_same_stages(syntheti
     assert scene["num_agents"] == marginal["num_agents"] > metrics["num_agents"] == scene["num_scenarios"]
     assert np.isfinite(scene["joint_min_fde"]) and 0 <= scene["joint_mr"] <= 1 and "joint_min_fde" not in marginal
     assert "scene modes (combined)" in capsys.readouterr().out
+    npz = tmp_path / "scene.npz"
+    assert main(["predict", tuned["best"], "--data", str(synthetic_root), "--scene-modes", "--out", str(npz)]) == 0
+    saved = np.load(npz)
+    assert saved["prediction"].shape[1:] == (6, 6, 30, 2) and saved["probabilities"].shape[1:] == (6,)
+    np.testing.assert_allclose(saved["probabilities"].sum(axis=1), 1.0, atol=1e-5)
+    assert saved["agents"].sum() == scene["num_agents"]  # every scored agent, in one hypothesis set per scene
     from pathlib import Path
 
     from rmp.training.commands import evaluate_checkpoint

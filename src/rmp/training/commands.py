@@ -291,6 +291,24 @@ def score_predictions(
     return values
 
 
+def decode_every_row(module, checkpoint: str | Path) -> None:
+    """Make a marginal task module (per-agent modes) decode every row, scored on ``eval.agents``."""
+    if module.is_joint:
+        raise ValueError(f"{checkpoint}: {module.config['model']['name']} predicts scene-level modes already; "
+                         "scene modes are for a marginal model")
+    module.decode_agents = "all"
+
+
+def scene_level(out: dict[str, torch.Tensor], seed: int) -> dict[str, torch.Tensor]:
+    """Collected per-agent predictions of every row (``decode_every_row``) -> K scene-level
+    hypotheses for the selected agents (``rmp.scene_modes.combine_marginals``; draws seeded)."""
+    from rmp.scene_modes import combine_marginals
+
+    generator = torch.Generator().manual_seed(seed)
+    combined = combine_marginals(out["prediction"], out["probabilities"], out["agents"] & out["has_future"], generator=generator)
+    return {**out, "prediction": combined["loc"], "probabilities": combined["probabilities"]}
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     data_root: str | Path,
@@ -327,10 +345,7 @@ def evaluate_checkpoint(
     if module.config["stage"] == "pretrain":
         raise ValueError(f"{checkpoint}: a pretraining checkpoint; evaluate a finetune or scratch run")
     if scene_modes:
-        if module.is_joint:
-            raise ValueError(f"{checkpoint}: {module.config['model']['name']} predicts scene-level modes already; "
-                             "scene_modes is for a marginal model")
-        module.decode_agents = "all"  # every row with its own modes, scored on eval.agents
+        decode_every_row(module, checkpoint)
     config = module.config
     dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
     if len(dataset) == 0:
@@ -351,13 +366,9 @@ def evaluate_checkpoint(
         "model": config["model"]["name"], "precision": precision,
     }
     if scene_modes:
-        from rmp.scene_modes import combine_marginals
-
         results["scene_modes"] = "combined"
         results["metrics_per_agent"] = score_predictions(out, out["agents"], config, config["eval"]["convention"])
-        generator = torch.Generator().manual_seed(int(config["seed"]))
-        combined = combine_marginals(out["prediction"], out["probabilities"], out["agents"] & out["has_future"], generator=generator)
-        out = {**out, "prediction": combined["loc"], "probabilities": combined["probabilities"]}
+        out = scene_level(out, int(config["seed"]))
 
     def score(selection: torch.Tensor) -> dict[str, float]:
         return score_predictions(out, selection, config, config["eval"]["convention"], joint=scene_modes or None)
@@ -523,6 +534,9 @@ def predict_add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--out", type=Path, required=True, help="an .npz file")
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--scene-modes", action="store_true",
+                        help="a marginal model's predictions as K scene-level hypotheses of every scored agent "
+                             "(probabilities [B, K]; rmp.scene_modes), e.g. for a multi-world benchmark")
     _inference_arguments(parser)
 
 
@@ -535,7 +549,11 @@ def predict_run(args: argparse.Namespace) -> int:
         raise ValueError(f"{dataset.cache.path}: the {args.split} split holds no scenarios; nothing to predict")
     module.eval()
     set_inference_precision(module, args.precision, args.checkpoint)
+    if args.scene_modes:
+        decode_every_row(module, args.checkpoint)
     out = collect_predictions(module, dataset, args.batch_size)
+    if args.scene_modes:
+        out = scene_level(out, int(config["seed"]))
     frames = out["frame"].numpy()
     scene = out["prediction"].numpy()  # [B, K, N, Tf, 2] in each scene's frame
     source = np.stack([to_source_frame(scene[i], frames[i]) for i in range(len(scene))]).astype(np.float32)
