@@ -107,7 +107,7 @@ def main() -> None:
             rank_scene = rank_scene / rank_scene.sum(-1, keepdim=True).clamp(min=1e-9)
             rows["rank pairing"].update(gather_scene_modes(prediction, ranked), rank_scene, truth, valid, agents)
             start = time.perf_counter()
-            combined = combine_marginals(prediction, probabilities, agents, samples=args.samples, sweeps=args.sweeps, generator=generator)
+            combined = combine_marginals(prediction, probabilities, out["candidates"], samples=args.samples, sweeps=args.sweeps, generator=generator)
             seconds += time.perf_counter() - start
             rows["combined"].update(combined["loc"], combined["probabilities"], truth, valid, agents)
     results = {name: {key: float(value) for key, value in metrics.compute().items()} for name, metrics in rows.items()}

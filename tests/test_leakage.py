@@ -17,6 +17,7 @@ import torch
 from rmp.data.synthetic import random_scenario
 from rmp.masking import MaskConfig, Masker
 from rmp.models import create_model, list_models
+from rmp.models.registry import is_joint
 from rmp.scenario import Visibility, normalize
 
 HISTORY, FUTURE = 6, 8
@@ -203,3 +204,28 @@ def test_hidden_keys_change_only_what_reads_hidden_cells() -> None:
         masked = Masker(MaskConfig(task=task, hide_out_of_view=False), seed=3, time_step=0.1)(batch)
         first, second = _outputs(plain, masked, steps, None), _outputs(keyed, masked, steps, None)
         assert torch.allclose(first["loc"], second["loc"], atol=1e-6) == same, task
+
+
+@pytest.mark.parametrize("name", [name for name in list_models() if not is_joint(name)])
+def test_scene_modes_of_a_marginal_model_leak_nothing(name: str) -> None:
+    """``rmp evaluate / predict --scene-modes``: the scene hypotheses built from a marginal model's
+    modes (``rmp.scene_modes``) for the agents known before the future (scored among the agents the
+    model sees) are the same when every unshown cell changes."""
+    from rmp.scene_modes import combine_marginals
+
+    model = off_anchor(tiny_model(name))
+    masker = Masker(MaskConfig(task="motion", ratio=0.6), seed=3, time_step=0.1)
+    steps = torch.arange(HISTORY, HISTORY + FUTURE)
+    batch = loader_batch(0)
+    combined = []
+    for masked in (masker(batch), masker(scramble_unshown(batch, masker, 0))):
+        output = _outputs(model, masked, steps, "all")
+        candidates = masked["scored"] & masked["agent_mask"]
+        combined.append(combine_marginals(output["loc"], output["mode_logits"].softmax(-1), candidates,
+                                          generator=torch.Generator().manual_seed(0)))
+        known = candidates
+    first, second = combined
+    assert torch.equal(first["combination"].masked_select(known[:, None]), second["combination"].masked_select(known[:, None]))
+    assert torch.allclose(first["probabilities"], second["probabilities"])
+    one, two = first["loc"].transpose(1, 2)[known], second["loc"].transpose(1, 2)[known]
+    assert one.numel() and torch.allclose(one, two, atol=1e-5)

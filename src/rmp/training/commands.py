@@ -301,11 +301,12 @@ def decode_every_row(module, checkpoint: str | Path) -> None:
 
 def scene_level(out: dict[str, torch.Tensor], seed: int) -> dict[str, torch.Tensor]:
     """Collected per-agent predictions of every row (``decode_every_row``) -> K scene-level
-    hypotheses for the selected agents (``rmp.scene_modes.combine_marginals``; draws seeded)."""
+    hypotheses (``rmp.scene_modes.combine_marginals``; draws seeded), chosen for the evaluation set
+    as known without the future (``candidates``), so the hypotheses never depend on future cells."""
     from rmp.scene_modes import combine_marginals
 
     generator = torch.Generator().manual_seed(seed)
-    combined = combine_marginals(out["prediction"], out["probabilities"], out["agents"] & out["has_future"], generator=generator)
+    combined = combine_marginals(out["prediction"], out["probabilities"], out["candidates"], generator=generator)
     return {**out, "prediction": combined["loc"], "probabilities": combined["probabilities"]}
 
 

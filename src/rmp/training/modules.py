@@ -244,12 +244,16 @@ class TaskModule(_Stage):
         )
         self.test_metrics = self.val_metrics.clone(prefix="test/")
 
-    def evaluation_agents(self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor]) -> torch.Tensor:
+    def evaluation_agents(
+        self, batch: dict[str, torch.Tensor], output: dict[str, torch.Tensor], require_future: bool = True
+    ) -> torch.Tensor:
         """[B, N'] which predicted rows are scored: focal, scored or all agents with a future, among
-        the agents the model sees (a shown cell) and the samples that count for the task."""
+        the agents the model sees (a shown cell) and the samples that count for the task.
+        ``require_future=False``: the same set without the future condition."""
         rows = self._predicted_rows(batch, output)
-        future_valid = batch["agent_valid"][:, rows, self.history_steps :]
-        has_future = future_valid.any(dim=-1) & batch["agent_mask"][:, rows]
+        has_future = batch["agent_mask"][:, rows]
+        if require_future:
+            has_future = has_future & batch["agent_valid"][:, rows, self.history_steps :].any(dim=-1)
         # a marginal model told to decode every row (``decode_agents``) is scored on eval.agents too
         which = scored_agents(self.config) if self.decode_agents is None else self.config["eval"]["agents"]
         agents = agent_set(which, batch["scored"][:, rows], has_future)
@@ -302,6 +306,9 @@ class TaskModule(_Stage):
             "truth": truth,
             "valid": valid,
             "agents": self.evaluation_agents(batch, output),
+            # the evaluation set as known before the future: the benchmark's scored flags (or focal /
+            # all) among the agents the model sees, whether or not a future cell is there
+            "candidates": self.evaluation_agents(batch, output, require_future=False),
             "has_future": valid.any(dim=-1) & batch["agent_mask"][:, rows] & batch["task_sample"][:, None],
             "frame": batch["frame"],
             "index": batch["index"],
