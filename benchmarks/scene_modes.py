@@ -9,8 +9,9 @@ scored agents of the test split (Argoverse convention):
 * ``combined``: ``rmp.scene_modes.combine_marginals`` (hypotheses chosen from draws of the
   marginals, no truth), read on the joint metrics;
 
-and for a joint model (AutoBot-Joint) its own scene-level modes, read both ways. Constant velocity
-on the same agents is the reference row.
+and for a joint model (AutoBot-Joint) its own scene-level modes, read both ways, and ``recombined``:
+its modes taken apart per agent (each with the scene probabilities) and combined again by
+``combine_marginals``. Constant velocity on the same agents is the reference row.
 
     python benchmarks/scene_modes.py models/sumo/hivt64_motion_scratch_seed2.ckpt --out results/scene_modes/hivt64.json
     python benchmarks/scene_modes.py models/sumo/autobot_joint_motion_scratch_seed0.ckpt
@@ -63,7 +64,7 @@ def main() -> None:
     if not joint:
         module.decode_agents = "all"  # every row, each with its own modes
     rows = {name: build_metrics(modes, convention, name != "per-agent", threshold)
-            for name in (("scene-level modes", "per-agent") if joint else ("per-agent", "rank pairing", "combined"))}
+            for name in (("scene-level modes", "per-agent", "recombined") if joint else ("per-agent", "rank pairing", "combined"))}
     rows["bound (truth-picked)"] = build_metrics(1, convention, True, threshold)
     cv_metrics = build_metrics(1, convention, True, threshold)
     bins: dict[tuple[float, float], tuple[list, list]] = {edge: ([], []) for edge in BINS}
@@ -98,6 +99,13 @@ def main() -> None:
                 rows["scene-level modes"].update(prediction, probabilities, truth, valid, agents)
                 per_agent = probabilities[:, None].expand(-1, prediction.shape[2], -1)  # [B, N, K]
                 rows["per-agent"].update(prediction, per_agent, truth, valid, agents)
+                # its modes taken apart per agent and combined again as if independent (loses what the
+                # scene-level modes learned of how agents go together)
+                start = time.perf_counter()
+                combined = combine_marginals(prediction, per_agent.contiguous(), out["candidates"], samples=args.samples,
+                                             sweeps=args.sweeps, generator=generator)
+                seconds += time.perf_counter() - start
+                rows["recombined"].update(combined["loc"], combined["probabilities"], truth, valid, agents)
                 continue
             rows["per-agent"].update(prediction, probabilities, truth, valid, agents)
             ranked = rank_pairing(probabilities)  # [B, K, N]
@@ -120,7 +128,7 @@ def main() -> None:
                                            "model_min_fde": float(model.mean()) if len(cv) else None,
                                            "share_of_constant_velocity_error": float(cv.sum()) / total if total else None}
     print(f"{config['model']['name']} ({args.checkpoint}), {args.split} split of {args.data}, scored agents"
-          + (f", combination {seconds:.1f} s" if not joint else ""))
+          + f", combination {seconds:.1f} s")
     print(format_table(results, [key for key in KEYS if any(key in row for row in results.values())]))
     print("per agent, by constant velocity's FDE (the model's best mode of its own modes):")
     print(format_table(by_error))
@@ -128,7 +136,7 @@ def main() -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         report = {"checkpoint": str(args.checkpoint), "model": config["model"]["name"], "split": args.split,
                   "scenarios": scenarios, "samples": args.samples, "sweeps": args.sweeps,
-                  "combination_seconds": None if joint else seconds, "rows": results,
+                  "combination_seconds": seconds, "rows": results,
                   "per_agent_by_constant_velocity_error": by_error}
         args.out.write_text(json.dumps(report, indent=2))
 
