@@ -28,7 +28,7 @@ import torch
 
 from rmp.baselines import constant_velocity
 from rmp.data.loader import ScenarioDataset, make_loader
-from rmp.metrics import agent_set
+from rmp.metrics import agent_set, displacement_errors
 from rmp.scene_modes import combine_marginals, gather_scene_modes, rank_pairing
 from rmp.training.checkpoints import load_module
 from rmp.training.commands import format_table
@@ -83,13 +83,9 @@ def main() -> None:
             cv_metrics.update(cv_prediction, None, truth, valid, agents)
             # every agent's own best mode by endpoint error, as one scene hypothesis: its joint minFDE is
             # the scene mean of the per-agent minFDE, the least any combination of these modes reaches
-            steps = torch.arange(valid.shape[-1])
-            last = torch.where(valid, steps, -1).amax(-1).clamp(min=0)  # [B, N]
-            endpoint = prediction.gather(3, last[:, None, :, None, None].expand(-1, prediction.shape[1], -1, 1, 2)).squeeze(3)
-            target = truth.gather(2, last[:, :, None, None].expand(-1, -1, 1, 2)).squeeze(2)  # [B, N, 2]
-            endpoint_error = (endpoint - target[:, None]).norm(dim=-1)  # [B, K, N]
+            endpoint_error = displacement_errors(prediction, truth, valid)[1]  # [B, K, N], at each agent's last valid step
             best = endpoint_error.argmin(dim=1)  # [B, N]
-            cv_error = (cv_prediction[:, 0].gather(2, last[:, :, None, None].expand(-1, -1, 1, 2)).squeeze(2) - target).norm(dim=-1)
+            cv_error = displacement_errors(cv_prediction, truth, valid)[1][:, 0]  # [B, N]
             for low, high in BINS:  # where constant velocity's error is, and the model's best mode there
                 cell = agents & (cv_error >= low) & (cv_error < high)
                 bins[(low, high)][0].append(cv_error[cell])

@@ -88,15 +88,16 @@ def combine_marginals(
         for _ in range(sweeps):
             changed = False
             for hypothesis in range(count):
+                # the best of the other hypotheses on each draw: fixed while this one's agents change
+                others = scene_error.clone()
+                others[:, hypothesis] = torch.inf
+                best_other = others.amin(dim=1)  # [B, S] (inf with one hypothesis)
                 for agent in range(num_agents):
                     if not bool(agents[:, agent].any()):
                         continue
                     candidate = error[..., agent]  # [B, K, S]: the agent's part of the mean, per mode
                     current = chosen[:, hypothesis, :, agent]  # [B, S]
                     trial = scene_error[:, hypothesis, None] - current[:, None] + candidate  # [B, K, S]
-                    others = scene_error.clone()
-                    others[:, hypothesis] = torch.inf
-                    best_other = others.amin(dim=1)  # [B, S] (inf with one hypothesis)
                     cost = torch.minimum(trial, best_other[:, None]).mean(-1)  # [B, K]
                     pick = cost.argmin(dim=1)  # [B]
                     # keep the current mode on ties, so the descent stops
