@@ -43,6 +43,32 @@ def scored_agents(config: dict[str, Any]) -> str:
     return config["eval"]["agents"] if is_joint(config["model"]["name"]) else "focal"
 
 
+# Lightning's mixed-precision plugin refuses gradient clipping with an optimizer that unscales
+# gradients itself, as the fused AdamW does
+_PLAIN_PRECISION = ("32-true", "32", "64-true", "64", "bf16-true", "16-true")
+
+
+def adamw_kernel(params: list[torch.Tensor], precision: str | None = None) -> dict[str, bool]:
+    """How AdamW steps: ``{"fused": True}`` (one kernel over every tensor) where PyTorch has it for
+    the parameters' device (CPU, CUDA) and the precision plugin allows it, else ``{"foreach": True}``
+    on CUDA and PyTorch's default (a loop over the tensors) elsewhere. The same update to float
+    rounding; on CPU the loop's cost is per tensor (AutoBot-Ego, CPU preset, 150 tensors: 8.5 ms a
+    step in the loop, 3.2 ms fused on an AVX2 CPU; ``benchmarks/optimizer_step.py``)."""
+    devices = {param.device.type for param in params}
+    floating = all(param.is_floating_point() for param in params)
+    if precision in _PLAIN_PRECISION and floating and devices <= {"cpu", "cuda"} and _fused_adamw_on(devices):
+        return {"fused": True}
+    return {"foreach": True} if devices == {"cuda"} else {}
+
+
+def _fused_adamw_on(devices: set[str]) -> bool:
+    """Whether this PyTorch's AdamW has a fused kernel for all of ``devices`` (CPU since 2.4)."""
+    if "cpu" not in devices:
+        return True
+    major, minor = (int(part) for part in torch.__version__.split(".")[:2])
+    return (major, minor) >= (2, 4)
+
+
 def _mask_config(cfg: dict[str, Any]) -> MaskConfig:
     values = dict(cfg)
     values["patch_seconds"] = tuple(values.get("patch_seconds", (0.5, 1.0)))
@@ -121,6 +147,11 @@ class _Stage(L.LightningModule):
         return losses["total"]
 
     # ------------------------------------------------------------------ optimiser
+    def _precision(self) -> str | None:
+        """The trainer's resolved precision ("32-true", "bf16-mixed", ...), None without a trainer."""
+        trainer = self._trainer
+        return None if trainer is None else str(trainer.precision)
+
     def configure_optimizers(self):
         optim = self.config["optim"]
         decay, no_decay = [], []
@@ -129,7 +160,8 @@ class _Stage(L.LightningModule):
                 continue
             (no_decay if param.ndim <= 1 or "norm" in name or "embedding" in name else decay).append(param)
         groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}]
-        optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"])
+        params = decay + no_decay
+        optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"], **adamw_kernel(params, self._precision()))
         schedule = optim.get("schedule", "cosine")
         if schedule == "multistep":
             milestones = list(optim["milestones"] or [])
