@@ -26,7 +26,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autobot_speed import CPU_PRESET, _timed, cpu_name, make_batch  # noqa: E402
+from autobot_speed import CPU_PRESET, PAPER, _timed, cpu_name, make_batch  # noqa: E402
 
 from rmp.losses.autobot import AutoBotLoss  # noqa: E402
 from rmp.models import create_model  # noqa: E402
@@ -35,11 +35,10 @@ from rmp.training.config import native_bf16  # noqa: E402
 
 
 def step_rows(rounds: int) -> list[dict[str, Any]]:
-    paper = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=16, feedforward_dim=384, dropout=0.1, num_modes=6)
     rows = []
     for preset in ("cpu", "paper"):
         for name in ("autobot_joint", "autobot_ego"):
-            config = dict(paper, **(CPU_PRESET if preset == "cpu" else {}))
+            config = dict(PAPER, **(CPU_PRESET if preset == "cpu" else {}))
             batch_size, polylines = (32, 64) if preset == "cpu" else (16, 100)
             torch.manual_seed(0)
             model = create_model(name, **config)

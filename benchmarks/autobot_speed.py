@@ -233,6 +233,8 @@ def _spin() -> None:
 
 
 # the CPU-scale preset (configs/presets/cpu.yaml): model and scene sizes
+# the paper-size AutoBot (the SUMO model.yaml) and configs/presets/cpu.yaml's changes to it
+PAPER = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=16, feedforward_dim=384, dropout=0.1, num_modes=6)
 CPU_PRESET = dict(hidden_dim=64, num_heads=4, feedforward_dim=192, temporal_layers=1, dropout=0.0)
 
 
@@ -267,7 +269,7 @@ def main() -> None:
     if args.tuned_malloc:  # read by glibc when each spawned child starts
         os.environ.update(TUNED_MALLOC)
     shapes = dict(batch=args.batch, agents=8, history=20, future=30, polylines=100, points=10)
-    model_config = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=args.num_heads, feedforward_dim=384, dropout=0.1, num_modes=6)
+    model_config = dict(PAPER, num_heads=args.num_heads)
     if args.preset == "cpu":
         model_config.update(CPU_PRESET)
         shapes.update(batch=32 if args.batch == 16 else args.batch, polylines=64)

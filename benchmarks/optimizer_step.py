@@ -22,11 +22,10 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autobot_speed import CPU_PRESET, cpu_name  # noqa: E402
+from autobot_speed import CPU_PRESET, PAPER, cpu_name  # noqa: E402
 
 from rmp.models import create_model  # noqa: E402
 
-PAPER = dict(hidden_dim=128, num_encoder_blocks=2, num_decoder_blocks=2, num_heads=16, feedforward_dim=384, dropout=0.1, num_modes=6)
 KINDS = {"loop": dict(foreach=False), "foreach": dict(foreach=True), "fused": dict(fused=True)}
 
 

@@ -15,9 +15,10 @@ from tests.training.test_stages import tiny
 
 def _module(root, run_dir, precision: str):
     config = to_dict(load_config(["sumo/autobot_ego/scratch.yaml"], tiny(root, run_dir, "optim.weight_decay=0.01")))
-    module = build_module(config, datamodule(config))
+    data = datamodule(config)
+    module = build_module(config, data)
     module._trainer = SimpleNamespace(precision=precision, current_epoch=0)  # what is read of a trainer here
-    return module
+    return module, data
 
 
 def test_kernel_choice():
@@ -30,7 +31,7 @@ def test_kernel_choice():
 
 def test_fused_adamw_takes_the_same_steps_as_the_loop(synthetic_root, tmp_path):
     torch.manual_seed(0)
-    module = _module(synthetic_root, tmp_path / "a", "32-true")
+    module, data = _module(synthetic_root, tmp_path / "a", "32-true")
     initial = copy.deepcopy(module.network.state_dict())
     fused_opt = module.configure_optimizers()["optimizer"]
     assert all(group["fused"] for group in fused_opt.param_groups)
@@ -39,7 +40,6 @@ def test_fused_adamw_takes_the_same_steps_as_the_loop(synthetic_root, tmp_path):
     loop_module._trainer = SimpleNamespace(precision="bf16-mixed", current_epoch=0)
     loop_opt = loop_module.configure_optimizers()["optimizer"]
     assert not any(group["fused"] or group["foreach"] for group in loop_opt.param_groups)
-    data = datamodule(module.config)
     data.setup("fit")
     batch = next(iter(data.train_dataloader()))
     for step in range(4):  # the same masks and losses for both, in fp32

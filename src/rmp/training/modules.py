@@ -49,24 +49,16 @@ _PLAIN_PRECISION = ("32-true", "32", "64-true", "64", "bf16-true", "16-true")
 
 
 def adamw_kernel(params: list[torch.Tensor], precision: str | None = None) -> dict[str, bool]:
-    """How AdamW steps: ``{"fused": True}`` (one kernel over every tensor) where PyTorch has it for
-    the parameters' device (CPU, CUDA) and the precision plugin allows it, else ``{"foreach": True}``
-    on CUDA and PyTorch's default (a loop over the tensors) elsewhere. The same update to float
+    """AdamW options: ``{"fused": True}`` (one kernel over every tensor) where PyTorch has it for the
+    parameters' device (CUDA; CPU since PyTorch 2.4) and the precision plugin allows it, else none
+    (PyTorch's default: foreach on CUDA, a loop over the tensors on CPU). The same update to float
     rounding; on CPU the loop's cost is per tensor (AutoBot-Ego, CPU preset, 150 tensors: 8.5 ms a
     step in the loop, 3.2 ms fused on an AVX2 CPU; ``benchmarks/optimizer_step.py``)."""
     devices = {param.device.type for param in params}
-    floating = all(param.is_floating_point() for param in params)
-    if precision in _PLAIN_PRECISION and floating and devices <= {"cpu", "cuda"} and _fused_adamw_on(devices):
-        return {"fused": True}
-    return {"foreach": True} if devices == {"cuda"} else {}
-
-
-def _fused_adamw_on(devices: set[str]) -> bool:
-    """Whether this PyTorch's AdamW has a fused kernel for all of ``devices`` (CPU since 2.4)."""
-    if "cpu" not in devices:
-        return True
-    major, minor = (int(part) for part in torch.__version__.split(".")[:2])
-    return (major, minor) >= (2, 4)
+    cpu_fused = tuple(int(part) for part in torch.__version__.split(".")[:2]) >= (2, 4)
+    supported = devices <= ({"cpu", "cuda"} if cpu_fused else {"cuda"})
+    fused = precision in _PLAIN_PRECISION and supported and all(param.is_floating_point() for param in params)
+    return {"fused": True} if fused else {}
 
 
 def _mask_config(cfg: dict[str, Any]) -> MaskConfig:
