@@ -92,3 +92,29 @@ def test_joint_motion_rows_are_also_read_on_the_focal_agent(synthetic_root, tmp_
     section = report.split("## Every model on the focal agent")[1].split("##")[0]
     assert "AutoBot-Joint" in section and "AutoBot-Ego" in section and "constant velocity (K = 1), focal agents" in section
     assert f"{joint['focal_agent']['metrics']['argoverse']['min_fde']:.3f}" in section
+
+
+def test_hard_occlusion_study_scores_every_subset_over_several_observers(synthetic_root, tmp_path):
+    from rmp.data.cache import ScenarioCache
+    from rmp.evaluation.occlusion import REFERENCES, SUBSETS
+    from rmp.experiments.runner import VIEWS
+
+    results = _quick("occlusion_hard", synthetic_root, tmp_path, "autobot_joint-motion-*-unanchored-seed0", "autobot_joint-motion-scratch-seed0")
+    assert sorted(results) == ["autobot_joint-motion-rmp-unanchored-seed0", "autobot_joint-motion-scratch-seed0",
+                               "autobot_joint-motion-scratch-unanchored-seed0"]
+    # the test split of the labelled copy holds every observer's labels; training splits one view
+    assert ScenarioCache(tmp_path / "runs" / "data-labelled" / "test").observers == VIEWS
+    for name, result in results.items():
+        assert result["fields"]["anchor"] is ("unanchored" not in name)
+        assert result["evaluation"]["scored"] == "occluded_subsets" and result["evaluation"]["views"] == VIEWS
+        assert set(result["subsets"]) == set(SUBSETS) and set(result["subsets_constant_velocity"]) == set(REFERENCES)
+        occluded = result["subsets"]["occluded"]["argoverse"]
+        assert occluded == result["metrics"]["argoverse"] and occluded["num_agents"] > 0
+        for subset in SUBSETS:  # every subset is part of the occluded agents
+            assert result["subsets"][subset]["nuscenes"]["num_agents"] <= occluded["num_agents"]
+        fair = result["constant_velocity"]["argoverse"]
+        assert fair["num_agents"] == occluded["num_agents"] and result["constant_velocity_stored"]["argoverse"]["min_ade"] != fair["min_ade"]
+    # the same agents for every run (the subsets depend on the data and the mask, not on the weights)
+    assert len({r["subsets"]["hidden_5"]["argoverse"]["num_agents"] for r in results.values()}) == 1
+    report = (tmp_path / "report" / "occlusion_hard.md").read_text()
+    assert "Subset `hidden_5`" in report and "from their shown cells" in report and "unanchored head" in report

@@ -302,6 +302,35 @@ def test_untrained_model_predicts_the_anchor(name: str) -> None:
         torch.testing.assert_close(output["loc"][:, mode][both], expected[:, rows][both], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
+def test_unanchored_head_predicts_zeros_before_training_and_learns_positions(name: str) -> None:
+    """model.anchor=false, the published AutoBots head: scene-frame positions with no anchor, so an
+    untrained network puts every mode at the origin whatever the history, and the same weights give
+    the same outputs for any shift of the history (nothing is added to them)."""
+    torch.manual_seed(0)
+    model = create_model(name, **TINY, anchor=False).eval()
+    batch = _motion_batch(history_steps=5, future_steps=6)
+    steps = torch.arange(5, 11)
+    with torch.no_grad():
+        output = model(batch, steps=steps)
+    assert torch.equal(output["loc"], torch.zeros_like(output["loc"]))
+    torch.testing.assert_close(output["scale"], torch.full_like(output["scale"], 10.0 * np.log(2.0) + 0.01), rtol=1e-5, atol=1e-5)
+    # trained a little, it predicts positions away from the origin: the head is not stuck at zero
+    model.train()
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-2)
+    truth = batch["agent_states"][:, :, 5:, :2]
+    rows = slice(None) if name == "autobot_joint" else slice(0, 1)
+    for _ in range(30):
+        loc = model(batch, steps=steps)["loc"]
+        loss = (loc - truth[:, None, rows]).abs().mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    assert loss.item() < truth[:, None, rows].abs().mean().item() * 0.7
+    with pytest.raises(ValueError, match="anchor"):
+        create_model(name, **TINY, anchor=False, agent_frame_outputs=True)
+
+
 def test_rotate_gaussian_is_the_covariance_turned() -> None:
     from rmp.models.autobot import rotate_gaussian
 

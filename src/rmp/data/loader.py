@@ -18,8 +18,9 @@ map_type           [B, S] int64            PolylineType; -1 for padding
 frame              [B, 3] float64          scene frame in the source frame (x, y, theta)
 index              [B] int64               row in the cache
 history_steps      [B] int64               T = history_steps + future_steps
-visibility         [B, N, T] int8          only when the cache has occlusion labels
-occlusion_ego      [B] int64               whose view the labels take (may be >= N: cut off)
+visibility         [B, N, T] int8          only when the cache has occlusion labels (``observer``'s view)
+occlusion_ego      [B] int64               whose view the labels take (may be >= N: cut off; -1: a view
+                                           without observer, its labels all UNKNOWN)
 =================  ======================  ==================================================
 
 Rows are ordered in the cache already (focal, ego, then nearest to the focal at its last observed
@@ -49,12 +50,27 @@ _AGENT_ARRAYS = ("states", "valid", "agent_type", "scored")
 
 
 class ScenarioDataset(Dataset):
-    """Scenarios of one cache, cut to ``max_agents`` agents and ``max_polylines`` polylines."""
+    """Scenarios of one cache, cut to ``max_agents`` agents and ``max_polylines`` polylines.
 
-    def __init__(self, cache: ScenarioCache | str | os.PathLike, max_agents: int = 16, max_polylines: int = 128):
+    ``observer``: which view of the occlusion labels ``visibility`` / ``occlusion_ego`` hold, 0..V-1
+    (``ScenarioCache.observers``; views 1.. from ``rmp label-occlusion --observers V``); ``None``:
+    the cache's ``visibility``, which is view 0."""
+
+    def __init__(
+        self, cache: ScenarioCache | str | os.PathLike, max_agents: int = 16, max_polylines: int = 128,
+        observer: int | None = None,
+    ):
         self.cache = cache if isinstance(cache, ScenarioCache) else ScenarioCache(cache)
         if max_agents < 1 or max_polylines < 1:
             raise ValueError(f"max_agents and max_polylines must be >= 1, got {max_agents}, {max_polylines}")
+        if observer is not None:
+            views = self.cache.observers
+            if isinstance(observer, bool) or not isinstance(observer, (int, np.integer)) or not 0 <= observer < views:
+                held = f"{views} views (observers 0..{views - 1})" if views else "no occlusion labels"
+                raise ValueError(f"{self.cache.path}: observer {observer!r} out of range: the cache holds {held}; "
+                                 "more views come from `rmp label-occlusion CACHE --observers V`")
+            observer = int(observer)
+        self.observer = observer
         self.max_agents = min(max_agents, self.cache.config.max_agents)
         self.max_polylines = min(max_polylines, self.cache.config.max_polylines)
         self.pad_agents = max_agents - self.max_agents
@@ -95,16 +111,31 @@ class ScenarioDataset(Dataset):
                 "map_type": arrays["map_type"][local, :s],
                 "frame": arrays["frame"][local],
             }
-            if "visibility" in arrays:
-                gathered["visibility"] = arrays["visibility"][local, :n]
-            if "occlusion_ego" in arrays:
-                gathered["occlusion_ego"] = arrays["occlusion_ego"][local]
+            if self.observer:  # a view other than 0: labels and observers of that view only
+                gathered["visibility"] = self._views(int(shard), arrays, "visibility_views")[local, self.observer, :n]
+                gathered["occlusion_ego"] = self._views(int(shard), arrays, "occlusion_egos")[local, self.observer]
+            else:
+                if "visibility" in arrays:
+                    gathered["visibility"] = arrays["visibility"][local, :n]
+                if "occlusion_ego" in arrays:
+                    gathered["occlusion_ego"] = arrays["occlusion_ego"][local]
             self._require_finite(int(shard), local, gathered)
             for key, value in gathered.items():
                 parts.setdefault(key, []).append(value)
         inverse = np.argsort(np.concatenate(order), kind="stable")
         data = {key: np.concatenate(values)[inverse] for key, values in parts.items()}
         return self._to_tensors(data, indices)
+
+    def _views(self, shard: int, arrays: dict[str, np.ndarray], name: str) -> np.ndarray:
+        """A shard's view array, with as many views as the cache says (a cache opened without label
+        checks may hold shards of different labellings)."""
+        views = arrays.get(name)
+        if views is None or views.shape[1] != self.cache.observers:
+            folder = self.cache.shard_folders()[shard]
+            found = "none" if views is None else f"{views.shape[1]} views"
+            raise CacheError(f"{folder / (name + '.npy')}: {found}, the cache's labels have {self.cache.observers}; "
+                             f"shards of different labellings: run `rmp data verify {self.cache.path}`")
+        return views
 
     def _require_finite(self, shard: int, local: np.ndarray, gathered: dict[str, np.ndarray]) -> None:
         """A NaN or infinity in a shard (damage, or a cache from an older reader) never reaches a model."""

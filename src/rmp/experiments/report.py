@@ -149,10 +149,21 @@ def relative_change(row: Row, reference: Row, key: str) -> tuple[float, str]:
     return change, verdict
 
 
+CV_LABELS = {
+    "conditional": "constant velocity (K = 1), the same agents",
+    "occluded": "constant velocity (K = 1), the same agents, from their last visible history cell (its stored velocity)",
+    "occluded_subsets": "constant velocity (K = 1), the same agents, from their shown cells (the model's information)",
+    "occluded_subsets_stored": "constant velocity (K = 1), the same agents, the stored velocity of the last shown cell "
+                               "(privileged: not a model input)",
+}
+
+
 def _cv_rows(results: list[dict[str, Any]], metrics: list[str]) -> list[tuple[str, dict[str, float]]]:
     rows: dict[str, tuple[str, dict[str, float]]] = {}
-    for result in results:
-        cv = result.get("constant_velocity") or {}
+    for result, key in [(r, k) for r in results for k in ("constant_velocity", "constant_velocity_stored")]:
+        cv = result.get(key) or {}
+        if not cv:
+            continue
         values = {}
         for key in metrics:
             convention, _, name = key.partition("/")
@@ -160,9 +171,7 @@ def _cv_rows(results: list[dict[str, Any]], metrics: list[str]) -> list[tuple[st
             if value is not None:
                 values[key] = float(value)
         agents = cv.get("agents", "?")
-        label = {"conditional": "constant velocity (K = 1), the same agents",
-                 "occluded": "constant velocity (K = 1), the same agents, from their last visible history cell"}.get(
-            agents, f"constant velocity (K = 1), {agents} agents")
+        label = CV_LABELS.get(agents, f"constant velocity (K = 1), {agents} agents")
         signature = label + json.dumps(values, sort_keys=True)
         rows.setdefault(signature, (label, values))
     return list(rows.values())
@@ -202,7 +211,28 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         "ADE over modes (nuScenes, the convention of the RMP paper); minFDE, MR (endpoint error > 2 m) and brier-minFDE in the "
         "Argoverse convention. All in metres except MR; lower is better. ± is the sample standard deviation over seeds (n − 1).",
         "",
-        "## Results",
+    ]
+    lines += _tables(study, rows, results, metrics, k, planned)
+    lines += _focal_section(rows, results, metrics, k)
+    lines += _subset_sections(study, results, metrics, k, planned)
+    if figure_name:
+        lines += ["## Figure", "", f"![{study.title}]({figure_name})", "", _figure_caption(study), ""]
+    missing = [run.name for run in study.runs if run.name not in {r["run"] for r in results}]
+    if missing:
+        lines += ["## Missing runs", "", f"{len(missing)} of {len(study.runs)} planned runs have no result yet "
+                  f"(`rmp experiment {study.name}` runs them): " + ", ".join(f"`{m}`" for m in missing[:40])
+                  + (" ..." if len(missing) > 40 else ""), ""]
+    if study.notes:
+        lines += ["## Notes", "", study.notes, ""]
+    return "\n".join(lines)
+
+
+def _tables(study: Study, rows: list[Row], results: list[dict[str, Any]], metrics: list[str], k: int, planned: dict[str, int],
+            title: str = "Results", suffix: str = "") -> list[str]:
+    """The results table (every row, the constant-velocity rows) and one relative-change table per
+    reference of the study."""
+    lines = [
+        f"## {title}",
         "",
         "| run | n | " + " | ".join(metric_label(m, k) for m in metrics) + " | compute | wall-clock |",
         "| --- | --- | " + " | ".join("---" for _ in metrics) + " | --- | --- |",
@@ -216,7 +246,6 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         cells = [f"{values[m]:.3f}" if m in values else "–" for m in metrics]
         lines.append(f"| {label} | – | " + " | ".join(cells) + " | – | – |")
     lines.append("")
-    lines += _focal_section(rows, results, metrics, k)
     by_name = {row.name: row for row in rows}
     for ref_label, changes in study.report.references:
         pairs = []
@@ -228,7 +257,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
                 pairs.append((row, by_name[target]))
         if not pairs:
             continue
-        lines += [f"## Relative change {ref_label} (%)", "",
+        lines += [f"## Relative change {ref_label}{suffix} (%)", "",
                   "Change of the mean in % of the reference's mean (negative: lower error, better). *better* / *worse*: the two "
                   "mean ± std ranges do not overlap; *within noise*: they do.", "",
                   "| run | reference | " + " | ".join(metric_label(m, k) for m in metrics) + " |",
@@ -240,16 +269,42 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
                 cells.append("–" if math.isnan(change) else f"{change:+.1f} % ({verdict})")
             lines.append(f"| {row.label} | {reference.label} | " + " | ".join(cells) + " |")
         lines.append("")
-    if figure_name:
-        lines += ["## Figure", "", f"![{study.title}]({figure_name})", "", _figure_caption(study), ""]
-    missing = [run.name for run in study.runs if run.name not in {r["run"] for r in results}]
-    if missing:
-        lines += ["## Missing runs", "", f"{len(missing)} of {len(study.runs)} planned runs have no result yet "
-                  f"(`rmp experiment {study.name}` runs them): " + ", ".join(f"`{m}`" for m in missing[:40])
-                  + (" ..." if len(missing) > 40 else ""), ""]
-    if study.notes:
-        lines += ["## Notes", "", study.notes, ""]
-    return "\n".join(lines)
+    return lines
+
+
+SUBSET_TITLES = {
+    "occluded": "all occluded agents",
+    "current_occluded": "agents occluded at the current step",
+    "hidden_5": "agents with at least 5 hidden history steps",
+    "few_shown": "agents with at most 2 shown history cells",
+}
+
+
+def subset_view(result: dict[str, Any], name: str) -> dict[str, Any]:
+    """A result read on one of its ``subsets``: the subset's metrics as the headline, its constant
+    velocity (from the shown cells, and the stored velocity) as the references."""
+    references = result.get("subsets_constant_velocity") or {}
+    view = {**result, "metrics": result["subsets"][name]}
+    view["constant_velocity"] = {"agents": "occluded_subsets", **references.get("shown_cells", {}).get(name, {})}
+    view["constant_velocity_stored"] = {"agents": "occluded_subsets_stored", **references.get("stored_velocity", {}).get(name, {})}
+    return view
+
+
+def _subset_sections(study: Study, results: list[dict[str, Any]], metrics: list[str], k: int, planned: dict[str, int]) -> list[str]:
+    """Where results carry ``subsets`` (the occlusion views): every subset's tables, with the agents
+    counted (summed over the views of the split; the same for every run of a seed's data)."""
+    with_subsets = [r for r in results if r.get("subsets")]
+    if not with_subsets:
+        return []
+    lines = []
+    names = [n for n in SUBSET_TITLES if n in with_subsets[0]["subsets"]] + sorted(set(with_subsets[0]["subsets"]) - set(SUBSET_TITLES))
+    for name in names:
+        views = [subset_view(r, name) for r in with_subsets]
+        count = views[0]["metrics"].get(metrics[0].partition("/")[0], {}).get("num_agents", 0)
+        rows = build_rows(views, study)
+        lines += _tables(study, rows, views, metrics, k, planned, f"Subset `{name}`: {SUBSET_TITLES.get(name, name)} ({count:,} agents)",
+                         f", `{name}`")
+    return lines
 
 
 def focal_metric_value(result: dict[str, Any], key: str) -> float | None:
@@ -295,6 +350,8 @@ def _scored_text(evaluation: dict[str, Any]) -> str:
         "conditional": "every agent with a future except the ego, in samples whose ego is not the focal agent (the conditional set, "
                        "for the models trained without the ego's future too)",
         "occluded": "the agents occluded (ray-traced, from the ego) at one or more history steps",
+        "occluded_subsets": f"the scored agents occluded (ray-traced) at one or more history steps, with a shown history cell, "
+                            f"over {evaluation.get('views', 1)} observer views of each window (the subsets below)",
     }.get(evaluation["scored"], f"{evaluation['agents']} (the model's own set)")
 
 

@@ -44,6 +44,8 @@ from rmp.experiments.spec import INIT_LABELS, Run, Study, list_studies, load_stu
 log = logging.getLogger(__name__)
 
 CONVENTIONS = ("argoverse", "nuscenes")
+# observer views of the evaluation split an ``occluded_subsets`` study needs (at least; more are used)
+VIEWS = 8
 CURVE_METRIC = "val/min_ade"
 # config keys that change how a run is shown or fed, not what it trains: a finished stage is reused
 # when only these differ
@@ -139,6 +141,8 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
         f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}",
         *_budget_overrides(unit or study.budget.unit, amount, study.budget.validate_every),
     ]
+    if not run.anchor:  # only when off, so an anchored stage's config is the one earlier studies saved
+        overrides.append("model.anchor=false")
     if stage == "pretrain":
         overrides += [f"mask.profile={run.profile}", f"mask.ratio={run.ratio}", f"mask.target_policy={run.target_policy}"]
     else:
@@ -387,6 +391,8 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
 
     evaluation = study.evaluation
     task = evaluation.task or run.task
+    if evaluation.scored == "occluded_subsets":
+        return _occlusion_subsets(checkpoint, data_root, evaluation.split)
     selection = None
     if evaluation.scored != "model":
         selection = scored_selection(checkpoint, data_root, evaluation.split, evaluation.scored)
@@ -418,6 +424,24 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
     if evaluation.scored == "model" and agents != "focal" and task == "motion":
         evaluated["focal_agent"] = focal_agent_figures(config, data_root, evaluation.split, predictions)
     return evaluated
+
+
+def _occlusion_subsets(checkpoint: str, data_root: Path, split: str) -> dict[str, Any]:
+    """``evaluate.scored: occluded_subsets``: every observer view of the split under the occlusion mask
+    (``rmp.evaluation.occlusion``); the headline metrics are the occluded agents', ``subsets`` holds
+    every subset (``subsets.NAME.CONVENTION.METRIC``) and ``constant_velocity`` the reference from the
+    shown cells (the stored-velocity one under ``constant_velocity_stored``)."""
+    from rmp.evaluation.occlusion import evaluate_occlusion_views
+
+    figures = evaluate_occlusion_views(checkpoint, data_root, split)
+    references = figures["constant_velocity"]
+    return {"metrics": figures["subsets"]["occluded"], "subsets": figures["subsets"],
+            "evaluation": {"split": split, "task": "occlusion", "scored": "occluded_subsets", "agents": "occluded_subsets",
+                           "scenarios": figures["scenarios"], "views": figures["views"], "windows_per_view": figures["windows"],
+                           "definitions": figures["definitions"], "checkpoint": "last"},
+            "constant_velocity": {"agents": "occluded_subsets", **references["shown_cells"]["occluded"]},
+            "constant_velocity_stored": {"agents": "occluded_subsets_stored", **references["stored_velocity"]["occluded"]},
+            "subsets_constant_velocity": references}
 
 
 def validation_curve(summary: dict[str, Any], offset_seconds: float = 0.0) -> dict[str, Any]:
@@ -603,11 +627,20 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
         if not (root / split / "manifest.json").exists():
             hint = " (simulate the SUMO benchmark with `rmp data sumo data/sumo`)" if root == Path("data/sumo") else ""
             raise ValueError(f"{root / split}: no cache there{hint}; pass --data ROOT with train/val/test caches")
-    missing = [split for split in label_splits(study, runs) if not ScenarioCache(root / split).has("visibility")]
+    views = VIEWS if study.evaluation.scored == "occluded_subsets" else 1
+
+    def unlabelled(folder: Path, split: str) -> bool:
+        cache = ScenarioCache(folder / split)
+        if not cache.has("visibility"):
+            return True
+        return split == study.evaluation.split and cache.observers < views
+
+    missing = [split for split in label_splits(study, runs) if unlabelled(root, split)]
     if not missing:
         return root
     if not study.quick:
-        commands = "; ".join(f"rmp label-occlusion {root / split}" for split in missing)
+        commands = "; ".join(f"rmp label-occlusion {root / split}" + (f" --observers {views}" if split == study.evaluation.split
+                                                                          and views > 1 else "") for split in missing)
         raise ValueError(f"study {study.name} needs occlusion labels in {missing}: run {commands}")
     from rmp.occlusion import label_cache
 
@@ -616,9 +649,9 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
         if not (labelled / split / "manifest.json").exists():
             shutil.rmtree(labelled / split, ignore_errors=True)
             shutil.copytree(root / split, labelled / split)
-        if split in missing and not ScenarioCache(labelled / split).has("visibility"):
+        if split in missing and unlabelled(labelled, split):
             log.info("labelling occlusion in %s", labelled / split)
-            label_cache(labelled / split)
+            label_cache(labelled / split, observers=views if split == study.evaluation.split else 1)
     return labelled
 
 

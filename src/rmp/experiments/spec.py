@@ -19,6 +19,9 @@ target_policy   the pretraining loss: on ``all`` cells or the ``hidden`` ones on
 init_decoder    fine-tuning starts from the pretrained decoder too (else a fresh task decoder)
 freeze_encoder  fine-tuning keeps the pretrained encoder fixed
 fraction        share of the training windows the task stage (fine-tuning or scratch) sees
+anchor          AutoBot's output head: offsets from each cell's anchor (``true``, the default) or the
+                published AutoBots head, scene-frame positions directly (``false``: ``model.anchor``);
+                every stage of the run, the pretraining included
 ==============  =====================================================================================
 
 The pretraining axes (``profile`` ... ``freeze_encoder``) mean nothing for a scratch run and are
@@ -43,10 +46,12 @@ INITS = ("rmp", "scratch", "scratch_time", "scratch_ft")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
-AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction",)
+AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor")
 # what each evaluation scores: the model's own agent set, the conditional set (ego and samples
 # whose ego is the focal agent left out, for every run), or the agents occluded at a history step
-SCORED = ("model", "conditional", "occluded")
+# ``occluded_subsets``: the occluded agents of every observer view of the split, and the hard subsets
+# of them (``rmp.evaluation.occlusion``)
+SCORED = ("model", "conditional", "occluded", "occluded_subsets")
 UNITS = ("steps", "minutes")
 MODEL_LABELS = {"autobot_ego": "AutoBot-Ego", "autobot_joint": "AutoBot-Joint", "hivt64": "HiVT-64", "hivt128": "HiVT-128"}
 INIT_LABELS = {"rmp": "RMP + fine-tune", "scratch": "scratch (equal total budget)", "scratch_time": "scratch (equal wall-clock)",
@@ -67,6 +72,7 @@ class Run:
     init_decoder: bool | None
     freeze_encoder: bool | None
     fraction: float
+    anchor: bool = True
 
     @property
     def pretrained(self) -> bool:
@@ -86,7 +92,8 @@ class Run:
         """Folder name of the pretraining this run starts from (shared by every run that needs it)."""
         if not self.pretrained:
             return None
-        return f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}-seed{self.seed}"
+        unanchored = "" if self.anchor else "-unanchored"
+        return f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}{unanchored}-seed{self.seed}"
 
     def fields(self) -> dict[str, Any]:
         return asdict(self)
@@ -94,7 +101,7 @@ class Run:
 
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
-                   "fraction": 1.0}
+                   "fraction": 1.0, "anchor": True}
 
 
 def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELDS) -> str:
@@ -111,12 +118,16 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
             parts.append("encoder_frozen" if fields["freeze_encoder"] else "encoder_tuned")
     if float(fields["fraction"]) != defaults["fraction"]:
         parts.append(f"data{_percent(fields['fraction'])}")
+    if not fields.get("anchor", True):  # results written before the axis existed are anchored
+        parts.append("unanchored")
     return "-".join(parts)
 
 
 def group_label(fields: dict[str, Any]) -> str:
     """A row label for tables and figures, e.g. ``AutoBot-Ego, motion, RMP + fine-tune (patchwise 50 %)``."""
     label = f"{MODEL_LABELS.get(fields['model'], fields['model'])}, {fields['task']}, {INIT_LABELS[fields['init']]}"
+    if not fields.get("anchor", True):
+        label = label.replace(", ", ", unanchored head, ", 1)
     details = []
     if fields["init"] == "rmp":
         details.append(f"{fields['profile']} {_percent(fields['ratio'])} %")
@@ -296,8 +307,8 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
     evaluation = Evaluation(**(raw.get("evaluate") or {}))
     if evaluation.scored not in SCORED:
         raise ValueError(f"{path}: evaluate.scored must be one of {SCORED}, got {evaluation.scored!r}")
-    if evaluation.scored == "occluded" and evaluation.task != "occlusion":
-        raise ValueError(f"{path}: evaluate.scored=occluded needs evaluate.task=occlusion")
+    if evaluation.scored in ("occluded", "occluded_subsets") and evaluation.task != "occlusion":
+        raise ValueError(f"{path}: evaluate.scored={evaluation.scored} needs evaluate.task=occlusion")
     study = Study(
         name=study_name, title=str(raw.get("title") or study_name), description=str(raw.get("description") or "").strip(),
         data=Path(str(raw.get("data") or "data/sumo")), seeds=seeds, budget=budget, models=models,
@@ -381,7 +392,10 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
     fraction = float(fields["fraction"])
     if not 0 < fraction <= 1:
         raise ValueError(f"{where}: fraction must be in (0, 1], got {fraction}")
-    values = dict(fields, seed=int(fields["seed"]), fraction=fraction)
+    anchor = fields.get("anchor", True)
+    if not isinstance(anchor, bool):
+        raise ValueError(f"{where}: anchor must be true or false, got {anchor!r}")
+    values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor)
     if fields["init"] == "rmp":
         if values["profile"] not in PROFILES:
             raise ValueError(f"{where}: profile must be one of {PROFILES}, got {values['profile']!r}")

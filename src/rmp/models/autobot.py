@@ -331,6 +331,9 @@ class AutoBotDecoder(nn.Module):
     comes from, ``ahead`` [B, N', T'] (``rmp.masking.anchor_positions``): the network predicts an
     offset from the anchor in units of ``step_scale * (ahead + 1)`` metres (and the spread in the
     same units), and its last layer starts at zero, so an untrained decoder predicts the anchor.
+    ``anchor=False``: the head of the published AutoBots, positions in the scene frame directly (in
+    units of ``position_scale``; an untrained decoder predicts the origin), with no anchor and no
+    growth with the horizon: the model has to find every agent's place from its context.
 
     Mode probabilities: K learned queries attend to ``scene`` (and the map with
     ``probability_attends_map``); with ``probability_queries="decoder"`` each query also carries its
@@ -368,9 +371,11 @@ class AutoBotDecoder(nn.Module):
         step_scale: float = 0.5,
         probability_queries: str = "seeds",
         score_head: bool = False,
+        anchor: bool = True,
     ):
         super().__init__()
         self.step_scale = step_scale
+        self.anchor = anchor
         if probability_queries not in ("seeds", "decoder"):
             raise ValueError(f"probability_queries must be 'seeds' or 'decoder', got {probability_queries!r}")
         self.probability_queries = probability_queries
@@ -452,13 +457,16 @@ class AutoBotDecoder(nn.Module):
         raw = _full_precision(self.output, x).permute(0, 2, 1, 3, 4)  # [B, K, N, T', 5]
         # offsets and spreads grow with the distance in steps from the anchor's shown cell, so a
         # cell next to a shown one starts close to it and far horizons may move further
-        reach = (ahead.to(raw.dtype) + 1.0)[:, None, ..., None] * self.step_scale  # [B, 1, N, T', 1], metres
+        if self.anchor:
+            reach = (ahead.to(raw.dtype) + 1.0)[:, None, ..., None] * self.step_scale  # [B, 1, N, T', 1], metres
+        else:  # the published AutoBots head: positions in the scene frame, in units of position_scale
+            reach = raw.new_full((), self.position_scale)
         offset = raw[..., 0:2] * reach  # [B, K, N, T', 2], metres
         scale = F.softplus(raw[..., 2:4]) * reach + self.min_scale  # [B, K, N, T', 2], metres
         rho = torch.tanh(raw[..., 4]) * self.max_correlation  # [B, K, N, T']
         if heading is not None:  # offsets and spreads predicted in each agent's own frame
             offset, scale, rho = rotate_gaussian(offset, scale, rho, heading[:, None].to(raw.dtype), self.max_correlation)
-        loc = anchor[:, None] + offset  # [B, K, N, T', 2], metres
+        loc = anchor[:, None] + offset if self.anchor else offset  # [B, K, N, T', 2], metres
 
         memory = batch * agents if per_agent_modes else batch
         queries = self.probability_seeds.expand(memory, modes, dim)  # [B | B * N, K, D]
@@ -526,6 +534,10 @@ class AutoBot(nn.Module):
     the scene frame; without it the offsets are scene-frame, which suits the focal agent (the frame
     is its own) and no other.
 
+    ``anchor`` (on by default): the decoder predicts offsets from each cell's anchor (constant velocity
+    from the shown cells); ``anchor=False`` is the published AutoBots head, scene-frame positions
+    directly (``AutoBotDecoder``), the setting in which the RMP paper measured occlusion handling.
+
     ``score_head`` (off by default; ``ModeScorer``): mode probabilities from a head trained on the
     mode that ends nearest the truth, on detached features.
 
@@ -568,8 +580,11 @@ class AutoBot(nn.Module):
         agent_frame_outputs: bool = False,
         agent_frame_inputs: bool = False,
         score_head: bool = False,
+        anchor: bool = True,
     ):
         super().__init__()
+        if agent_frame_outputs and not anchor:
+            raise ValueError("agent_frame_outputs turns offsets from an anchor into the scene frame; it needs anchor=True")
         self.joint = joint
         self.hidden_keys = hidden_keys
         self.agent_frame_outputs = agent_frame_outputs
@@ -584,7 +599,7 @@ class AutoBot(nn.Module):
         self.decoder = AutoBotDecoder(
             hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
             max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block, decoder_seeds,
-            seed_steps, causal_decoder, probability_attends_map, step_scale, probability_queries, score_head,
+            seed_steps, causal_decoder, probability_attends_map, step_scale, probability_queries, score_head, anchor,
         )  # fmt: skip
 
     def forward(

@@ -24,7 +24,8 @@ Two methods (``OcclusionConfig.method``), the same rules, one module each:
 * ``"grid"`` (``rmp.occlusion.grid``): the reference's semantics (Itkina et al., ICRA 2022), rays
   traced through a bird's-eye occupancy grid; for the reference's labels or figures of the grid.
 
-``rmp.occlusion.labelling`` labels a scene or a whole cache and holds ``rmp label-occlusion``.
+``rmp.occlusion.labelling`` labels a scene or a whole cache and holds ``rmp label-occlusion``; with
+``observers`` V > 1 each window is also labelled from other vehicles (``label_row_views``).
 Labels depend only on relative geometry, so they are the same in any frame (source or scene).
 """
 
@@ -52,18 +53,20 @@ from rmp.occlusion.labelling import (
     label_cache,
     label_command,
     label_row,
+    label_row_views,
     label_scenario,
     label_visibility,
     occlusion_grids,
     recording_observer,
     run,
     scenario_rng,
+    views_rng,
 )
 
 __all__ = [
     "METHODS", "OBSERVERS", "OCCLUDED", "OUT_OF_VIEW", "UNKNOWN", "VISIBLE", "OcclusionConfig", "OcclusionGrids",
     "OcclusionSummary", "RayTable", "add_arguments", "add_config_arguments", "box_corners", "box_sizes",
-    "boxes_overlap", "choose_ego", "config_from_args", "label_cache", "label_command", "label_row", "label_scenario",
-    "label_visibility", "line_of_sight", "occlusion_grids", "ray_table", "recording_observer", "run", "scenario_rng",
-    "traverse_ray", "view_distance",
+    "boxes_overlap", "choose_ego", "config_from_args", "label_cache", "label_command", "label_row", "label_row_views",
+    "label_scenario", "label_visibility", "line_of_sight", "occlusion_grids", "ray_table", "recording_observer", "run",
+    "scenario_rng", "traverse_ray", "view_distance", "views_rng",
 ]  # fmt: skip

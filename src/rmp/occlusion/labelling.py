@@ -157,17 +157,29 @@ class OcclusionSummary:
     seconds: float
     method: str = "geometry"  # OcclusionConfig.method
     observer: str = "recording"  # recording | random | given index
+    # views per window (``observers``): the counts above are view 0's (the labels in ``visibility``);
+    # ``missing_views``: views 1.. left without an observer (-1, labels all UNKNOWN) where a window
+    # has too few vehicles valid throughout; ``occluded_all_views``: occluded agent-steps of every view
+    views: int = 1
+    missing_views: int = 0
+    occluded_all_views: int = 0
 
     def explain(self) -> str:
         """One line on whose view the labels take and what ``fallback_egos`` counts."""
         if self.observer == "recording":
-            return (f"observed from the recording vehicle (the cache's ego); {self.fallback_egos} of {self.scenarios} "
+            text = (f"observed from the recording vehicle (the cache's ego); {self.fallback_egos} of {self.scenarios} "
                     "scenarios where it is not valid over the whole window used a random vehicle valid throughout "
                     "(or the ego itself when there is none)")
-        if self.observer == "random":
-            return (f"observed from a random vehicle valid over the whole window (the source has no recording vehicle); "
+        elif self.observer == "random":
+            text = (f"observed from a random vehicle valid over the whole window (the source has no recording vehicle); "
                     f"{self.fallback_egos} of {self.scenarios} scenarios with no such vehicle used the cache's ego")
-        return "observed from the given agent index in every scenario"
+        else:
+            text = "observed from the given agent index in every scenario"
+        if self.views > 1:
+            text += (f"; {self.views} views per window (view 0 as said, the others from other vehicles valid throughout): "
+                     f"{self.missing_views} of {self.scenarios * (self.views - 1)} extra views had no such vehicle "
+                     f"(observer -1, labels UNKNOWN); {self.occluded_all_views} occluded agent-steps over all views")
+        return text
 
     def as_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)
@@ -210,13 +222,56 @@ def label_row(
     else:
         fell_back = False
     chosen = choose_ego(valid, agent_type, ego, scenario_rng(seed, index), fallback=int(row["ego_index"]))
+    return _label_from(np.asarray(row["states"]), valid, agent_type, chosen, config), chosen, fell_back
+
+
+def _label_from(
+    states: np.ndarray, valid: np.ndarray, agent_type: np.ndarray, observer: int, config: OcclusionConfig
+) -> np.ndarray:
+    """Labels [A, T] int8 of one cache row from ``observer``'s point of view."""
     # only agents with a valid cell are processed; padding rows stay UNKNOWN
-    keep = np.flatnonzero(valid.any(axis=1) | (np.arange(len(valid)) == chosen))
+    keep = np.flatnonzero(valid.any(axis=1) | (np.arange(len(valid)) == observer))
     visibility = np.full(valid.shape, UNKNOWN, dtype=np.int8)
-    states = np.asarray(row["states"])[keep]
-    local_ego = int(np.searchsorted(keep, chosen))
-    visibility[keep] = label_visibility(states, valid[keep], agent_type[keep], local_ego, config)
-    return visibility, chosen, fell_back
+    local_observer = int(np.searchsorted(keep, observer))
+    visibility[keep] = label_visibility(states[keep], valid[keep], agent_type[keep], local_observer, config)
+    return visibility
+
+
+def views_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator that draws the observers of views 1.. of cache scenario ``index``: one per
+    scenario, apart from ``scenario_rng`` (view 0's draw), so neither depends on the other, on
+    sharding or on workers."""
+    return np.random.default_rng([int(seed), int(index), 1])
+
+
+def label_row_views(
+    row: dict[str, np.ndarray], index: int, ego: int | None, seed: int, config: OcclusionConfig, recording: bool = False,
+    observers: int = 1,
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Label one cache row from ``observers`` points of view: (visibility [V, A, T] int8, observer
+    of each view [V] int16, whether view 0 fell back).
+
+    View 0 is ``label_row``'s. Views 1..V-1 are observed from distinct vehicles valid over the whole
+    window other than view 0's observer, drawn without replacement (``views_rng``); where there are
+    fewer such vehicles than V-1, the views left over have observer -1 and labels all UNKNOWN."""
+    if observers < 1:
+        raise ValueError(f"observers must be >= 1, got {observers}")
+    first, chosen, fell_back = label_row(row, index, ego, seed, config, recording)
+    valid = np.asarray(row["valid"], dtype=bool)
+    agent_type = np.asarray(row["agent_type"])
+    visibility = np.full((observers,) + valid.shape, UNKNOWN, dtype=np.int8)  # [V, A, T]
+    egos = np.full(observers, -1, dtype=np.int16)  # [V]
+    visibility[0], egos[0] = first, chosen
+    if observers > 1:
+        full_vehicles = valid.all(axis=1) & (agent_type == int(AgentType.VEHICLE))
+        full_vehicles[chosen] = False
+        candidates = np.flatnonzero(full_vehicles)
+        drawn = views_rng(seed, index).choice(candidates, size=min(observers - 1, len(candidates)), replace=False)
+        states = np.asarray(row["states"])
+        for view, observer in enumerate(drawn, start=1):
+            visibility[view] = _label_from(states, valid, agent_type, int(observer), config)
+            egos[view] = observer
+    return visibility, egos, fell_back
 
 
 _WORKER_CACHE: Any = None
@@ -230,9 +285,9 @@ def _worker_init(cache_path: str) -> None:
 
 
 def _worker_label(
-    indices: Sequence[int], ego: int | None, seed: int, config: OcclusionConfig, recording: bool = False
-) -> list[tuple[np.ndarray, int, bool]]:
-    return [label_row(_WORKER_CACHE[i], i, ego, seed, config, recording) for i in indices]
+    indices: Sequence[int], ego: int | None, seed: int, config: OcclusionConfig, recording: bool = False, observers: int = 1
+) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    return [label_row_views(_WORKER_CACHE[i], i, ego, seed, config, recording, observers) for i in indices]
 
 
 def label_cache(
@@ -243,6 +298,7 @@ def label_cache(
     workers: int = 1,
     progress: bool = False,
     observer: str = "auto",
+    observers: int = 1,
 ) -> OcclusionSummary:
     """Label every scenario of a cache and store ``visibility`` (int8 [A, T]) and ``occlusion_ego``
     (int16) in each shard (new files written atomically; existing arrays are never changed in place).
@@ -254,12 +310,17 @@ def label_cache(
     ``seed`` and the scenario's index (so the result does not depend on ``workers``). A scenario
     whose recording ego is not valid throughout gets a random vehicle; one with no vehicle valid
     throughout gets the cache's ego: both are counted in ``fallback_egos``.
+    ``observers`` V > 1 also stores ``visibility_views`` (int8 [V, A, T]) and ``occlusion_egos``
+    (int16 [V]): view 0 is the labelling above (equal to ``visibility`` / ``occlusion_ego``), views
+    1..V-1 are seen from other vehicles valid throughout, drawn from ``seed`` and the scenario's index
+    (``label_row_views``); missing ones have observer -1 and labels all UNKNOWN. With V = 1 the view
+    arrays of an earlier labelling are removed.
     Open a fresh ``ScenarioCache`` afterwards: an existing one keeps its old memory maps.
     One run at a time per cache (the cache folder's lock; a second is a ``CacheError``). A run killed
     part-way leaves shards of two labellings, which training and evaluation refuse until a run
     completes (``rmp.data.cache.label_problems`` names the command).
     """
-    from rmp.data.cache import ScenarioCache, replace_shard_arrays
+    from rmp.data.cache import VIEW_ARRAYS, ScenarioCache, replace_shard_arrays
 
     started = time.perf_counter()
     cache = ScenarioCache(cache_path, check_labels=False)  # labels that disagree are what a new run repairs
@@ -267,16 +328,19 @@ def label_cache(
         raise ValueError(f"ego index {ego} out of range for a cache of {cache.config.max_agents} agents")
     if observer not in OBSERVERS:
         raise ValueError(f"observer must be one of {OBSERVERS}, got {observer!r}")
+    if isinstance(observers, bool) or not isinstance(observers, (int, np.integer)) or observers < 1:
+        raise ValueError(f"observers must be a whole number >= 1, got {observers!r}")
+    observers = int(observers)
     recording = observer == "recording" or (observer == "auto" and recording_observer(cache.manifest))
-    counts = np.zeros(4, dtype=np.int64)  # occluded, visible, out of view, agent-steps
-    egos: list[np.ndarray] = []
-    fallbacks = 0
+    counts = np.zeros(4, dtype=np.int64)  # occluded, visible, out of view, agent-steps (view 0)
+    occluded_all_views = 0
+    fallbacks = missing_views = 0
     offset = 0
     pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(str(cache.path),)) if workers > 1 else None
     bar = None
 
-    def label_shard(arrays: dict[str, np.ndarray]) -> np.ndarray:
-        nonlocal offset, fallbacks, bar
+    def label_shard(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        nonlocal offset, fallbacks, missing_views, occluded_all_views, bar
         if progress and bar is None:  # opened here, once the cache's lock is held
             from tqdm.auto import tqdm
 
@@ -285,37 +349,49 @@ def label_cache(
         indices = list(range(offset, offset + count))
         offset += count
         if pool is None:
-            results: Iterator[tuple[np.ndarray, int, bool]] = (
-                label_row({name: arrays[name][i - indices[0]] for name in ("states", "valid", "agent_type", "ego_index")}, i, ego, seed, config, recording)
+            results: Iterator[tuple[np.ndarray, np.ndarray, bool]] = (
+                label_row_views({name: arrays[name][i - indices[0]] for name in ("states", "valid", "agent_type", "ego_index")},
+                                i, ego, seed, config, recording, observers)
                 for i in indices
             )
         else:
             chunk = max(1, -(-count // (4 * workers)))
             parts = [indices[k : k + chunk] for k in range(0, count, chunk)]
             repeat = len(parts)
-            mapped = pool.map(_worker_label, parts, [ego] * repeat, [seed] * repeat, [config] * repeat, [recording] * repeat)
+            mapped = pool.map(_worker_label, parts, [ego] * repeat, [seed] * repeat, [config] * repeat, [recording] * repeat,
+                              [observers] * repeat)
             results = (item for part in mapped for item in part)
-        shard_vis = np.full(arrays["valid"].shape, UNKNOWN, dtype=np.int8)
-        shard_ego = np.zeros(count, dtype=np.int16)
+        shard_views = np.full((count, observers) + arrays["valid"].shape[1:], UNKNOWN, dtype=np.int8)  # [count, V, A, T]
+        shard_egos = np.full((count, observers), -1, dtype=np.int16)  # [count, V]
         for k, (visibility, chosen, fell_back) in enumerate(results):
-            shard_vis[k] = visibility
-            shard_ego[k] = chosen
+            shard_views[k] = visibility
+            shard_egos[k] = chosen
             fallbacks += int(fell_back)
             if bar is not None:
                 bar.update(1)
+        shard_vis = shard_views[:, 0]  # [count, A, T]
         counts[0] += int((shard_vis == OCCLUDED).sum())
         counts[1] += int((shard_vis == VISIBLE).sum())
         counts[2] += int((shard_vis == OUT_OF_VIEW).sum())
         counts[3] += int((shard_vis != UNKNOWN).sum())
-        egos.append(shard_ego)
-        return shard_vis
+        occluded_all_views += int((shard_views == OCCLUDED).sum())
+        missing_views += int((shard_egos[:, 1:] < 0).sum())
+        # every array of the shard in one atomic step (a killed re-labelling never leaves new
+        # visibility beside old egos or views)
+        values = {"visibility": np.ascontiguousarray(shard_vis), "occlusion_ego": shard_egos[:, 0].copy()}
+        if observers > 1:
+            values.update(visibility_views=shard_views, occlusion_egos=shard_egos)
+        return values
 
-    # both arrays of a shard in one atomic step, with the parameters that made them (a killed
-    # re-labelling never leaves new visibility beside old egos)
+    # the parameters that made the labels, stored with them; ``observers`` only where there are
+    # views, so a single-observer labelling keeps the record (and digest) it always had
     record = {"ego": ego, "observer": "given index" if ego is not None else ("recording" if recording else "random"), "seed": seed,
               **dataclasses.asdict(config)}
+    if observers > 1:
+        record["observers"] = observers
+    stale = () if observers > 1 else VIEW_ARRAYS  # views of an earlier labelling never outlive it
     try:
-        replace_shard_arrays(cache, lambda arrays: {"visibility": label_shard(arrays), "occlusion_ego": egos[-1]}, record)
+        replace_shard_arrays(cache, label_shard, record, remove=stale)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -332,6 +408,9 @@ def label_cache(
         seconds=time.perf_counter() - started,
         method=config.method,
         observer="given index" if ego is not None else ("recording" if recording else "random"),
+        views=observers,
+        missing_views=missing_views,
+        occluded_all_views=occluded_all_views,
     )
 
 
@@ -362,6 +441,8 @@ def label_command(cache_path: str | Path, record: dict[str, Any]) -> str:
         words += ["--ego", str(record.get("ego"))]
     elif observer in ("recording", "random"):
         words += ["--observer", observer]
+    if record.get("observers", 1) != 1:
+        words += ["--observers", str(record["observers"])]
     if record.get("seed", 0) != 0:
         words += ["--seed", str(record["seed"])]
     words += ["--method", str(record.get("method", default.method))]
@@ -378,13 +459,19 @@ def config_from_args(args: argparse.Namespace) -> OcclusionConfig:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``rmp label-occlusion CACHE [--ego I] [--seed S] [--method geometry|grid] ...``."""
+    """Arguments of ``rmp label-occlusion CACHE [--ego I] [--seed S] [--observers V] [--method geometry|grid] ...``."""
+    from rmp.data.cache import count_argument  # a whole number >= 1, refused while parsing otherwise
+
     parser.add_argument("cache", help="scenario cache folder (one split)")
     parser.add_argument("--ego", type=int, default=None, help="agent index to use as ego in every scenario (overrides --observer)")
     parser.add_argument("--observer", choices=OBSERVERS, default="auto",
                         help="whose view: the recording vehicle (the cache's ego), a random vehicle valid throughout, or auto: "
                              "recording where the source has one (Argoverse, ScenarioNet, SUMO), else random (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed for the random ego (default %(default)s)")
+    parser.add_argument("--observers", type=count_argument, default=1, metavar="V",
+                        help="views per window: view 0 as --observer / --ego says, views 1..V-1 from other vehicles valid "
+                             "throughout (observer -1, labels UNKNOWN where there are too few); stored as visibility_views "
+                             "and occlusion_egos (default %(default)s: only visibility)")
     parser.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
     add_config_arguments(parser)
 
@@ -392,7 +479,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``rmp label-occlusion``; prints the summary as JSON. Returns the exit status."""
     summary = label_cache(args.cache, ego=args.ego, seed=args.seed, config=config_from_args(args), workers=args.workers, progress=True,
-                          observer=args.observer)
+                          observer=args.observer, observers=args.observers)
     print(json.dumps(summary.as_dict(), indent=2))
     print(summary.explain())
     return 0

@@ -338,6 +338,13 @@ class TaskModule(_Stage):
         if "visibility" in batch:
             history = batch["visibility"][:, rows, : self.history_steps]
             result["occluded_in_history"] = (history == int(Visibility.OCCLUDED)).any(dim=-1)
+            # what the mask left of each agent's history: shown cells, and valid cells it hid (the
+            # hard occlusion subsets of rmp.evaluation.occlusion); occluded at the current step
+            shown = batch["shown"][:, rows, : self.history_steps]
+            valid = batch["agent_valid"][:, rows, : self.history_steps]
+            result["history_shown"] = shown.sum(dim=-1)
+            result["history_hidden"] = (valid & ~shown).sum(dim=-1)
+            result["occluded_now"] = history[..., -1] == int(Visibility.OCCLUDED)
         return result
 
 

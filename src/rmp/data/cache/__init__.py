@@ -5,7 +5,7 @@ Layout of one cache folder (one split)::
     plan.json            what is being built (source, config, work units); fixed at the first run
     manifest.json        written last: format version, horizons, features, counts, shards, skips
     shard_00000/         one folder per shard, renamed into place only when complete
-        states.npy  valid.npy  agent_type.npy  ...   (see ``ARRAYS``)
+        states.npy  valid.npy  agent_type.npy  ...   (see ``ARRAYS``; labels: ``OPTIONAL_ARRAYS``)
         meta.json    count and the items skipped in this shard, with reasons
     .lock                the running conversion's pid; the kernel frees the lock however it ends
     .work/               scratch of the running conversion (SUMO's simulation files); the next run empties it
@@ -44,6 +44,7 @@ from rmp.data.cache.manifest import (
     OPTIONAL_MANIFEST_KEYS,
     PLAN,
     SHARD_NAME,
+    VIEW_ARRAYS,
     CacheError,
     check_shard,
     file_record,
@@ -75,7 +76,7 @@ from rmp.data.cache.verify import verify_add_arguments, verify_cache, verify_run
 __all__ = [
     "ARRAYS", "BOUNDS", "BOUND_UNITS", "FLOAT32_MAX", "FOCAL_RADIUS", "FORMAT_VERSION", "INTERRUPTED_LABELLING", "LOCK",
     "MANIFEST", "MANIFEST_KEYS", "MAX_NOTES", "OPTIONAL_ARRAYS", "OPTIONAL_MANIFEST_KEYS", "PLAN", "SHARD_NAME",
-    "SPLIT_NAMES", "WORK", "CacheConfig", "CacheError", "CacheSummary", "ConvertFn", "ScenarioCache", "Skip",
+    "SPLIT_NAMES", "VIEW_ARRAYS", "WORK", "CacheConfig", "CacheError", "CacheSummary", "ConvertFn", "ScenarioCache", "Skip",
     "bound_text", "check_shard", "check_values", "count_argument", "encode", "file_record", "finalize", "label_digest",
     "label_problems", "name_bytes", "no_cache_error", "rank_polylines", "recover_swaps", "replace_shard_arrays",
     "safe_name", "shard_name", "validate_manifest", "verify_add_arguments", "verify_cache", "verify_run", "work_folder",

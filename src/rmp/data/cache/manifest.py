@@ -44,8 +44,11 @@ ARRAYS: dict[str, str] = {
     "scenario_id": "str",
 }
 # added by ``rmp label-occlusion``: visibility int8 [A, T] (rmp.scenario.Visibility) as seen from the
-# agent ``occlusion_ego`` (int16), which need not be the recording ego (``ego_index``)
-OPTIONAL_ARRAYS = ("visibility", "occlusion_ego")
+# agent ``occlusion_ego`` (int16), which need not be the recording ego (``ego_index``); with
+# ``--observers V`` > 1 also ``VIEW_ARRAYS``: visibility_views int8 [V, A, T] as seen from
+# occlusion_egos int16 [V] (view 0 equals visibility / occlusion_ego; -1: a view without observer)
+VIEW_ARRAYS = ("visibility_views", "occlusion_egos")
+OPTIONAL_ARRAYS = ("visibility", "occlusion_ego") + VIEW_ARRAYS
 
 
 class CacheError(RuntimeError):
@@ -139,6 +142,10 @@ def validate_manifest(manifest: Any, path: Path) -> None:
     unknown = sorted(set(manifest["arrays"]) - set(ARRAYS) - set(OPTIONAL_ARRAYS))
     if unknown or not set(ARRAYS) <= set(manifest["arrays"]):
         raise bad(f"'arrays' {manifest['arrays']}: unknown {unknown} or missing {sorted(set(ARRAYS) - set(manifest['arrays']))}")
+    views = set(VIEW_ARRAYS) & set(manifest["arrays"])
+    if views and not set(VIEW_ARRAYS) | {"visibility", "occlusion_ego"} <= set(manifest["arrays"]):
+        raise bad(f"'arrays' lists {sorted(views)} without all of {sorted(set(VIEW_ARRAYS) | {'visibility', 'occlusion_ego'})} "
+                  "(the views of a labelling come with its visibility and observers)")
     total = 0
     for i, shard in enumerate(manifest["shards"]):
         # "labels": the digest of the shard's occlusion labels (``label_digest``), once it has some

@@ -10,7 +10,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmp.data.cache.encoding import CacheConfig
-from rmp.data.cache.manifest import MANIFEST, PLAN, CacheError, label_problems, validate_manifest
+from rmp.data.cache.manifest import MANIFEST, PLAN, VIEW_ARRAYS, CacheError, _read_json, label_problems, validate_manifest
 from rmp.data.cache.shards import recover_swaps
 from rmp.scenario import Scenario, SceneFrame
 
@@ -68,6 +68,8 @@ class ScenarioCache:
         problems = label_problems(self) if check_labels else []
         if problems:
             raise CacheError(problems[0])
+        if check_labels and VIEW_ARRAYS[0] in self.arrays:  # stale views are refused here, not at the first batch
+            self._record_observers(self.manifest.get("labels"), manifest_path)
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
@@ -79,12 +81,47 @@ class ScenarioCache:
     def has(self, name: str) -> bool:
         return name in self.arrays
 
+    @property
+    def observers(self) -> int:
+        """Views V of the occlusion labels: the count of ``visibility_views`` (``rmp label-occlusion
+        --observers V``), 1 for ``visibility`` alone, 0 without labels."""
+        if "visibility" not in self.arrays:
+            return 0
+        if VIEW_ARRAYS[0] not in self.arrays:
+            return 1
+        return self._record_observers(self.manifest.get("labels"), self.path / MANIFEST)
+
+    def _record_observers(self, record: Any, where: Path) -> int:
+        """V of a labelling record that goes with ``visibility_views`` (the manifest's or a shard's)."""
+        observers = record.get("observers") if isinstance(record, dict) else None
+        if isinstance(observers, int) and not isinstance(observers, bool) and observers >= 2:
+            return observers
+        from rmp.occlusion import label_command
+
+        again = f"`{label_command(self.path, record)}`" if isinstance(record, dict) else "`rmp label-occlusion` again"
+        recorded = "no number of observers" if observers is None else f"the number of observers {observers!r}"
+        raise CacheError(f"{where}: the cache holds {', '.join(VIEW_ARRAYS)}, but its labels record {recorded}: "
+                         f"views left from an earlier labelling beside labels of one observer; label the cache again: {again}")
+
+    def _shard_observers(self, shard: int) -> int | None:
+        """V of one shard's views, from the labels in its ``meta.json`` (written with its arrays); ``None``
+        when the cache has no views."""
+        if VIEW_ARRAYS[0] not in self.arrays:
+            return None
+        meta_path = self.path / self._shard_names[shard] / "meta.json"
+        try:
+            meta = _read_json(meta_path)
+        except OSError as error:
+            raise CacheError(f"{meta_path}: cannot be read ({type(error).__name__}: {error}); "
+                             f"run `rmp data verify {self.path}`") from None
+        return self._record_observers(meta.get("labels") if isinstance(meta, dict) else None, meta_path)
+
     def _shard(self, shard: int) -> dict[str, np.ndarray]:
         arrays = self._maps.get(shard)
         if arrays is None:  # opened lazily, so each loader worker maps its own files
             folder = self.path / self._shard_names[shard]
             arrays = {}
-            shapes = self.expected_shapes(self._shard_counts[shard])
+            shapes = self.expected_shapes(self._shard_counts[shard], self._shard_observers(shard))
             for name in self.arrays:
                 path = folder / f"{name}.npy"
                 try:
@@ -100,14 +137,18 @@ class ScenarioCache:
             self._maps[shard] = arrays
         return arrays
 
-    def expected_shapes(self, count: int) -> dict[str, tuple[int, ...]]:
-        """Shape of each array of a shard of ``count`` rows, from the manifest's cache config."""
+    def expected_shapes(self, count: int, observers: int | None = None) -> dict[str, tuple[int, ...]]:
+        """Shape of each array of a shard of ``count`` rows, from the manifest's cache config; the
+        views' (``visibility_views``, ``occlusion_egos``) too when ``observers`` V is given."""
         a, t, f = self.config.max_agents, self.num_steps, len(self.manifest["features"])
         m, p = self.config.max_polylines, self.config.points_per_polyline
-        return {"states": (count, a, t, f), "valid": (count, a, t), "agent_type": (count, a), "track_ids": (count, a),
-                "scored": (count, a), "ego_index": (count,), "focal_index": (count,), "num_agents": (count,),
-                "map_points": (count, m, p, 2), "map_valid": (count, m, p), "map_type": (count, m), "frame": (count, 3),
-                "scenario_id": (count,), "visibility": (count, a, t), "occlusion_ego": (count,)}
+        shapes = {"states": (count, a, t, f), "valid": (count, a, t), "agent_type": (count, a), "track_ids": (count, a),
+                  "scored": (count, a), "ego_index": (count,), "focal_index": (count,), "num_agents": (count,),
+                  "map_points": (count, m, p, 2), "map_valid": (count, m, p), "map_type": (count, m), "frame": (count, 3),
+                  "scenario_id": (count,), "visibility": (count, a, t), "occlusion_ego": (count,)}
+        if observers is not None:
+            shapes.update(visibility_views=(count, observers, a, t), occlusion_egos=(count, observers))
+        return shapes
 
     def locate(self, index: int) -> tuple[int, int]:
         if not -len(self) <= index < len(self):

@@ -490,7 +490,8 @@ def recover_swaps(folder: Path) -> None:
 
 
 def replace_shard_arrays(
-    cache: ScenarioCache, compute: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]], record: dict[str, Any]
+    cache: ScenarioCache, compute: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]], record: dict[str, Any],
+    remove: Sequence[str] = (),
 ) -> None:
     """Add or replace several arrays of every shard, all of one shard in one atomic step.
 
@@ -500,26 +501,39 @@ def replace_shard_arrays(
     After each swap the manifest records the shard's ``label_digest(record)`` (atomically); written
     last, it lists the arrays and ``record`` as ``labels``. A run killed part-way leaves shards whose
     labels disagree, which ``ScenarioCache`` refuses (``label_problems``) until a run completes.
+    ``remove``: optional arrays (``OPTIONAL_ARRAYS``) dropped from every shard in the same step (those of
+    an earlier labelling that this one does not make); the manifest stops listing them before the
+    first swap, so a run killed part-way never lists an array that a swapped shard lacks.
     Under the folder's lock: a second run at the same time is a ``CacheError``.
     """
+    unknown = sorted(set(remove) - set(OPTIONAL_ARRAYS))
+    if unknown:
+        raise ValueError(f"{cache.path}: only optional arrays {OPTIONAL_ARRAYS} can be removed, not {unknown}")
     with _folder_lock(cache.path, what="re-labelling (rmp label-occlusion)"):
-        _replace_shard_arrays(cache, compute, record)
+        _replace_shard_arrays(cache, compute, record, set(remove))
 
 
-def _replace_shard_arrays(cache: ScenarioCache, compute, record: dict[str, Any]) -> None:
+def _replace_shard_arrays(cache: ScenarioCache, compute, record: dict[str, Any], remove: set[str]) -> None:
     manifest = _read_json(cache.path / MANIFEST)  # as it is now, under the lock
     entries = {entry["name"]: entry for entry in manifest["shards"]}
     digest = label_digest(record)
     names: set[str] = set()
+    if remove & set(manifest["arrays"]) or remove & set(cache.arrays):
+        manifest["arrays"] = [name for name in manifest["arrays"] if name not in remove]
+        _write_json_atomic(cache.path / MANIFEST, manifest)
+        cache.arrays = [name for name in cache.arrays if name not in remove]  # not read from the shards any more
+        cache._maps.clear()
     for folder, arrays in zip(cache.shard_folders(), cache.shard_arrays()):
         values = compute(arrays)
+        if set(values) & remove:
+            raise ValueError(f"{folder}: arrays {sorted(set(values) & remove)} both computed and removed")
         names |= set(values)
         tmp = folder.with_name(f".{folder.name}.swap-{os.getpid()}")
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
         for item in folder.iterdir():
-            if item.name == "meta.json" or item.name.endswith(".npy") and item.stem in values:
+            if item.name == "meta.json" or item.name.endswith(".npy") and (item.stem in values or item.stem in remove):
                 continue
             try:
                 os.link(item, tmp / item.name)
@@ -531,10 +545,12 @@ def _replace_shard_arrays(cache: ScenarioCache, compute, record: dict[str, Any])
                 handle.flush()
                 os.fsync(handle.fileno())
         meta = json.loads((folder / "meta.json").read_text())
-        meta["arrays"] = sorted(set(meta["arrays"]) | set(values))
+        meta["arrays"] = sorted((set(meta["arrays"]) | set(values)) - remove)
         files = meta.get("files")
         if files is not None:
             files.update({name: file_record(tmp / f"{name}.npy") for name in values})
+            for name in remove:
+                files.pop(name, None)
         meta["labels"] = record
         _write_json_atomic(tmp / "meta.json", meta)
         _fsync_dir(tmp)
@@ -545,6 +561,6 @@ def _replace_shard_arrays(cache: ScenarioCache, compute, record: dict[str, Any])
         shutil.rmtree(aside)
         entries[folder.name]["labels"] = digest
         _write_json_atomic(cache.path / MANIFEST, manifest)
-    manifest["arrays"] = sorted(set(manifest["arrays"]) | names)
+    manifest["arrays"] = sorted((set(manifest["arrays"]) | names) - remove)
     manifest["labels"] = record
     _write_json_atomic(cache.path / MANIFEST, manifest)

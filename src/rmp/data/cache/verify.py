@@ -5,13 +5,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from rmp.data.cache.manifest import INTERRUPTED_LABELLING, MANIFEST, PLAN, CacheError, check_shard, label_problems
+import numpy as np
+
+from rmp.data.cache.manifest import INTERRUPTED_LABELLING, MANIFEST, PLAN, VIEW_ARRAYS, CacheError, check_shard, label_problems
 from rmp.data.cache.reader import ScenarioCache
 
 
 def verify_cache(folder: str | os.PathLike, checksums: bool = True) -> list[str]:
     """Every problem of a cache folder: the manifest against its schema, then each shard's files
-    (sizes, checksums) and array shapes. An empty list: the cache is sound."""
+    (sizes, checksums), array shapes and, with views, that view 0 is the shard's ``occlusion_ego``.
+    An empty list: the cache is sound."""
     folder = Path(folder)
     try:
         cache = ScenarioCache(folder, check_labels=False)
@@ -22,12 +25,25 @@ def verify_cache(folder: str | os.PathLike, checksums: bool = True) -> list[str]
         problem = check_shard(shard, checksums)
         if problem is None:
             try:
-                cache._shard(index)
+                arrays = cache._shard(index)
             except CacheError as error:
                 problem = str(error)
+            else:
+                problem = _view_problem(shard, arrays)
         if problem:
             problems.append(problem)
     return problems + label_problems(cache)
+
+
+def _view_problem(shard: Path, arrays: dict[str, np.ndarray]) -> str | None:
+    """Views whose view 0 is not the shard's single-observer labelling (arrays of two labellings)."""
+    if VIEW_ARRAYS[1] not in arrays or "occlusion_ego" not in arrays:
+        return None
+    differ = np.flatnonzero(np.asarray(arrays[VIEW_ARRAYS[1]][:, 0]) != np.asarray(arrays["occlusion_ego"]))
+    if len(differ) == 0:
+        return None
+    return (f"{shard / (VIEW_ARRAYS[1] + '.npy')}: view 0's observer differs from occlusion_ego.npy in {len(differ)} rows "
+            f"(first: row {int(differ[0])}): views of another labelling; label the cache again (`rmp label-occlusion`)")
 
 
 def verify_add_arguments(parser) -> None:

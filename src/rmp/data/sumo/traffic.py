@@ -4,6 +4,9 @@
     SimulationRun --build_network--> net.net.xml --randomTrips--> trips --sumo--> fcd.parquet
         --read_fcd--> Tracks  (``simulate``: all of it, in a temporary folder)
 
+With an ``EpisodeScript`` SUMO runs under TraCI and some vehicles brake, stop or change lanes on
+command (``rmp.data.sumo.episodes``); the FCD is the same kind of file either way.
+
 Units: metres, seconds, radians (counter-clockwise from +x) unless a name says otherwise; SUMO's own
 angles are navigational degrees (0 = north, clockwise).
 """
@@ -20,12 +23,16 @@ from typing import Sequence
 
 import numpy as np
 
+from rmp.data.sumo.episodes import Episode, EpisodeScript, run_scripted
 from rmp.data.sumo.networks import NetworkError, NetworkSpec, RoadMap, build_network, read_network
 from rmp.data.sumo.tools import SumoError, _binary, _call, sumo_home
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType
 
 
 TIME_STEP = 0.1  # seconds between recorded steps (SUMO --step-length)
+# FCD columns SUMO writes: front-bumper x, y, navigational angle, speed, and the lane with the
+# front bumper's position along it (metres from the lane's start), which decide who follows whom
+FCD_ATTRIBUTES = "x,y,angle,speed,lane,pos"
 
 
 # SUMO's default vehicle type sizes per vClass, (length, width) in metres ("Vehicle Type Parameter
@@ -188,6 +195,33 @@ def make_demand(spec: NetworkSpec, network: Path, seed: int, duration: float, wo
     return files, types
 
 
+def sumo_command(
+    network: Path,
+    routes: Sequence[Path],
+    additional: Sequence[Path],
+    output: Path,
+    duration: float,
+    seed: int,
+    extra_options: Sequence[str] = (),
+) -> list[str]:
+    """The ``sumo`` command line that simulates ``duration`` seconds at ``TIME_STEP`` and writes the FCD
+    (``FCD_ATTRIBUTES``) to ``output`` as parquet."""
+    command = [_binary("sumo"), "-n", str(network), "--begin", "0", "--end", f"{duration:.1f}"]
+    if routes:
+        command += ["-r", ",".join(str(path) for path in routes)]
+    if additional:
+        command += ["-a", ",".join(str(path) for path in additional)]
+    command += [
+        "--step-length", f"{TIME_STEP:g}", "--seed", str(seed),
+        "--fcd-output", str(output), "--fcd-output.attributes", FCD_ATTRIBUTES, "--output.column-header", "plain",
+        "--ignore-route-errors", "--time-to-teleport.remove", "--collision.action", "remove",
+        "--lanechange.duration", "2",  # continuous lane changes instead of 3 m jumps in one step
+        "--no-step-log", "--no-warnings", "--duration-log.disable",
+        *extra_options,
+    ]  # fmt: skip
+    return command
+
+
 def run_sumo(
     network: Path,
     routes: Sequence[Path],
@@ -198,23 +232,11 @@ def run_sumo(
     name: str,
     extra_options: Sequence[str] = (),
 ) -> Path:
-    """Simulate ``duration`` seconds at ``TIME_STEP`` and write FCD (x, y, angle, speed) as parquet.
+    """Simulate ``duration`` seconds at ``TIME_STEP`` and write the FCD (``FCD_ATTRIBUTES``) as parquet.
 
     Raises ``SumoError`` with SUMO's stderr tail and the network ``name`` when SUMO fails.
     """
-    command = [_binary("sumo"), "-n", str(network), "--begin", "0", "--end", f"{duration:.1f}"]
-    if routes:
-        command += ["-r", ",".join(str(path) for path in routes)]
-    if additional:
-        command += ["-a", ",".join(str(path) for path in additional)]
-    command += [
-        "--step-length", f"{TIME_STEP:g}", "--seed", str(seed),
-        "--fcd-output", str(output), "--fcd-output.attributes", "x,y,angle,speed", "--output.column-header", "plain",
-        "--ignore-route-errors", "--time-to-teleport.remove", "--collision.action", "remove",
-        "--lanechange.duration", "2",  # continuous lane changes instead of 3 m jumps in one step
-        "--no-step-log", "--no-warnings", "--duration-log.disable",
-        *extra_options,
-    ]  # fmt: skip
+    command = sumo_command(network, routes, additional, output, duration, seed, extra_options)
     _call(command, "sumo", name, output.parent)
     if not output.exists():
         raise SumoError(f"sumo wrote no FCD output for network {name!r} ({output})")
@@ -254,7 +276,9 @@ class Tracks:
     """All recorded tracks of one run, each contiguous in time.
 
     Track ``k`` covers steps ``first[k]..last[k]`` (inclusive, steps of ``TIME_STEP`` from time 0);
-    its states are ``states[offset[k] : offset[k] + last[k] - first[k] + 1]``.
+    its states are ``states[offset[k] : offset[k] + last[k] - first[k] + 1]``. Where the FCD has lanes,
+    row ``r`` was on lane ``lane_names[lane[r]]`` (-1: on none, e.g. a person) with its front bumper
+    ``lane_position[r]`` metres from the lane's start.
     """
 
     ids: np.ndarray  # [K] str
@@ -263,6 +287,13 @@ class Tracks:
     last: np.ndarray  # [K] int64
     offset: np.ndarray  # [K] int64
     states: np.ndarray  # [R, F] float32
+    lane: np.ndarray | None = None  # [R] int32, index into lane_names
+    lane_names: np.ndarray | None = None  # [L] str, SUMO lane ids
+    lane_position: np.ndarray | None = None  # [R] float32, metres
+
+    @property
+    def has_lanes(self) -> bool:
+        return self.lane is not None and self.lane_position is not None
 
     def __len__(self) -> int:
         return int(len(self.ids))
@@ -288,13 +319,19 @@ def tracks_from_rows(
     angle: np.ndarray,
     speed: np.ndarray,
     types: dict[str, str],
+    lane: np.ndarray | None = None,
+    lane_names: np.ndarray | None = None,
+    lane_position: np.ndarray | None = None,
 ) -> Tracks:
     """FCD rows (any order) -> contiguous ``Tracks``.
 
     A track is cut where its id skips a step or jumps farther than ``_jump_limit`` (a teleport or
-    re-insertion); the pieces after a cut get ids ``<id>#1``, ``<id>#2``...
+    re-insertion); the pieces after a cut get ids ``<id>#1``, ``<id>#2``... ``lane`` (codes into
+    ``lane_names``, -1 for none) and ``lane_position`` (metres) come with the rows, or not at all.
     """
     ids = np.asarray(ids).astype(str)
+    if (lane is None) != (lane_position is None) or (lane is not None and lane_names is None):
+        raise ValueError("lane, lane_names and lane_position go together: give all three or none")
     unique, codes = np.unique(ids, return_inverse=True)
     order = np.lexsort((steps, codes))
     codes, steps = codes[order], np.asarray(steps, np.int64)[order]
@@ -318,6 +355,10 @@ def tracks_from_rows(
     piece = np.arange(len(offset)) - np.repeat(first_piece, np.diff(np.append(first_piece, len(offset))))
     names = [unique[c] if p == 0 else f"{unique[c]}#{p}" for c, p in zip(track_code, piece)]
     agent_type = np.array([int(vtypes[c].agent_type) for c in track_code], dtype=np.int8)
+    lanes = {}
+    if lane is not None:
+        lanes = {"lane": np.asarray(lane, np.int32)[order], "lane_names": np.asarray(lane_names, dtype=str),
+                 "lane_position": np.asarray(lane_position, np.float32)[order]}  # fmt: skip
     return Tracks(
         ids=np.array(names, dtype=str),
         agent_type=agent_type,
@@ -325,33 +366,52 @@ def tracks_from_rows(
         last=steps[end],
         offset=offset.astype(np.int64),
         states=states.astype(np.float32),
+        **lanes,
     )
 
 
 def read_fcd(path: Path, types: dict[str, str]) -> Tracks:
-    """Read SUMO's parquet FCD output (columns time, id, x, y, angle, speed) into ``Tracks``."""
+    """Read SUMO's parquet FCD output (columns time, id, x, y, angle, speed, and lane, pos where SUMO
+    wrote them) into ``Tracks``."""
+    import pyarrow.compute as compute
     import pyarrow.parquet as parquet
 
-    table = parquet.read_table(path, columns=["time", "id", "x", "y", "angle", "speed"])
+    names = parquet.read_schema(path).names
+    lanes = "lane" in names and "pos" in names
+    table = parquet.read_table(path, columns=["time", "id", "x", "y", "angle", "speed"] + (["lane", "pos"] if lanes else []))
     if table.num_rows == 0:
         raise NetworkError(f"{path}: the simulation recorded no agent (empty FCD)")
     column = {name: table.column(name).to_numpy() for name in ("time", "x", "y", "angle", "speed")}
     ids = table.column("id").to_numpy(zero_copy_only=False)
     steps = np.rint(column["time"] / TIME_STEP).astype(np.int64)
-    return tracks_from_rows(ids, steps, column["x"], column["y"], column["angle"], column["speed"], types)
+    lane = {}
+    if lanes:  # persons walk on no lane: a null lane becomes -1
+        encoded = table.column("lane").combine_chunks().dictionary_encode()
+        lane = {"lane": compute.fill_null(encoded.indices, -1).to_numpy(zero_copy_only=False),
+                "lane_names": np.asarray(encoded.dictionary.to_pylist(), dtype=str),
+                "lane_position": compute.fill_null(table.column("pos"), 0.0).to_numpy()}  # fmt: skip
+    return tracks_from_rows(ids, steps, column["x"], column["y"], column["angle"], column["speed"], types, **lane)
 
 
 @dataclasses.dataclass
 class Simulation:
-    """What one run recorded: its tracks and its road map."""
+    """What one run recorded: its tracks, its road map and the episodes scripted in it (none unless
+    ``simulate`` was given an ``EpisodeScript``)."""
 
     run: SimulationRun
     tracks: Tracks
     road: RoadMap
+    episodes: tuple[Episode, ...] = ()
 
 
-def simulate(run: SimulationRun, workdir: Path | None = None, scratch: str | os.PathLike | None = None) -> Simulation:
-    """Build the network, draw demand, run SUMO and read the tracks of ``run``.
+def simulate(
+    run: SimulationRun,
+    workdir: Path | None = None,
+    scratch: str | os.PathLike | None = None,
+    script: EpisodeScript | None = None,
+) -> Simulation:
+    """Build the network, draw demand, run SUMO and read the tracks of ``run``; with ``script``, SUMO
+    runs under TraCI and scripts episodes on the motor vehicles (``rmp.data.sumo.episodes``).
 
     Temporary files go to ``workdir``, else to a temporary folder made in ``scratch`` (default: the
     system's temporary folder) and removed afterwards.
@@ -360,7 +420,7 @@ def simulate(run: SimulationRun, workdir: Path | None = None, scratch: str | os.
         if scratch is not None:
             Path(scratch).mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix="rmp-sumo-", dir=scratch) as folder:
-            return simulate(run, Path(folder))
+            return simulate(run, Path(folder), script=script)
     # the tools run with ``workdir`` as their working folder, so a relative path would be read from
     # inside it (``rmp data sumo data/sumo`` wrote to data/sumo/.work/.../data/sumo/.work/...)
     workdir = Path(workdir).absolute()
@@ -369,5 +429,14 @@ def simulate(run: SimulationRun, workdir: Path | None = None, scratch: str | os.
     vtypes = workdir / "vtypes.add.xml"
     write_vtypes(vtypes)
     routes, types = make_demand(run.network, network, run.seed, run.duration, workdir)
-    fcd = run_sumo(network, routes, [vtypes], workdir / "fcd.parquet", run.duration, run.seed, run.network.name)
-    return Simulation(run, read_fcd(fcd, types), road)
+    fcd = workdir / "fcd.parquet"
+    if script is None:
+        run_sumo(network, routes, [vtypes], fcd, run.duration, run.seed, run.network.name)
+        return Simulation(run, read_fcd(fcd, types), road)
+    command = sumo_command(network, routes, [vtypes], fcd, run.duration, run.seed)
+    motor = {agent for agent, type_id in types.items()
+             if VEHICLE_TYPES.get(type_id, FALLBACK_TYPE).agent_type == AgentType.VEHICLE}  # fmt: skip
+    episodes = run_scripted(command, run.duration, TIME_STEP, run.seed, motor, script, run.network.name, workdir)
+    if not fcd.exists():
+        raise SumoError(f"sumo wrote no FCD output for network {run.network.name!r} ({fcd})")
+    return Simulation(run, read_fcd(fcd, types), road, tuple(episodes))

@@ -1,5 +1,10 @@
 """Windows: simulation runs planned per split, their tracks cut into scenario windows of 2 s history +
-3 s future around randomly chosen ego vehicles, and ``rmp data sumo``, which writes them as caches.
+3 s future around ego vehicles, and ``rmp data sumo``, which writes them as caches.
+
+The ego policy (``--ego``) says which vehicle a window is cut around: ``random`` draws any vehicle
+recorded over the window; ``interacting`` scripts braking, stops and lane changes in the simulation
+(``rmp.data.sumo.episodes``) and draws egos that lead or cross a scored agent (``rmp.data.sumo.egos``),
+first among the vehicles with an episode in the window's future.
 
 Each simulation run is one work item (and one shard) of the cache writer. Splits come from disjoint
 simulation seeds, so no window is shared between train, val and test, and the same seed gives the
@@ -21,6 +26,8 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from rmp.data.cache import CacheConfig, CacheSummary, Skip, count_argument, work_folder, write_cache
+from rmp.data.sumo.egos import EGO_POLICIES, EGO_RULES, check_ego_policy, in_lane_followers, path_crossers
+from rmp.data.sumo.episodes import Episode, EpisodeScript
 from rmp.data.sumo.networks import NETWORKS, NetworkError, NetworkSpec
 from rmp.data.sumo.tools import SumoError
 from rmp.data.sumo.traffic import TIME_STEP, Simulation, SimulationRun, Tracks, simulate
@@ -104,11 +111,12 @@ def window_candidates(tracks: Tracks, starts: np.ndarray) -> np.ndarray:
     return np.stack([starts[start_index], vehicles[vehicle_index]], axis=1).astype(np.int64)
 
 
-def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Generator) -> Scenario | Skip:
-    """The scenario of the window starting at step ``start`` around ego track ``ego``."""
+def window_agents(simulation: Simulation, start: int, ego: int) -> tuple[np.ndarray, np.ndarray]:
+    """The tracks [N] of the window starting at step ``start`` around ego track ``ego``: the ego
+    first, then every track within ``run.agent_radius`` of it at the last history step, nearest
+    first; and their distances [N] to the ego there (metres)."""
     run, tracks = simulation.run, simulation.tracks
     last_history = start + HISTORY_STEPS - 1
-    scenario_id = f"{run.name}-{start:05d}-{tracks.ids[ego]}"
     present = np.flatnonzero((tracks.first <= last_history) & (tracks.last >= last_history))
     position = tracks.states[tracks.offset[present] + last_history - tracks.first[present], :2].astype(np.float64)
     ego_position = tracks.states[tracks.offset[ego] + last_history - tracks.first[ego], :2].astype(np.float64)
@@ -116,7 +124,24 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
     near = (distance <= run.agent_radius) & (present != ego)
     order = np.argsort(distance[near], kind="stable")
     agents = np.concatenate([[ego], present[near][order]]).astype(np.int64)  # ego first, then by distance
-    agent_distance = np.concatenate([[0.0], distance[near][order]])
+    return agents, np.concatenate([[0.0], distance[near][order]])
+
+
+def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Generator, rule: str = "random") -> Scenario | Skip:
+    """The scenario of the window starting at step ``start`` around ego track ``ego``.
+
+    ``rule`` says what chose the ego (``rmp.data.sumo.egos.EGO_RULES``); for ``leader`` and
+    ``crossing`` the focal agent is drawn among the moving agents the ego constrains. The metadata
+    holds ``ego_rule``, ``ego_episode`` (the kind of a scripted episode of the ego that starts in the
+    window's future, else None) and, where the tracks have lanes, ``follows_ego`` [N] bool: who
+    follows the ego in lane within 30 m at the last history step (``in_lane_followers``).
+    """
+    if rule not in EGO_RULES:
+        raise ValueError(f"unknown ego rule {rule!r}; expected one of {', '.join(EGO_RULES)}")
+    run, tracks = simulation.run, simulation.tracks
+    last_history = start + HISTORY_STEPS - 1
+    scenario_id = f"{run.name}-{start:05d}-{tracks.ids[ego]}"
+    agents, agent_distance = window_agents(simulation, start, ego)
 
     steps = np.arange(start, start + WINDOW_STEPS)
     rows, valid = tracks.rows(agents, steps)  # [N, T]
@@ -129,12 +154,22 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
     travelled = np.linalg.norm(np.diff(states[:, :, :2], axis=1), axis=-1).sum(axis=1)  # [N] metres
     movers = full & (travelled >= 1.0)
     movers[0] = False
-    focal_pool = np.flatnonzero(movers & (agent_distance <= run.focal_radius))
+    scored = valid[:, HISTORY_STEPS - 1] & valid[:, HISTORY_STEPS:].all(axis=1)
+    follows = in_lane_followers(tracks, agents, ego, last_history)
+    focal_pool = np.zeros(0, dtype=np.int64)
+    if rule != "random":  # the focal agent is one whose future the ego's plan constrains
+        focal_pool = np.flatnonzero(movers & scored & (follows | path_crossers(states, valid, 0, HISTORY_STEPS)))
+    if len(focal_pool) == 0:
+        focal_pool = np.flatnonzero(movers & (agent_distance <= run.focal_radius))
     if len(focal_pool) == 0:
         focal_pool = np.flatnonzero(movers)
     focal = int(rng.choice(focal_pool)) if len(focal_pool) else 0
-    scored = valid[:, HISTORY_STEPS - 1] & valid[:, HISTORY_STEPS:].all(axis=1)
+    metadata = {"network": run.network.name, "seed": run.seed, "split": run.split, "start_time": start * TIME_STEP,
+                "ego_rule": rule, "ego_episode": ego_episode(simulation, start, ego)}  # fmt: skip
+    if tracks.has_lanes:
+        metadata["follows_ego"] = follows
 
+    ego_position = states[0, HISTORY_STEPS - 1, :2].astype(np.float64)
     map_points, map_valid, map_type = simulation.road.query(ego_position, run.map_radius)
     return Scenario(
         scenario_id=scenario_id,
@@ -152,16 +187,85 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
         map_points=map_points,
         map_valid=map_valid,
         map_type=map_type,
-        metadata={"network": run.network.name, "seed": run.seed, "split": run.split, "start_time": start * TIME_STEP},
+        metadata=metadata,
     )
 
 
-def cut_windows(simulation: Simulation) -> Iterator[Scenario | Skip]:
-    """Up to ``run.windows`` windows, (start, ego) pairs drawn at random (seeded) from all candidates.
+# an episode counts for a window when it starts in the window's future with at least this many
+# future steps left (a lane change or a stop needs a moment to show)
+EPISODE_LEAD_STEPS = 10
+
+
+def ego_episode(simulation: Simulation, start: int, ego: int, by_vehicle: dict[str, list[Episode]] | None = None) -> str | None:
+    """The kind of the first scripted episode of track ``ego`` that starts in the future of the window
+    at ``start`` (``EPISODE_LEAD_STEPS`` before its end at the latest), else None. ``by_vehicle``:
+    the simulation's episodes grouped by vehicle id, when asking for many windows."""
+    if by_vehicle is None:
+        by_vehicle = _episodes_by_vehicle(simulation)
+    last_history = start + HISTORY_STEPS - 1
+    vehicle = str(simulation.tracks.ids[ego]).split("#")[0]  # pieces after a teleport are "<id>#1"...
+    for episode in by_vehicle.get(vehicle, ()):
+        if last_history < episode.start <= last_history + FUTURE_STEPS - EPISODE_LEAD_STEPS:
+            return episode.kind
+    return None
+
+
+def _episodes_by_vehicle(simulation: Simulation) -> dict[str, list[Episode]]:
+    grouped: dict[str, list[Episode]] = {}
+    for episode in simulation.episodes:
+        grouped.setdefault(episode.vehicle, []).append(episode)
+    return grouped
+
+
+def interacting_rule(simulation: Simulation, start: int, ego: int) -> str | None:
+    """``leader`` or ``crossing`` (``rmp.data.sumo.egos``) when track ``ego`` leads or crosses a scored
+    agent of the window at ``start``, else None."""
+    tracks = simulation.tracks
+    agents, _ = window_agents(simulation, start, ego)
+    rows, valid = tracks.rows(agents, np.arange(start, start + WINDOW_STEPS))  # [N, T]
+    scored = valid[:, HISTORY_STEPS - 1] & valid[:, HISTORY_STEPS:].all(axis=1)
+    scored[0] = False
+    if (in_lane_followers(tracks, agents, ego, start + HISTORY_STEPS - 1) & scored).any():
+        return "leader"
+    if (path_crossers(tracks.states[rows], valid, 0, HISTORY_STEPS) & scored).any():
+        return "crossing"
+    return None
+
+
+def interacting_pairs(
+    simulation: Simulation, pairs: np.ndarray, rng: np.random.Generator, count: int
+) -> list[tuple[int, int, str]]:
+    """Up to ``count`` (start, ego track, rule) from the candidates ``pairs`` [M, 2] whose ego leads or
+    crosses a scored agent, in time order.
+
+    Candidates are tried in a random (seeded) order, those whose ego has a scripted episode in the
+    window's future first, until ``count`` qualify.
+    """
+    by_vehicle = _episodes_by_vehicle(simulation)
+    has_episode = np.array([ego_episode(simulation, int(start), int(ego), by_vehicle) is not None
+                            for start, ego in pairs], dtype=bool)  # fmt: skip
+    order = rng.permutation(len(pairs))
+    order = order[np.argsort(~has_episode[order], kind="stable")]
+    chosen = []
+    for index in order:
+        if len(chosen) == count:
+            break
+        start, ego = int(pairs[index, 0]), int(pairs[index, 1])
+        rule = interacting_rule(simulation, start, ego)
+        if rule is not None:
+            chosen.append((start, ego, rule))
+    return sorted(chosen)
+
+
+def cut_windows(simulation: Simulation, ego: str = "random") -> Iterator[Scenario | Skip]:
+    """Up to ``run.windows`` windows around egos chosen by the policy ``ego`` (seeded).
 
     Start times run every ``run.stride`` seconds after ``run.warmup``; an ego is a motor vehicle
-    recorded over the whole window. Windows come out in time order.
+    recorded over the whole window. ``random``: (start, ego) pairs drawn at random from all
+    candidates; ``interacting``: from those whose ego leads or crosses a scored agent
+    (``interacting_pairs``). Windows come out in time order.
     """
+    check_ego_policy(ego)
     run, tracks = simulation.run, simulation.tracks
     if len(tracks) == 0:
         return
@@ -171,23 +275,30 @@ def cut_windows(simulation: Simulation) -> Iterator[Scenario | Skip]:
     starts = np.arange(first_start, last_start + 1, stride, dtype=np.int64)
     pairs = window_candidates(tracks, starts)
     rng = np.random.default_rng([run.seed, 3])
+    if ego == "interacting":
+        for start, track, rule in interacting_pairs(simulation, pairs, rng, run.windows):
+            yield make_window(simulation, start, track, rng, rule)
+        return
     if len(pairs) > run.windows:
         chosen = np.sort(rng.choice(len(pairs), size=run.windows, replace=False))
         pairs = pairs[chosen]
-    for start, ego in pairs:
-        yield make_window(simulation, int(start), int(ego), rng)
+    for start, track in pairs:
+        yield make_window(simulation, int(start), int(track), rng)
 
 
-def simulate_windows(run: SimulationRun, scratch: str | None = None) -> Iterator[Scenario | Skip]:
-    """Work-item converter for ``write_cache``: one run -> its windows; a failed run -> one Skip.
+def simulate_windows(run: SimulationRun, scratch: str | None = None, ego: str = "random") -> Iterator[Scenario | Skip]:
+    """Work-item converter for ``write_cache``: one run -> its windows around egos of the policy
+    ``ego`` (``interacting`` scripts episodes from ``run.warmup`` on); a failed run -> one Skip.
     Simulation files go to a temporary folder in ``scratch`` (``generate_benchmark``: the cache's
     work folder, which the next conversion empties if a SIGKILL left anything there)."""
+    check_ego_policy(ego)
+    script = EpisodeScript(begin=run.warmup) if ego == "interacting" else None
     try:
-        simulation = simulate(run, scratch=scratch)
+        simulation = simulate(run, scratch=scratch, script=script)
     except (SumoError, NetworkError) as error:
         yield Skip(run.name, f"{type(error).__name__}: {error}")
         return
-    yield from cut_windows(simulation)
+    yield from cut_windows(simulation, ego)
 
 
 # ----------------------------------------------------------------------------- benchmark
@@ -215,12 +326,17 @@ def generate_benchmark(
     networks: Sequence[NetworkSpec] = NETWORKS,
     windows_per_run: int = 1000,
     config: CacheConfig | None = None,
+    ego: str = "random",
 ) -> dict[str, CacheSummary]:
     """Simulate and write the SUMO benchmark: ``out_dir/{train,val,test}`` scenario caches.
 
     Each split's windows come from its own simulation runs (seeds from ``run_seed``); one run is one
-    work item and one shard, so an interrupted call resumes run by run. Returns split -> summary.
+    work item and one shard, so an interrupted call resumes run by run. ``ego`` is the ego policy
+    (``random`` or ``interacting``, module docstring); a cache of another policy than ``random`` names
+    it in its manifest's ``extra`` (and so never resumes into a folder of the other). Returns split
+    -> summary.
     """
+    check_ego_policy(ego)
     out = Path(out_dir)
     sizes = {"train": train_windows, "val": val_windows, "test": test_windows}
     summaries: dict[str, CacheSummary] = {}
@@ -230,10 +346,13 @@ def generate_benchmark(
         if windows == 0:
             continue
         runs = plan_runs(split, windows, seed, networks, windows_per_run)
+        extra = {"seed": seed, "windows": windows, "networks": [spec.name for spec in networks]}
+        if ego != "random":  # a random cache's plan stays the one it always was, so it still resumes
+            extra["ego"] = ego
         summary = write_cache(
             out / split,
             runs,
-            functools.partial(simulate_windows, scratch=str(work_folder(out / split))),
+            functools.partial(simulate_windows, scratch=str(work_folder(out / split)), ego=ego),
             source=SOURCE,
             split=split,
             time_step=TIME_STEP,
@@ -242,7 +361,7 @@ def generate_benchmark(
             config=config or CacheConfig(max_agents=DEFAULT_MAX_AGENTS, max_polylines=DEFAULT_MAX_POLYLINES),
             items_per_shard=1,
             workers=workers,
-            extra={"seed": seed, "windows": windows, "networks": [spec.name for spec in networks]},
+            extra=extra,
             progress=progress,
         )
         if summary.count < windows:
@@ -265,6 +384,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="map polylines stored per window, nearest first")
     parser.add_argument("--networks", default=None,
                         help="comma-separated subset of the networks (default: all of " + ", ".join(spec.name for spec in NETWORKS) + ")")
+    parser.add_argument("--ego", choices=EGO_POLICIES, default="random",
+                        help="which vehicle a window is cut around: any vehicle (random, the default) or one that leads or "
+                             "crosses a scored agent, with scripted braking, stops and lane changes (interacting)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -288,6 +410,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not getattr(args, "no_progress", False),
         config=CacheConfig(max_agents=args.max_agents, max_polylines=args.max_polylines),
         networks=networks,
+        ego=getattr(args, "ego", "random"),
     )
     elapsed = time.perf_counter() - began
     total = sum(summary.count for summary in summaries.values())

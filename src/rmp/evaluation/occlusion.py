@@ -1,0 +1,167 @@
+"""Occlusion handling scored where the history is really missing: every observer view of a split, the
+hard subsets of the occluded agents, and constant velocity from the same information as the model.
+
+A split labelled from several observers (``rmp label-occlusion CACHE --observers V``) is V scored
+views of each window: the same scene, another agent's line of sight, so other agents are occluded.
+``evaluate_occlusion_views`` runs a checkpoint under the occlusion mask of each view, on the windows
+where that view hides one of the agents the model is scored on, and scores these agent sets:
+
+================  ====================================================================================
+subset            the scored agents with a future and at least one shown history cell that ...
+================  ====================================================================================
+occluded          are occluded (ray-traced, from the view's observer) at one or more history steps
+current_occluded  are occluded at the current step (the last history step)
+hidden_5          are occluded somewhere and have at least 5 history cells hidden by the mask
+few_shown         are occluded somewhere and have at most 2 shown history cells
+================  ====================================================================================
+
+(an agent with no shown cell does not exist for the model, ``rmp.masking``). The references, K = 1:
+
+* ``shown_cells`` -- constant velocity from the shown cells only, the model's information: the last
+  shown position moved on by the displacement per step between the last two shown cells (standing
+  still with one shown cell); ``rmp.masking.anchor_positions``, the same rule as the anchors.
+* ``stored_velocity`` -- the simulator's (or dataset's) velocity stored at the last shown cell, which
+  the model never reads (it sees displacements between shown cells only): an upper reference.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rmp.baselines import constant_velocity
+from rmp.masking import anchor_positions
+from rmp.metrics import build_metrics
+from rmp.models.registry import is_joint
+from rmp.occlusion.geometry import OCCLUDED
+
+SUBSETS = ("occluded", "current_occluded", "hidden_5", "few_shown")
+REFERENCES = ("shown_cells", "stored_velocity")
+CONVENTIONS = ("argoverse", "nuscenes")
+HIDDEN_STEPS = 5  # hidden_5: at least this many hidden history cells
+FEW_SHOWN = 2  # few_shown: at most this many shown history cells
+
+
+def subset_masks(out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The agent sets of ``SUBSETS`` ([B, N'] bool each) from a module's ``predict_step`` output under
+    the occlusion mask (it needs ``occluded_in_history``, ``history_shown``, ``history_hidden`` and
+    ``occluded_now``, which the module adds when the batch has visibility labels)."""
+    for key in ("occluded_in_history", "history_shown", "history_hidden", "occluded_now"):
+        if key not in out:
+            raise ValueError(f"the predictions have no {key!r}: evaluate under the occlusion task with labelled data")
+    base = out["agents"] & out["has_future"] & (out["history_shown"] >= 1)
+    occluded = base & out["occluded_in_history"]
+    return {
+        "occluded": occluded,
+        "current_occluded": base & out["occluded_now"],
+        "hidden_5": occluded & (out["history_hidden"] >= HIDDEN_STEPS),
+        "few_shown": occluded & (out["history_shown"] <= FEW_SHOWN),
+    }
+
+
+def shown_cell_velocity(masked: dict[str, torch.Tensor], future_steps: int) -> torch.Tensor:
+    """Constant velocity from the shown cells of a masked batch (``Masker`` output): [B, 1, N, Tf, 2]
+    in its scene frame. A function of the shown cells only."""
+    h = int(masked["history_steps"][0])
+    steps = torch.arange(h, h + future_steps, device=masked["shown"].device)
+    anchor, _, _ = anchor_positions(masked["input_states"][..., :2], masked["shown"], steps)
+    return anchor[:, None]
+
+
+def stored_velocity(masked: dict[str, torch.Tensor], future_steps: int, time_step: float) -> torch.Tensor:
+    """Constant velocity from the velocity stored at each agent's last shown history cell (not an
+    input of the model): [B, 1, N, Tf, 2] in the masked batch's scene frame."""
+    return constant_velocity({**masked, "agent_valid": masked["shown"]}, future_steps, time_step)
+
+
+def windows_with_occlusion(dataset, batch_size: int = 256) -> list[int]:
+    """Indices of the windows in which the dataset's labels (one view) occlude a scored agent at a
+    history step: the only windows whose predictions the occlusion subsets read."""
+    h = dataset.history_steps
+    keep: list[int] = []
+    for start in range(0, len(dataset), batch_size):
+        indices = list(range(start, min(start + batch_size, len(dataset))))
+        batch = dataset.__getitems__(indices)
+        hidden = (batch["visibility"][:, :, :h] == OCCLUDED).any(dim=-1) & batch["scored"]
+        keep += [indices[i] for i in torch.nonzero(hidden.any(dim=1)).flatten().tolist()]
+    return keep
+
+
+def _collections(k: int, joint: bool, miss: float) -> dict[str, Any]:
+    return {convention: build_metrics(k, convention, joint, miss) for convention in CONVENTIONS}
+
+
+def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, split: str = "test", batch_size: int = 64,
+                             observers: int | None = None, references: bool = True) -> dict[str, Any]:
+    """A task checkpoint under the occlusion mask of every observer view of ``DATA_ROOT/SPLIT``.
+
+    Returns ``{"subsets": {SUBSET: {CONVENTION: metrics}}, "constant_velocity": {REFERENCE: {SUBSET:
+    {CONVENTION: metrics}}}, "views": V, "windows": [windows scored per view], "scenarios": N}``, each
+    metrics dict with ``num_agents``. ``observers``: the first so many views (default: every view
+    the labels have). ``references=False`` leaves the constant-velocity figures out."""
+    from rmp.data.loader import ScenarioDataset, make_loader
+    from rmp.training.checkpoints import load_module
+
+    module = load_module(checkpoint, {"mask": {"task": "occlusion"}})
+    if module.config["stage"] == "pretrain":
+        raise ValueError(f"{checkpoint}: a pretraining checkpoint; evaluate a finetune or scratch run")
+    module.eval()
+    config = module.config
+    path = Path(data_root) / split
+    first = ScenarioDataset(path, config["data"]["max_agents"], config["data"]["max_polylines"])
+    views = int(first.cache.observers)
+    if views < 1:
+        raise ValueError(f"{path}: no occlusion labels; run `rmp label-occlusion {path} --observers V` first")
+    if observers is not None:
+        if not 1 <= observers <= views:
+            raise ValueError(f"{path}: observers={observers}, but its labels hold {views} views")
+        views = observers
+    k, joint = int(config["model"]["num_modes"]), is_joint(config["model"]["name"])
+    miss, future, time_step = float(config["eval"]["miss_threshold"]), first.future_steps, first.time_step
+    model_metrics = {name: _collections(k, joint, miss) for name in SUBSETS}
+    reference_metrics = {ref: {name: _collections(1, joint, miss) for name in SUBSETS} for ref in REFERENCES}
+    counts = {name: 0 for name in SUBSETS}
+    windows = []
+    with torch.no_grad():
+        for view in range(views):
+            dataset = ScenarioDataset(path, config["data"]["max_agents"], config["data"]["max_polylines"], observer=view)
+            chosen = windows_with_occlusion(dataset)
+            windows.append(len(chosen))
+            if not chosen:
+                continue
+            subset = torch.utils.data.Subset(dataset, chosen)
+            for index, batch in enumerate(make_loader(subset, batch_size, shuffle=False)):
+                out = module.predict_step(batch, index)
+                masks = subset_masks(out)
+                predictions = {}
+                if references:
+                    masked = module.masker(batch, epoch=0)  # the same (fixed) evaluation mask as predict_step
+                    rows = out["truth"].shape[1]
+                    predictions = {"shown_cells": shown_cell_velocity(masked, future)[:, :, :rows],
+                                   "stored_velocity": stored_velocity(masked, future, time_step)[:, :, :rows]}
+                for name, selection in masks.items():
+                    counts[name] += int(selection.sum())
+                    for convention in CONVENTIONS:
+                        model_metrics[name][convention].update(out["prediction"], out["probabilities"], out["truth"], out["valid"],
+                                                               selection)
+                        for ref, prediction in predictions.items():
+                            reference_metrics[ref][name][convention].update(prediction, None, out["truth"], out["valid"], selection)
+
+    def values(collection, name: str) -> dict[str, float]:
+        if counts[name] == 0:
+            return {"num_agents": 0}
+        result = {key: float(value) for key, value in collection.compute().items()}
+        result["num_agents"] = counts[name]
+        return result
+
+    result: dict[str, Any] = {
+        "subsets": {name: {c: values(model_metrics[name][c], name) for c in CONVENTIONS} for name in SUBSETS},
+        "views": views, "windows": windows, "scenarios": len(first),
+        "definitions": {"hidden_steps": HIDDEN_STEPS, "few_shown": FEW_SHOWN},
+    }
+    if references:
+        result["constant_velocity"] = {ref: {name: {c: values(reference_metrics[ref][name][c], name) for c in CONVENTIONS}
+                                             for name in SUBSETS} for ref in REFERENCES}
+    return result
