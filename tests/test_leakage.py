@@ -173,7 +173,8 @@ HIDDEN_KEYS = dict(TINY["autobot"], num_encoder_blocks=2, hidden_keys=True)
 OPTIONS = {"hidden_keys": HIDDEN_KEYS, "agent_frame_outputs": dict(TINY["autobot"], agent_frame_outputs=True),
            "agent_frame_inputs": dict(TINY["autobot"], agent_frame_inputs=True),
            "score_head": dict(TINY["autobot"], score_head=True),
-           "unanchored": dict(TINY["autobot"], anchor=False)}
+           "unanchored": dict(TINY["autobot"], anchor=False),
+           "plan_queries": dict(TINY["autobot"], plan_queries=True)}
 
 
 @pytest.mark.parametrize("option", sorted(OPTIONS))

@@ -409,6 +409,41 @@ def motion_metrics(
     return metrics
 
 
+# ----------------------------------------------------------------------------- the RMP paper's conditional figures
+
+
+def paper_displacement(
+    prediction: torch.Tensor, target: torch.Tensor, future_valid: torch.Tensor, history_valid: torch.Tensor,
+    given: torch.Tensor, selection: torch.Tensor,
+) -> dict[str, float]:
+    """minADE / minFDE as the RMP authors' conditional stage computes them, for reading our numbers
+    beside the paper's (``--convention rmp_paper``); not a benchmark's definition.
+
+    There the error is averaged over every step of every agent, the history and the given ego
+    included. Here the cells a model is given count as reproduced exactly: an agent's ADE of mode k
+    is its summed future error over *all* its valid steps, history ones included (``history_valid``
+    [B, N] counts them), and an agent whose future is ``given`` [B, N] (the ego under conditional
+    prediction) scores 0; minADE is the minimum over modes per agent, minFDE the endpoint error of
+    the best mode by endpoint. ``prediction`` [B, K, N, Tf, 2], ``target`` [B, N, Tf, 2],
+    ``future_valid`` [B, N, Tf], ``selection`` [B, N] (the agents scored, the given ones included).
+    Returns ``min_ade``, ``min_fde`` (metres) and ``num_agents``."""
+    future_valid = future_valid.bool()
+    distance = torch.linalg.vector_norm(prediction.float() - target[:, None].float(), dim=-1)  # [B, K, N, Tf]
+    distance = distance.masked_fill(~future_valid[:, None], 0.0)
+    future_count = future_valid.sum(-1)  # [B, N]
+    steps = (future_count + history_valid).clamp(min=1)  # [B, N]
+    ade = distance.sum(-1) / steps[:, None]  # [B, K, N]
+    _, fde, _, _ = displacement_errors(prediction, target, future_valid)  # [B, K, N]
+    given = given.bool()
+    min_ade = ade.amin(dim=1).masked_fill(given, 0.0)  # [B, N]
+    min_fde = fde.amin(dim=1).masked_fill(given, 0.0)
+    chosen = selection.bool() & (future_count > 0)
+    count = int(chosen.sum())
+    if count == 0:
+        return {"min_ade": float("nan"), "min_fde": float("nan"), "num_agents": 0}
+    return {"min_ade": float(min_ade[chosen].mean()), "min_fde": float(min_fde[chosen].mean()), "num_agents": count}
+
+
 # ----------------------------------------------------------------------------- nuScenes keyframes
 
 KEYFRAME_SECONDS = 0.5  # nuScenes annotates keyframes at 2 Hz

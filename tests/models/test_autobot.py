@@ -331,6 +331,39 @@ def test_unanchored_head_predicts_zeros_before_training_and_learns_positions(nam
         create_model(name, **TINY, anchor=False, agent_frame_outputs=True)
 
 
+def test_plan_queries_give_each_step_the_egos_given_cell() -> None:
+    """model.plan_queries: each decoded step's query carries the ego's given cell at that step relative
+    to the agent's anchor, zero where the ego's cell is hidden; untrained, the option changes nothing."""
+    from rmp.masking import anchor_positions, conditional_mask
+
+    torch.manual_seed(0)
+    history, future = 5, 6
+    batch = make_batch(2, 4, history, future, seed=0)
+    batch["agent_valid"][:] = True
+    batch["ego_index"] = torch.tensor([1, 2])
+    shown = conditional_mask(torch.full((2,), history), batch["ego_index"], 4, history + future)
+    batch["shown"], batch["input_states"] = apply_mask(batch["agent_states"], batch["agent_valid"], shown)
+    steps = torch.arange(history, history + future)
+    plain = create_model("autobot_joint", **TINY).eval()
+    planned = create_model("autobot_joint", **TINY, plan_queries=True).eval()
+    planned.load_state_dict(plain.state_dict(), strict=False)
+    with torch.no_grad():
+        torch.testing.assert_close(planned(batch, steps=steps)["loc"], plain(batch, steps=steps)["loc"])
+    positions = batch["input_states"][..., :2]
+    anchor, _, _ = anchor_positions(positions, batch["shown"], steps)
+    features = planned.plan_features(batch, positions, batch["shown"], steps, anchor)  # [B, N, T', 3]
+    # sample 1, agent 0, the 4th future step: the ego (row 2) there, relative to agent 0's anchor, in 10 m units
+    expected = (positions[1, 2, history + 3] - anchor[1, 0, 3]) / 10.0
+    torch.testing.assert_close(features[1, 0, 3, :2], expected)
+    assert bool((features[..., 2] == 1).all())
+    # under motion prediction the ego's future is hidden: no plan, every feature zero
+    motion = motion_mask(torch.full((2,), history), 4, history + future)
+    batch["shown"], batch["input_states"] = apply_mask(batch["agent_states"], batch["agent_valid"], motion)
+    positions = batch["input_states"][..., :2]
+    anchor, _, _ = anchor_positions(positions, batch["shown"], steps)
+    assert not planned.plan_features(batch, positions, batch["shown"], steps, anchor).any()
+
+
 def test_rotate_gaussian_is_the_covariance_turned() -> None:
     from rmp.models.autobot import rotate_gaussian
 

@@ -55,7 +55,8 @@ def evaluate_checkpoint(
     overrides: dict[str, Any] = {}
     if task:
         overrides.setdefault("mask", {})["task"] = task
-    if convention:
+    paper = convention == "rmp_paper"  # scored after the checkpoint's own metrics are built
+    if convention and not paper:
         overrides.setdefault("eval", {})["convention"] = convention
     if agents:
         overrides.setdefault("eval", {})["agents"] = agents
@@ -81,7 +82,8 @@ def evaluate_checkpoint(
         predictions.update(out)
     time_step = float(module.hparams["time_step"])
     results: dict[str, Any] = {
-        "checkpoint": str(checkpoint), "split": split, "task": config["mask"]["task"], "convention": config["eval"]["convention"],
+        "checkpoint": str(checkpoint), "split": split, "task": config["mask"]["task"],
+        "convention": "rmp_paper" if paper else config["eval"]["convention"],
         "agents": config["eval"]["agents"] if scene_modes else scored_agents(config), "scenarios": len(dataset),
         "model": config["model"]["name"], "precision": precision, "device": str(device),
     }
@@ -90,8 +92,18 @@ def evaluate_checkpoint(
         results["metrics_per_agent"] = score_predictions(out, out["agents"], config, config["eval"]["convention"],
                                                          time_step=time_step)
         out = scene_level(out, int(config["seed"]))
+    if paper:
+        # every agent with a future, the given ego included, every step counted (rmp.metrics.paper_displacement)
+        results["metrics"] = score_predictions(out, out["has_future"], config, "rmp_paper")
+        results["note"] = PAPER_NOTE
+        return results
     results.update(metric_sets(out, config, time_step, joint=scene_modes or None))
     return results
+
+
+PAPER_NOTE = ("rmp_paper: the RMP authors' figures, minADE / minFDE over every step of every agent with the given cells "
+              "(the shown history, the ego's given future) counted as exact; not a benchmark's definition, for reading "
+              "beside the paper only (docs/metrics.md)")
 
 
 REPORTS = Path("reports")
@@ -117,9 +129,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
     parser.add_argument("--task", choices=["motion", "conditional", "occlusion"], default=None,
                         help="evaluation mask (default: the task the model was trained for)")
-    parser.add_argument("--convention", choices=["argoverse", "nuscenes", "nuscenes_keyframes"], default=None,
+    parser.add_argument("--convention", choices=["argoverse", "nuscenes", "nuscenes_keyframes", "rmp_paper"], default=None,
                         help="metric rules (default: the checkpoint's eval.convention); nuscenes_keyframes: the nuScenes "
-                             "challenge's 12 keyframes at 2 Hz only (k = 5, 10; MR at 2 m)")
+                             "challenge's 12 keyframes at 2 Hz only (k = 5, 10; MR at 2 m); rmp_paper: minADE / minFDE over "
+                             "every step of every agent, the given ego included, as the RMP paper's conditional table")
     parser.add_argument("--agents", choices=["focal", "scored", "all"], default=None,
                         help="agents scored: the focal agent, the dataset's scored agents, or every valid agent "
                              "(default: the checkpoint's eval.agents)")

@@ -20,6 +20,12 @@ def score_predictions(
     model's kind) adds the scene-level metrics, for scene-level probabilities [B, K]. ``time_step``
     (s): the grid's, needed by the ``nuscenes_keyframes`` convention."""
     chosen = selection & out["has_future"]
+    if convention == "rmp_paper":  # every step of every selected agent, given cells exact (rmp.metrics)
+        from rmp.metrics import paper_displacement
+
+        values = paper_displacement(out["prediction"], out["truth"], out["valid"], out["history_valid"], out["given"], chosen)
+        values["num_scenarios"] = int(chosen.any(dim=1).sum())
+        return values
     if convention == "nuscenes_keyframes":  # an agent counts where a keyframe of its future is valid
         from rmp.metrics import keyframe_steps
 

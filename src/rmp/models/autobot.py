@@ -372,10 +372,17 @@ class AutoBotDecoder(nn.Module):
         probability_queries: str = "seeds",
         score_head: bool = False,
         anchor: bool = True,
+        plan_queries: bool = False,
     ):
         super().__init__()
         self.step_scale = step_scale
         self.anchor = anchor
+        # the ego's shown cell at each decoded step, relative to the decoded agent's anchor there (the
+        # given plan under conditional prediction); the last layer starts at zero: no change untrained
+        self.plan_embedding = MLP(3, (hidden_dim,), hidden_dim) if plan_queries else None
+        if self.plan_embedding is not None:
+            nn.init.zeros_(self.plan_embedding[-1].weight)
+            nn.init.zeros_(self.plan_embedding[-1].bias)
         if probability_queries not in ("seeds", "decoder"):
             raise ValueError(f"probability_queries must be 'seeds' or 'decoder', got {probability_queries!r}")
         self.probability_queries = probability_queries
@@ -439,6 +446,7 @@ class AutoBotDecoder(nn.Module):
         ahead: torch.Tensor,
         per_agent_modes: bool = False,
         heading: torch.Tensor | None = None,
+        plan: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         batch, agents, context_steps, dim = context.shape
         modes = self.num_modes
@@ -450,6 +458,10 @@ class AutoBotDecoder(nn.Module):
         seeds = self.type_embedding.weight[:, None, None] + queries[None]  # [types + 1, K, T', D]
         first = self.blocks[0].temporal(seeds.reshape(-1, num_steps, dim), causal=self.blocks[0].causal).view_as(seeds)
         x = first[_type_index(agent_type, self.num_agent_types)]  # [B, N, K, T', D]
+        if self.plan_embedding is not None:
+            if plan is None:
+                raise ValueError("plan_queries needs the plan features of the decoded steps (AutoBot.plan_features)")
+            x = x + self.plan_embedding(plan)[:, :, None]  # [B, N, 1, T', D]: every mode reads the plan
         context = context.reshape(batch * agents, context_steps, dim)  # [B * N, T_c, D]
         context_mask = context_mask.reshape(batch * agents, context_steps)  # [B * N, T_c]
         for index, block in enumerate(self.blocks):
@@ -538,6 +550,13 @@ class AutoBot(nn.Module):
     from the shown cells); ``anchor=False`` is the published AutoBots head, scene-frame positions
     directly (``AutoBotDecoder``), the setting in which the RMP paper measured occlusion handling.
 
+    ``plan_queries`` (off by default): a direct route from the ego's plan to the others: the decoder
+    query of every agent at step t also carries the ego's shown cell at t, relative to that agent's
+    anchor (``plan_features``), so under conditional prediction an agent at step t reads the ego's
+    given position at t, not only through the ego's encoded history. Zero where the ego's cell is
+    hidden (under motion prediction: a constant input); its last layer starts at zero, so an
+    untrained model with the option predicts what it does without.
+
     ``score_head`` (off by default; ``ModeScorer``): mode probabilities from a head trained on the
     mode that ends nearest the truth, on detached features.
 
@@ -581,8 +600,11 @@ class AutoBot(nn.Module):
         agent_frame_inputs: bool = False,
         score_head: bool = False,
         anchor: bool = True,
+        plan_queries: bool = False,
     ):
         super().__init__()
+        self.plan_queries = plan_queries
+        self.position_scale = position_scale
         if agent_frame_outputs and not anchor:
             raise ValueError("agent_frame_outputs turns offsets from an anchor into the scene frame; it needs anchor=True")
         self.joint = joint
@@ -600,6 +622,7 @@ class AutoBot(nn.Module):
             hidden_dim, num_decoder_blocks, num_heads, feedforward_dim, dropout, num_modes, num_agent_types,
             max_steps, joint, position_scale, min_scale, max_correlation, map_in_every_block, decoder_seeds,
             seed_steps, causal_decoder, probability_attends_map, step_scale, probability_queries, score_head, anchor,
+            plan_queries,
         )  # fmt: skip
 
     def forward(
@@ -627,6 +650,7 @@ class AutoBot(nn.Module):
         anchor, _, ahead = anchor_positions(positions, shown, steps, displacement)  # [B, N, T', 2], [B, N], [B, N, T']
         # agent_frame_outputs: each decoded cell's offset in the frame of its anchor's shown cell
         heading = anchor_headings(input_states[..., HEADING], shown, steps) if self.agent_frame_outputs else None  # [B, N, T']
+        plan = self.plan_features(batch, positions, shown, steps, anchor) if self.plan_queries else None  # [B, N, T', 3]
         if encoded is None:
             encoded = self.encoded_steps(shown)  # [T_c] or None (all)
         if encoded is not None:
@@ -647,6 +671,7 @@ class AutoBot(nn.Module):
                 gather_rows(value, rows) for value in (context, shown, agent_type, agent_mask, anchor, ahead)
             )  # [B, R, ...]
             heading = None if heading is None else gather_rows(heading, rows)
+            plan = None if plan is None else gather_rows(plan, rows)
             decoded = slice(None)
             scene, scene_mask = context.reshape(-1, context_steps, dim), shown.reshape(-1, context_steps)  # [B * R, T_c, D]
         elif agents == "all":  # every row decoded as its own ego, each with its own modes
@@ -658,10 +683,25 @@ class AutoBot(nn.Module):
         output = self.decoder(
             context[:, decoded], shown[:, decoded], agent_type[:, decoded], agent_mask[:, decoded],
             map_features, map_mask, scene, scene_mask, steps, anchor[:, decoded], ahead[:, decoded], per_agent,
-            None if heading is None else heading[:, decoded],
+            None if heading is None else heading[:, decoded], None if plan is None else plan[:, decoded],
         )  # fmt: skip
         output["steps"] = steps
         return output
+
+    def plan_features(self, batch: Mapping[str, torch.Tensor], positions: torch.Tensor, shown: torch.Tensor, steps: torch.Tensor,
+                      anchor: torch.Tensor) -> torch.Tensor:
+        """[B, N, T', 3] for ``plan_queries``: at each decoded step, the ego's shown position there
+        relative to each agent's anchor (in units of ``position_scale``) and whether it is shown; zero
+        where the ego's cell is hidden (every future cell under motion prediction, none of its future
+        under conditional prediction). A function of the shown cells only."""
+        if "ego_index" not in batch:
+            raise KeyError("plan_queries needs batch['ego_index'] (the ego's row)")
+        rows = torch.arange(positions.shape[0], device=positions.device)
+        ego = batch["ego_index"].to(positions.device)
+        ego_at = positions[rows, ego][:, steps]  # [B, T', 2]
+        ego_shown = shown[rows, ego][:, steps].to(positions.dtype)  # [B, T']
+        relative = (ego_at[:, None] - anchor) / self.position_scale * ego_shown[:, None, :, None]  # [B, N, T', 2]
+        return torch.cat([relative, ego_shown[:, None, :, None].expand(*relative.shape[:-1], 1)], dim=-1)
 
     def encoded_steps(self, shown: torch.Tensor) -> torch.Tensor | None:
         """The steps the encoder runs on, [T_c] int64, given ``shown`` [B, N, T] (already ``& agent_mask``).

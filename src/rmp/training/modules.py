@@ -317,6 +317,11 @@ class TaskModule(_Stage):
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         self._evaluate(batch, self.test_metrics, "test")
 
+    def _given_rows(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[B, N] rows with a shown future cell: the ego under conditional prediction, nobody else."""
+        h = self.history_steps
+        return (batch["shown"][:, :, h:] & batch["agent_valid"][:, :, h:]).any(dim=-1)
+
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         batch = self._masked(batch, train=False)
         output = self(batch)
@@ -334,6 +339,10 @@ class TaskModule(_Stage):
             "has_future": valid.any(dim=-1) & batch["agent_mask"][:, rows] & batch["task_sample"][:, None],
             "frame": batch["frame"],
             "index": batch["index"],
+            # for the RMP paper's figures (``rmp.metrics.paper_displacement``): each row's valid history
+            # cells, and the rows whose future the task gives (the ego under conditional prediction)
+            "history_valid": batch["agent_valid"][:, rows, : self.history_steps].sum(dim=-1),
+            "given": self._given_rows(batch)[:, rows],
         }
         if "visibility" in batch:
             history = batch["visibility"][:, rows, : self.history_steps]
