@@ -118,3 +118,22 @@ def test_hard_occlusion_study_scores_every_subset_over_several_observers(synthet
     assert len({r["subsets"]["hidden_5"]["argoverse"]["num_agents"] for r in results.values()}) == 1
     report = (tmp_path / "report" / "occlusion_hard.md").read_text()
     assert "Subset `hidden_5`" in report and "from their shown cells" in report and "unanchored head" in report
+
+
+def test_interacting_ego_study_scores_both_tasks_on_the_same_subsets(synthetic_root, tmp_path):
+    from rmp.evaluation.conditional import SUBSETS
+
+    results = _quick("conditional_ego", synthetic_root, tmp_path, "*-scratch-seed0")
+    assert sorted(results) == ["autobot_joint-conditional-scratch-seed0", "autobot_joint-motion-scratch-seed0"]
+    for result in results.values():
+        assert result["evaluation"]["scored"] == "conditional_subsets"
+        assert result["config"]["scratch"]["model"]["plan_queries"] is True
+        assert set(result["subsets"]) == set(SUBSETS) and result["metrics"] == result["subsets"]["all"]
+        assert result["paper"]["rmp_paper"]["num_agents"] > result["metrics"]["argoverse"]["num_agents"]
+    tasks = {r["evaluation"]["task"] for r in results.values()}
+    assert tasks == {"conditional", "motion"}
+    # the same agents for both tasks in every subset: they are a function of the data only
+    for subset in SUBSETS:
+        assert len({r["subsets"][subset]["nuscenes"]["num_agents"] for r in results.values()}) == 1
+    report = (tmp_path / "report" / "conditional_ego.md").read_text()
+    assert "Subset `influenced`" in report and "The RMP paper's convention" in report

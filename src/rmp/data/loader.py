@@ -21,6 +21,11 @@ history_steps      [B] int64               T = history_steps + future_steps
 visibility         [B, N, T] int8          only when the cache has occlusion labels (``observer``'s view)
 occlusion_ego      [B] int64               whose view the labels take (may be >= N: cut off; -1: a view
                                            without observer, its labels all UNKNOWN)
+follows_ego        [B, N] bool             only when the cache has it (SUMO ``--ego interacting``): the
+                                           agent follows the ego in lane at the last history step; False
+                                           for padding. For scoring only: never a model input
+ego_rule           [B] int64               only when the cache has it (the same caches): what chose the
+                                           ego, an index into ``rmp.data.sumo.EGO_RULES``. For scoring only
 =================  ======================  ==================================================
 
 Rows are ordered in the cache already (focal, ego, then nearest to the focal at its last observed
@@ -119,6 +124,10 @@ class ScenarioDataset(Dataset):
                     gathered["visibility"] = arrays["visibility"][local, :n]
                 if "occlusion_ego" in arrays:
                     gathered["occlusion_ego"] = arrays["occlusion_ego"][local]
+            if "follows_ego" in arrays:
+                gathered["follows_ego"] = arrays["follows_ego"][local, :n]
+            if "ego_rule" in arrays:
+                gathered["ego_rule"] = arrays["ego_rule"][local]
             self._require_finite(int(shard), local, gathered)
             for key, value in gathered.items():
                 parts.setdefault(key, []).append(value)
@@ -177,6 +186,10 @@ class ScenarioDataset(Dataset):
             batch["visibility"] = torch.from_numpy(pad(data["visibility"], pad_n, -1).astype(np.int8))
         if "occlusion_ego" in data:
             batch["occlusion_ego"] = torch.from_numpy(data["occlusion_ego"].astype(np.int64))
+        if "follows_ego" in data:
+            batch["follows_ego"] = torch.from_numpy(pad(data["follows_ego"], pad_n, False).astype(bool))
+        if "ego_rule" in data:
+            batch["ego_rule"] = torch.from_numpy(data["ego_rule"].astype(np.int64))
         # an ego cut off by max_agents (only if max_agents == 1) falls back to the focal row
         batch["ego_index"] = torch.where(batch["ego_index"] < self.max_agents, batch["ego_index"], 0)
         return batch

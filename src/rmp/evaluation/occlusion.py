@@ -33,13 +33,12 @@ import torch
 
 from rmp.baselines import constant_velocity
 from rmp.masking import anchor_positions
-from rmp.metrics import build_metrics
+from rmp.evaluation.subsets import SubsetScores
 from rmp.models.registry import is_joint
 from rmp.occlusion.geometry import OCCLUDED
 
 SUBSETS = ("occluded", "current_occluded", "hidden_5", "few_shown")
 REFERENCES = ("shown_cells", "stored_velocity")
-CONVENTIONS = ("argoverse", "nuscenes")
 HIDDEN_STEPS = 5  # hidden_5: at least this many hidden history cells
 FEW_SHOWN = 2  # few_shown: at most this many shown history cells
 
@@ -89,10 +88,6 @@ def windows_with_occlusion(dataset, batch_size: int = 256) -> list[int]:
     return keep
 
 
-def _collections(k: int, joint: bool, miss: float) -> dict[str, Any]:
-    return {convention: build_metrics(k, convention, joint, miss) for convention in CONVENTIONS}
-
-
 def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, split: str = "test", batch_size: int = 64,
                              observers: int | None = None, references: bool = True) -> dict[str, Any]:
     """A task checkpoint under the occlusion mask of every observer view of ``DATA_ROOT/SPLIT``.
@@ -119,10 +114,8 @@ def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, spli
             raise ValueError(f"{path}: observers={observers}, but its labels hold {views} views")
         views = observers
     k, joint = int(config["model"]["num_modes"]), is_joint(config["model"]["name"])
-    miss, future, time_step = float(config["eval"]["miss_threshold"]), first.future_steps, first.time_step
-    model_metrics = {name: _collections(k, joint, miss) for name in SUBSETS}
-    reference_metrics = {ref: {name: _collections(1, joint, miss) for name in SUBSETS} for ref in REFERENCES}
-    counts = {name: 0 for name in SUBSETS}
+    future, time_step = first.future_steps, first.time_step
+    scores = SubsetScores(SUBSETS, k, joint, float(config["eval"]["miss_threshold"]), REFERENCES if references else ())
     windows = []
     with torch.no_grad():
         for view in range(views):
@@ -131,30 +124,21 @@ def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, spli
             windows.append(len(chosen))
             if not chosen:
                 continue
-            subset = torch.utils.data.Subset(dataset, chosen)
-            for index, batch in enumerate(make_loader(subset, batch_size, shuffle=False)):
+            for index, batch in enumerate(make_loader(torch.utils.data.Subset(dataset, chosen), batch_size, shuffle=False)):
                 out = module.predict_step(batch, index)
-                masks = subset_masks(out)
                 predictions = {}
                 if references:
                     masked = module.masker(batch, epoch=0)  # the same (fixed) evaluation mask as predict_step
                     rows = out["truth"].shape[1]
                     predictions = {"shown_cells": shown_cell_velocity(masked, future)[:, :, :rows],
                                    "stored_velocity": stored_velocity(masked, future, time_step)[:, :, :rows]}
-                for name, selection in masks.items():
-                    counts[name] += int(selection.sum())
-                    for convention in CONVENTIONS:
-                        model_metrics[name][convention].update(out["prediction"], out["probabilities"], out["truth"], out["valid"],
-                                                               selection)
-                        for ref, prediction in predictions.items():
-                            reference_metrics[ref][name][convention].update(prediction, None, out["truth"], out["valid"], selection)
-
-    def values(collection, name: str) -> dict[str, float]:
-        if counts[name] == 0:
-            return {"num_agents": 0}
-        result = {key: float(value) for key, value in collection.compute().items()}
-        result["num_agents"] = counts[name]
-        return result
+                scores.update(out, subset_masks(out), predictions)
+    subsets, reference_figures = scores.compute()
+    result: dict[str, Any] = {"subsets": subsets, "views": views, "windows": windows, "scenarios": len(first),
+                              "definitions": {"hidden_steps": HIDDEN_STEPS, "few_shown": FEW_SHOWN}}
+    if references:
+        result["constant_velocity"] = reference_figures
+    return result
 
     result: dict[str, Any] = {
         "subsets": {name: {c: values(model_metrics[name][c], name) for c in CONVENTIONS} for name in SUBSETS},

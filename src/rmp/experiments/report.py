@@ -152,9 +152,12 @@ def relative_change(row: Row, reference: Row, key: str) -> tuple[float, str]:
 CV_LABELS = {
     "conditional": "constant velocity (K = 1), the same agents",
     "occluded": "constant velocity (K = 1), the same agents, from their last visible history cell (its stored velocity)",
-    "occluded_subsets": "constant velocity (K = 1), the same agents, from their shown cells (the model's information)",
-    "occluded_subsets_stored": "constant velocity (K = 1), the same agents, the stored velocity of the last shown cell "
-                               "(privileged: not a model input)",
+    "shown_cells": "constant velocity (K = 1), the same agents, from their shown cells (the model's information)",
+    "paper_conditional": "constant velocity (K = 1) from the shown cells, the ego's given future counted as exact (as the "
+                         "conditional rows)",
+    "paper_motion": "constant velocity (K = 1) from the shown cells, the ego predicted too (as the motion rows)",
+    "stored_velocity": "constant velocity (K = 1), the same agents, the stored velocity of the last shown cell "
+                       "(privileged: not a model input)",
 }
 
 
@@ -273,6 +276,10 @@ def _tables(study: Study, rows: list[Row], results: list[dict[str, Any]], metric
 
 
 SUBSET_TITLES = {
+    "all": "every agent but the ego",
+    "followers": "in-lane followers of the ego within 30 m",
+    "near_path": "agents whose true future passes within 10 m of the ego's",
+    "influenced": "agents the ego influences (followers or near its path)",
     "occluded": "all occluded agents",
     "current_occluded": "agents occluded at the current step",
     "hidden_5": "agents with at least 5 hidden history steps",
@@ -285,9 +292,19 @@ def subset_view(result: dict[str, Any], name: str) -> dict[str, Any]:
     velocity (from the shown cells, and the stored velocity) as the references."""
     references = result.get("subsets_constant_velocity") or {}
     view = {**result, "metrics": result["subsets"][name]}
-    view["constant_velocity"] = {"agents": "occluded_subsets", **references.get("shown_cells", {}).get(name, {})}
-    view["constant_velocity_stored"] = {"agents": "occluded_subsets_stored", **references.get("stored_velocity", {}).get(name, {})}
+    view["constant_velocity"] = {"agents": "shown_cells", **references.get("shown_cells", {}).get(name, {})}
+    if "stored_velocity" in references:
+        view["constant_velocity_stored"] = {"agents": "stored_velocity", **references["stored_velocity"].get(name, {})}
+    else:
+        view.pop("constant_velocity_stored", None)
     return view
+
+
+def paper_view(result: dict[str, Any]) -> dict[str, Any]:
+    """A result read in the RMP paper's convention (``paper``), constant velocity beside it."""
+    task = result["evaluation"]["task"]
+    return {**result, "metrics": result["paper"],
+            "constant_velocity": {"agents": f"paper_{task}", **result.get("paper_constant_velocity", {})}}
 
 
 def _subset_sections(study: Study, results: list[dict[str, Any]], metrics: list[str], k: int, planned: dict[str, int]) -> list[str]:
@@ -304,6 +321,13 @@ def _subset_sections(study: Study, results: list[dict[str, Any]], metrics: list[
         rows = build_rows(views, study)
         lines += _tables(study, rows, views, metrics, k, planned, f"Subset `{name}`: {SUBSET_TITLES.get(name, name)} ({count:,} agents)",
                          f", `{name}`")
+    with_paper = [r for r in with_subsets if r.get("paper")]
+    if with_paper:
+        views = [paper_view(r) for r in with_paper]
+        count = views[0]["metrics"]["rmp_paper"].get("num_agents", 0)
+        lines += _tables(study, build_rows(views, study), views, ["rmp_paper/min_ade", "rmp_paper/min_fde"], k, planned,
+                         f"The RMP paper's convention: every step of every agent, the given ego included ({count:,} agents; "
+                         "given cells count as exact; for reading beside the paper, docs/metrics.md)", ", `rmp_paper`")
     return lines
 
 
@@ -350,6 +374,8 @@ def _scored_text(evaluation: dict[str, Any]) -> str:
         "conditional": "every agent with a future except the ego, in samples whose ego is not the focal agent (the conditional set, "
                        "for the models trained without the ego's future too)",
         "occluded": "the agents occluded (ray-traced, from the ego) at one or more history steps",
+        "conditional_subsets": "every scored agent with a future except the ego, in samples whose ego is not the focal agent, each "
+                               "run under its own task mask (the subsets below)",
         "occluded_subsets": f"the scored agents occluded (ray-traced) at one or more history steps, with a shown history cell, "
                             f"over {evaluation.get('views', 1)} observer views of each window (the subsets below)",
     }.get(evaluation["scored"], f"{evaluation['agents']} (the model's own set)")

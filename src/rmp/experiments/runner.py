@@ -393,6 +393,8 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
     task = evaluation.task or run.task
     if evaluation.scored == "occluded_subsets":
         return _occlusion_subsets(checkpoint, data_root, evaluation.split)
+    if evaluation.scored == "conditional_subsets":
+        return _conditional_subsets(checkpoint, data_root, evaluation.split)
     selection = None
     if evaluation.scored != "model":
         selection = scored_selection(checkpoint, data_root, evaluation.split, evaluation.scored)
@@ -439,9 +441,27 @@ def _occlusion_subsets(checkpoint: str, data_root: Path, split: str) -> dict[str
             "evaluation": {"split": split, "task": "occlusion", "scored": "occluded_subsets", "agents": "occluded_subsets",
                            "scenarios": figures["scenarios"], "views": figures["views"], "windows_per_view": figures["windows"],
                            "definitions": figures["definitions"], "checkpoint": "last"},
-            "constant_velocity": {"agents": "occluded_subsets", **references["shown_cells"]["occluded"]},
-            "constant_velocity_stored": {"agents": "occluded_subsets_stored", **references["stored_velocity"]["occluded"]},
+            "constant_velocity": {"agents": "shown_cells", **references["shown_cells"]["occluded"]},
+            "constant_velocity_stored": {"agents": "stored_velocity", **references["stored_velocity"]["occluded"]},
             "subsets_constant_velocity": references}
+
+
+def _conditional_subsets(checkpoint: str, data_root: Path, split: str) -> dict[str, Any]:
+    """``evaluate.scored: conditional_subsets``: each run under its own task mask on the conditional set
+    and the agents the ego influences (``rmp.evaluation.conditional``); the headline metrics are the
+    whole set's, ``subsets`` holds every subset, ``paper`` the RMP paper's figures (every step of
+    every agent, the given ego included) of the model and of constant velocity."""
+    from rmp.evaluation.conditional import evaluate_conditional_subsets
+
+    figures = evaluate_conditional_subsets(checkpoint, data_root, split)
+    references = figures["constant_velocity"]
+    return {"metrics": figures["subsets"]["all"], "subsets": figures["subsets"],
+            "evaluation": {"split": split, "task": figures["task"], "scored": "conditional_subsets", "agents": "conditional_subsets",
+                           "scenarios": figures["scenarios"], "followers_known": figures["followers_known"],
+                           "definitions": figures["definitions"], "checkpoint": "last"},
+            "constant_velocity": {"agents": "shown_cells", **references["shown_cells"]["all"]},
+            "subsets_constant_velocity": references,
+            "paper": {"rmp_paper": figures["paper"]["model"]}, "paper_constant_velocity": {"rmp_paper": figures["paper"]["shown_cells"]}}
 
 
 def validation_curve(summary: dict[str, Any], offset_seconds: float = 0.0) -> dict[str, Any]:
@@ -625,7 +645,8 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
                                networks=[spec for spec in NETWORKS if spec.name == "grid"])
     for split in ("train", "val", study.evaluation.split):
         if not (root / split / "manifest.json").exists():
-            hint = " (simulate the SUMO benchmark with `rmp data sumo data/sumo`)" if root == Path("data/sumo") else ""
+            hint = {Path("data/sumo"): " (simulate the SUMO benchmark with `rmp data sumo data/sumo`)",
+                    Path("data/sumo-interacting"): " (simulate it with `rmp data sumo data/sumo-interacting --ego interacting`)"}.get(root, "")
             raise ValueError(f"{root / split}: no cache there{hint}; pass --data ROOT with train/val/test caches")
     views = VIEWS if study.evaluation.scored == "occluded_subsets" else 1
 

@@ -51,7 +51,8 @@ AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor"
 # whose ego is the focal agent left out, for every run), or the agents occluded at a history step
 # ``occluded_subsets``: the occluded agents of every observer view of the split, and the hard subsets
 # of them (``rmp.evaluation.occlusion``)
-SCORED = ("model", "conditional", "occluded", "occluded_subsets")
+# ``conditional_subsets``: the conditional set and the agents the ego influences (``rmp.evaluation.conditional``)
+SCORED = ("model", "conditional", "occluded", "occluded_subsets", "conditional_subsets")
 UNITS = ("steps", "minutes")
 MODEL_LABELS = {"autobot_ego": "AutoBot-Ego", "autobot_joint": "AutoBot-Joint", "hivt64": "HiVT-64", "hivt128": "HiVT-128"}
 INIT_LABELS = {"rmp": "RMP + fine-tune", "scratch": "scratch (equal total budget)", "scratch_time": "scratch (equal wall-clock)",

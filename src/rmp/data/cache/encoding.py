@@ -2,7 +2,8 @@
 
 Every scenario a reader makes passes ``check_values`` (NaN, infinite or physically impossible values,
 named); ``encode`` then keeps the ``max_agents`` nearest agents and the ``max_polylines`` map pieces
-that matter most to the predicted agents (``rank_polylines``), padding the rest.
+that matter most to the predicted agents (``rank_polylines``), padding the rest, and stores who
+chose the ego and whom it constrains where the reader recorded it (``ego_arrays``).
 """
 
 from __future__ import annotations
@@ -178,6 +179,38 @@ def check_values(scenario: Scenario) -> None:
                                 f"({int(wrong.sum())} points like it)")
 
 
+def ego_arrays(scenario: Scenario, order: np.ndarray, max_agents: int) -> dict[str, np.ndarray]:
+    """The optional ``EGO_ARRAYS`` of one row, from what the reader recorded in ``scenario.metadata``
+    (``rmp data sumo --ego interacting``): ``ego_rule`` int8 (index into ``rmp.data.sumo.EGO_RULES``),
+    ``ego_episode`` int8 (index into ``rmp.data.sumo.EPISODE_KINDS``, -1: none) and, where the metadata
+    has it, ``follows_ego`` bool [max_agents] (rows ``order`` [K] of the scenario's agents, padded False).
+
+    ``{}`` without an ``ego_rule``, or for an ego drawn at random (rule ``random``): nothing chose it
+    for whom it constrains, and the random benchmark's cache stays byte for byte what it always was.
+    """
+    metadata = scenario.metadata
+    rule = metadata.get("ego_rule")
+    if rule is None or rule == "random":
+        return {}
+    from rmp.data.sumo.egos import EGO_RULES  # here: the SUMO package imports the cache
+    from rmp.data.sumo.episodes import EPISODE_KINDS
+
+    episode = metadata.get("ego_episode")
+    if rule not in EGO_RULES or not (episode is None or episode in EPISODE_KINDS):
+        raise ScenarioError(f"scenario {scenario.scenario_id!r}: ego_rule {rule!r} / ego_episode {episode!r} in its metadata; "
+                            f"expected one of {EGO_RULES} / one of {EPISODE_KINDS} or None")
+    row = {"ego_rule": np.int8(EGO_RULES.index(rule)),
+           "ego_episode": np.int8(-1 if episode is None else EPISODE_KINDS.index(episode))}
+    if "follows_ego" in metadata:
+        follows = np.asarray(metadata["follows_ego"])
+        if follows.shape != (scenario.num_agents,) or follows.dtype != bool:
+            raise ScenarioError(f"scenario {scenario.scenario_id!r}: follows_ego {follows.dtype} {follows.shape} in its "
+                                f"metadata; expected bool ({scenario.num_agents},), one per agent")
+        row["follows_ego"] = np.zeros(max_agents, bool)
+        row["follows_ego"][: len(order)] = follows[order]
+    return row
+
+
 def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str, np.ndarray]:
     """One scenario -> the fixed-shape arrays of one cache row, in the scene frame."""
     check_values(scenario)  # first: it says *which* value is wrong and why, ``validate`` only "NaN or infinite"
@@ -211,6 +244,7 @@ def encode(scenario: Scenario, config: CacheConfig, num_steps: int) -> dict[str,
         vis = np.full((a, t), int(Visibility.UNKNOWN), np.int8)
         vis[:k] = scene.visibility[order]
         row["visibility"] = vis
+    row.update(ego_arrays(scene, order, a))
 
     counts = scene.map_valid.sum(axis=1)  # [S] valid points per row: its polyline, back to back in map_points[map_valid]
     points, point_valid, types = pack_flat_polylines(scene.map_points[scene.map_valid], counts, scene.map_type,

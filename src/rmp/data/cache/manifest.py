@@ -48,7 +48,13 @@ ARRAYS: dict[str, str] = {
 # ``--observers V`` > 1 also ``VIEW_ARRAYS``: visibility_views int8 [V, A, T] as seen from
 # occlusion_egos int16 [V] (view 0 equals visibility / occlusion_ego; -1: a view without observer)
 VIEW_ARRAYS = ("visibility_views", "occlusion_egos")
-OPTIONAL_ARRAYS = ("visibility", "occlusion_ego") + VIEW_ARRAYS
+LABEL_ARRAYS = ("visibility", "occlusion_ego") + VIEW_ARRAYS  # the only arrays a re-labelling writes or removes
+# written at conversion where the source says who chose the ego and whom it constrains (``rmp data sumo
+# --ego interacting``, ``encoding.ego_arrays``): ego_rule int8 (index into rmp.data.sumo.EGO_RULES),
+# ego_episode int8 (index into rmp.data.sumo.EPISODE_KINDS, -1: none), follows_ego bool [A] (in-lane
+# followers of the ego at the last history step, rows as in ``scored``; known in the simulation only)
+EGO_ARRAYS = ("ego_rule", "ego_episode", "follows_ego")
+OPTIONAL_ARRAYS = LABEL_ARRAYS + EGO_ARRAYS
 
 
 class CacheError(RuntimeError):
@@ -146,6 +152,9 @@ def validate_manifest(manifest: Any, path: Path) -> None:
     if views and not set(VIEW_ARRAYS) | {"visibility", "occlusion_ego"} <= set(manifest["arrays"]):
         raise bad(f"'arrays' lists {sorted(views)} without all of {sorted(set(VIEW_ARRAYS) | {'visibility', 'occlusion_ego'})} "
                   "(the views of a labelling come with its visibility and observers)")
+    egos = set(EGO_ARRAYS) & set(manifest["arrays"])
+    if egos and not {"ego_rule", "ego_episode"} <= egos:
+        raise bad(f"'arrays' lists {sorted(egos)} without both of ego_rule, ego_episode (written together at conversion)")
     total = 0
     for i, shard in enumerate(manifest["shards"]):
         # "labels": the digest of the shard's occlusion labels (``label_digest``), once it has some

@@ -145,7 +145,8 @@ class ScenarioCache:
         shapes = {"states": (count, a, t, f), "valid": (count, a, t), "agent_type": (count, a), "track_ids": (count, a),
                   "scored": (count, a), "ego_index": (count,), "focal_index": (count,), "num_agents": (count,),
                   "map_points": (count, m, p, 2), "map_valid": (count, m, p), "map_type": (count, m), "frame": (count, 3),
-                  "scenario_id": (count,), "visibility": (count, a, t), "occlusion_ego": (count,)}
+                  "scenario_id": (count,), "visibility": (count, a, t), "occlusion_ego": (count,),
+                  "ego_rule": (count,), "ego_episode": (count,), "follows_ego": (count, a)}
         if observers is not None:
             shapes.update(visibility_views=(count, observers, a, t), occlusion_egos=(count, observers))
         return shapes

@@ -23,6 +23,7 @@ from rmp.data.cache.encoding import CacheConfig, encode
 from rmp.data.cache.manifest import (
     ARRAYS,
     FORMAT_VERSION,
+    LABEL_ARRAYS,
     MANIFEST,
     OPTIONAL_ARRAYS,
     PLAN,
@@ -95,10 +96,15 @@ def write_shard(
     (a full disk) removes the temporary folder and raises ``CacheError`` naming the file."""
     final = folder / shard_name(index)
     tmp = folder / f".{shard_name(index)}.tmp-{os.getpid()}"
+    names = list(ARRAYS) + [name for name in OPTIONAL_ARRAYS if rows and name in rows[0]]
+    for row in rows:  # a shard's rows hold the same optional arrays (a reader records them for all or none)
+        if set(row) & set(OPTIONAL_ARRAYS) != set(names) - set(ARRAYS):
+            raise CacheError(f"{final}: scenario {str(row.get('scenario_id', '?'))!r} has the optional arrays "
+                             f"{sorted(set(row) & set(OPTIONAL_ARRAYS))}, the shard's first row "
+                             f"{sorted(set(names) - set(ARRAYS))}; rows of one shard must hold the same ones")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    names = list(ARRAYS) + [name for name in OPTIONAL_ARRAYS if rows and name in rows[0]]
     try:
         for name in names:
             if rows:
@@ -501,14 +507,15 @@ def replace_shard_arrays(
     After each swap the manifest records the shard's ``label_digest(record)`` (atomically); written
     last, it lists the arrays and ``record`` as ``labels``. A run killed part-way leaves shards whose
     labels disagree, which ``ScenarioCache`` refuses (``label_problems``) until a run completes.
-    ``remove``: optional arrays (``OPTIONAL_ARRAYS``) dropped from every shard in the same step (those of
+    ``remove``: label arrays (``LABEL_ARRAYS``) dropped from every shard in the same step (those of
     an earlier labelling that this one does not make); the manifest stops listing them before the
-    first swap, so a run killed part-way never lists an array that a swapped shard lacks.
+    first swap, so a run killed part-way never lists an array that a swapped shard lacks. ``compute``
+    returns label arrays only: the others (``ARRAYS``, ``EGO_ARRAYS``) are the conversion's and are kept.
     Under the folder's lock: a second run at the same time is a ``CacheError``.
     """
-    unknown = sorted(set(remove) - set(OPTIONAL_ARRAYS))
-    if unknown:
-        raise ValueError(f"{cache.path}: only optional arrays {OPTIONAL_ARRAYS} can be removed, not {unknown}")
+    unknown = sorted(set(remove) - set(LABEL_ARRAYS))
+    if unknown:  # the conversion's arrays (ARRAYS, EGO_ARRAYS) cannot be made again by a re-labelling
+        raise ValueError(f"{cache.path}: only the occlusion label arrays {LABEL_ARRAYS} can be removed, not {unknown}")
     with _folder_lock(cache.path, what="re-labelling (rmp label-occlusion)"):
         _replace_shard_arrays(cache, compute, record, set(remove))
 
@@ -525,6 +532,9 @@ def _replace_shard_arrays(cache: ScenarioCache, compute, record: dict[str, Any],
         cache._maps.clear()
     for folder, arrays in zip(cache.shard_folders(), cache.shard_arrays()):
         values = compute(arrays)
+        if set(values) - set(LABEL_ARRAYS):
+            raise ValueError(f"{folder}: arrays {sorted(set(values) - set(LABEL_ARRAYS))} computed; a re-labelling "
+                             f"writes only the occlusion label arrays {LABEL_ARRAYS} (the others come from the conversion)")
         if set(values) & remove:
             raise ValueError(f"{folder}: arrays {sorted(set(values) & remove)} both computed and removed")
         names |= set(values)

@@ -13,7 +13,8 @@ from rmp.data.cache.reader import ScenarioCache
 
 def verify_cache(folder: str | os.PathLike, checksums: bool = True) -> list[str]:
     """Every problem of a cache folder: the manifest against its schema, then each shard's files
-    (sizes, checksums), array shapes and, with views, that view 0 is the shard's ``occlusion_ego``.
+    (sizes, checksums), array shapes, with views that view 0 is the shard's ``occlusion_ego``, and
+    that ``ego_rule`` / ``ego_episode`` name a rule / an episode kind.
     An empty list: the cache is sound."""
     folder = Path(folder)
     try:
@@ -29,7 +30,7 @@ def verify_cache(folder: str | os.PathLike, checksums: bool = True) -> list[str]
             except CacheError as error:
                 problem = str(error)
             else:
-                problem = _view_problem(shard, arrays)
+                problem = _view_problem(shard, arrays) or _ego_problem(shard, arrays)
         if problem:
             problems.append(problem)
     return problems + label_problems(cache)
@@ -44,6 +45,22 @@ def _view_problem(shard: Path, arrays: dict[str, np.ndarray]) -> str | None:
         return None
     return (f"{shard / (VIEW_ARRAYS[1] + '.npy')}: view 0's observer differs from occlusion_ego.npy in {len(differ)} rows "
             f"(first: row {int(differ[0])}): views of another labelling; label the cache again (`rmp label-occlusion`)")
+
+
+def _ego_problem(shard: Path, arrays: dict[str, np.ndarray]) -> str | None:
+    """``ego_rule`` / ``ego_episode`` values that index nothing in ``EGO_RULES`` / ``EPISODE_KINDS``."""
+    if "ego_rule" not in arrays:
+        return None
+    from rmp.data.sumo.egos import EGO_RULES
+    from rmp.data.sumo.episodes import EPISODE_KINDS
+
+    for name, low, names in (("ego_rule", 0, EGO_RULES), ("ego_episode", -1, EPISODE_KINDS)):
+        values = np.asarray(arrays[name]) if name in arrays else np.zeros(0, np.int8)
+        wrong = np.flatnonzero((values < low) | (values >= len(names)))
+        if len(wrong):
+            return (f"{shard / (name + '.npy')}: {len(wrong)} rows (first: row {int(wrong[0])}, value {int(values[wrong[0]])}) "
+                    f"index nothing in {names}; convert the data again")
+    return None
 
 
 def verify_add_arguments(parser) -> None:

@@ -1,0 +1,111 @@
+"""Conditional prediction scored where the ego's plan can matter: the agents it influences apart from
+the rest, the motion model of the same recipe on the same agents, and the RMP paper's figures beside.
+
+``evaluate_conditional_subsets`` runs a checkpoint under its own task mask (``conditional``: the
+ego's future is given; ``motion``: it is not) over a split and scores these agent sets, the same for
+every model (a function of the data only):
+
+==============  ====================================================================================
+subset          the scored agents with a future, other than the ego, in samples whose ego is not the
+                focal agent (the conditional set), that ...
+==============  ====================================================================================
+all             (all of them)
+followers       follow the ego in its lane within 30 m at the last history step (SUMO ``--ego
+                interacting`` caches store it as ``follows_ego``; empty where the cache has no lanes)
+near_path       have a true future path passing within 10 m of the ego's true future path
+influenced      are followers or near_path
+==============  ====================================================================================
+
+The reference (K = 1) is constant velocity from the shown cells (``shown_cells``); the ego's given
+future changes nothing there. ``paper`` holds the RMP paper's figures of the same checkpoint
+(``rmp.metrics.paper_displacement``: every step of every agent, the given ego included).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rmp.evaluation.occlusion import shown_cell_velocity
+from rmp.evaluation.subsets import SubsetScores
+from rmp.metrics import paper_displacement
+from rmp.models.registry import is_joint
+
+SUBSETS = ("all", "followers", "near_path", "influenced")
+NEAR_PATH = 10.0  # metres between the two true future paths (any step of one to any step of the other)
+
+
+def path_distance(truth: torch.Tensor, valid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    """[B, N] the least distance between each agent's valid future positions and the ego's (inf where
+    either has none). ``truth`` [B, N, Tf, 2], ``valid`` [B, N, Tf], ``ego`` [B] row indices."""
+    rows = torch.arange(truth.shape[0], device=truth.device)
+    ego_path, ego_valid = truth[rows, ego], valid[rows, ego]  # [B, Tf, 2], [B, Tf]
+    pairs = torch.linalg.vector_norm(truth[:, :, :, None] - ego_path[:, None, None], dim=-1)  # [B, N, Tf, Tf]
+    usable = valid[:, :, :, None] & ego_valid[:, None, None]
+    return pairs.masked_fill(~usable, float("inf")).flatten(2).amin(dim=-1)
+
+
+def subset_masks(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The agent sets of ``SUBSETS`` ([B, N'] bool) from ``predict_step`` output and its batch."""
+    ego = batch["ego_index"]
+    rows = out["truth"].shape[1]
+    base = out["agents"] & out["has_future"] & (ego != 0)[:, None]  # samples whose ego is the focal: none
+    inside = ego < rows
+    base[inside.nonzero().squeeze(1), ego[inside]] = False  # the ego itself is never scored
+    base = base & inside[:, None]
+    near = path_distance(out["truth"], out["valid"], ego.clamp(max=rows - 1)) <= NEAR_PATH
+    followers = batch["follows_ego"][:, :rows] if "follows_ego" in batch else torch.zeros_like(base)
+    return {"all": base, "followers": base & followers, "near_path": base & near, "influenced": base & (followers | near)}
+
+
+def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, split: str = "test",
+                                 batch_size: int = 64) -> dict[str, Any]:
+    """A task checkpoint under its own task mask over ``DATA_ROOT/SPLIT``, on ``SUBSETS``.
+
+    Returns ``{"subsets": {SUBSET: {CONVENTION: metrics}}, "constant_velocity": {"shown_cells": {SUBSET:
+    {CONVENTION: metrics}}}, "paper": {"model": figures, "shown_cells": figures}, "task": ..., "scenarios": N,
+    "followers_known": bool}``."""
+    from rmp.data.loader import ScenarioDataset, make_loader
+    from rmp.training.checkpoints import load_module
+
+    module = load_module(checkpoint)
+    config = module.config
+    if config["stage"] == "pretrain":
+        raise ValueError(f"{checkpoint}: a pretraining checkpoint; evaluate a finetune or scratch run")
+    module.eval()
+    dataset = ScenarioDataset(Path(data_root) / split, config["data"]["max_agents"], config["data"]["max_polylines"])
+    k, joint = int(config["model"]["num_modes"]), is_joint(config["model"]["name"])
+    scores = SubsetScores(SUBSETS, k, joint, float(config["eval"]["miss_threshold"]), ("shown_cells",))
+    paper: dict[str, list[tuple[float, float, int]]] = {"model": [], "shown_cells": []}
+    followers_known = False
+    with torch.no_grad():
+        for index, batch in enumerate(make_loader(dataset, batch_size, shuffle=False)):
+            out = module.predict_step(batch, index)
+            followers_known = followers_known or "follows_ego" in batch
+            rows = out["truth"].shape[1]
+            reference = shown_cell_velocity(module.masker(batch, epoch=0), dataset.future_steps)[:, :, :rows]
+            scores.update(out, subset_masks(out, batch), {"shown_cells": reference})
+            # the paper's agents: every agent with a future, the given ego included
+            for name, prediction in (("model", out["prediction"]), ("shown_cells", reference)):
+                paper[name].append(_paper_terms(prediction, out))
+    subsets, references = scores.compute()
+    return {"subsets": subsets, "constant_velocity": references, "task": config["mask"]["task"], "scenarios": len(dataset),
+            "paper": {name: _paper_mean(parts) for name, parts in paper.items()}, "followers_known": followers_known,
+            "definitions": {"near_path": NEAR_PATH, "follow_distance": 30.0}}
+
+
+def _paper_terms(prediction: torch.Tensor, out: dict[str, torch.Tensor]) -> tuple[float, float, int]:
+    """(summed minADE, summed minFDE, agents) of the paper's definition on one batch."""
+    figures = paper_displacement(prediction, out["truth"], out["valid"], out["history_valid"], out["given"], out["has_future"])
+    count = figures["num_agents"]
+    return (figures["min_ade"] * count, figures["min_fde"] * count, count) if count else (0.0, 0.0, 0)
+
+
+def _paper_mean(parts: list[tuple[float, float, int]]) -> dict[str, float]:
+    count = sum(part[2] for part in parts)
+    if count == 0:
+        return {"num_agents": 0}
+    return {"min_ade": sum(part[0] for part in parts) / count, "min_fde": sum(part[1] for part in parts) / count,
+            "num_agents": count}
