@@ -32,6 +32,8 @@ CASES = [
     ("pretrain", "pointwise"),
     ("pretrain", "patchwise"),
     ("pretrain", "time"),
+    ("pretrain", "suffix"),
+    ("pretrain", "long_patch"),
 ]
 
 

@@ -60,12 +60,18 @@ def make_batch(
     }
 
 
+# the paper's three profiles, uniform over the grid (the forecast-like ones: tests/test_forecast_masks.py)
+PAPER_PROFILES = ("pointwise", "patchwise", "time")
+
+
 def profile_mask(profile: str, index: torch.Tensor, n: int, t: int, ratio: float, seed: int, epoch: int) -> torch.Tensor:
     if profile == "pointwise":
         return pointwise_mask(index, n, t, ratio, seed, epoch)
     if profile == "time":
         return time_mask(index, n, t, ratio, seed, epoch)
-    return patchwise_mask(index, n, t, ratio, seed, epoch, min_steps=5, max_steps=10)
+    if profile == "patchwise":
+        return patchwise_mask(index, n, t, ratio, seed, epoch, min_steps=5, max_steps=10)
+    raise ValueError(f"no uniform-profile helper for {profile!r}")
 
 
 # ----------------------------------------------------------------------------- the hash
@@ -97,7 +103,7 @@ def test_hash_matches_python_splitmix_reference():
 # ----------------------------------------------------------------------------- realised ratios
 
 
-@pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.parametrize("profile", PAPER_PROFILES)
 @pytest.mark.parametrize("ratio", RATIOS)
 def test_realised_ratio_matches_nominal(profile: str, ratio: float):
     # 47 steps is no multiple of any patch size in 5..10; the tracks are partially valid
@@ -114,7 +120,7 @@ def test_realised_ratio_matches_nominal(profile: str, ratio: float):
     assert abs(mean - ratio) < 4 * standard_error + 1e-4, (profile, ratio, mean, standard_error)
 
 
-@pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.parametrize("profile", PAPER_PROFILES)
 def test_every_step_is_hidden_with_probability_ratio(profile: str):
     # no position bias: the edges of the horizon (partial first / last patches) included
     ratio, draws = 0.5, 60

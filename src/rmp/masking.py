@@ -18,7 +18,17 @@ Pretraining profiles (``ratio`` = expected share of cells hidden, any value in (
 * ``patchwise_mask``: each agent's track is cut into contiguous, non-overlapping time patches
   whose size is drawn per agent from ``[min_steps, max_steps]``, and whose grid starts at a random
   phase; each patch is hidden independently with probability ``ratio``;
-* ``time_mask``: whole timesteps hidden for all agents at once, each with probability ``ratio``.
+* ``time_mask``: whole timesteps hidden for all agents at once, each with probability ``ratio``;
+* ``suffix_mask``: each agent row hides a random suffix (everything from a random cut step on),
+  like forecasting from a random "now"; the hidden length is drawn per row with mean ``ratio * T``
+  and kept in ``[1, T - 1]`` (``suffix_lengths``), so step 0 is always shown and step T - 1 always
+  hidden. Cells late in the horizon are hidden more often than early ones: the share of *valid*
+  cells hidden equals ``ratio`` only as far as validity is spread evenly over time;
+* ``long_patch``: ``patchwise_mask`` with long patches (``MaskConfig.long_patch_seconds``,
+  1.5-3 s by default), so hidden stretches are far from any shown cell, as in forecasting.
+
+The paper's three profiles make pretraining mostly short interpolation (a hidden cell is a few steps
+from a shown one of its agent); the last two hide long stretches (``benchmarks/mask_reach.py``).
 
 Why a per-patch probability and not "hide round(ratio * patches) patches" as the authors' code
 does (one patch size per batch, leftover tail always hidden): with one independent decision per
@@ -75,7 +85,7 @@ import torch.nn.functional as F
 from rmp.scenario import HEADING, VX, VY, X, Y, Visibility
 
 TASKS: tuple[str, ...] = ("pretrain", "motion", "conditional", "occlusion")
-PROFILES: tuple[str, ...] = ("pointwise", "patchwise", "time")
+PROFILES: tuple[str, ...] = ("pointwise", "patchwise", "time", "suffix", "long_patch")
 TARGET_POLICIES: tuple[str, ...] = ("hidden", "all")
 
 # ----------------------------------------------------------------------------- the hash RNG
@@ -98,6 +108,8 @@ _STREAM_TIME = 2
 _STREAM_PATCH_SIZE = 3
 _STREAM_PATCH_PHASE = 4
 _STREAM_PATCH_HIDE = 5
+_STREAM_SUFFIX_LENGTH = 6
+_STREAM_SUFFIX_ROUND = 7
 
 
 def _shift_right(value: torch.Tensor, bits: int) -> torch.Tensor:
@@ -261,6 +273,46 @@ def patchwise_mask(
     sample, agent, _ = _grid_keys(index, num_agents, num_steps)
     draw = uniform([seed, _STREAM_PATCH_HIDE, epoch, sample, agent, patch_id], index.device)  # [B, N, T]
     return draw >= ratio
+
+
+def suffix_lengths(
+    index: torch.Tensor, num_agents: int, num_steps: int, ratio: float, seed: int = 0, epoch: int = 0
+) -> torch.Tensor:
+    """How many trailing steps ``suffix_mask`` hides in each agent row: [B, N] int64 in ``[1, T - 1]``.
+
+    The length is ``floor(X + U)``: X uniform on the widest interval centred on ``ratio * T`` that
+    fits in ``[1, T - 1]`` (``ratio * T +- min(ratio * T - 1, T - 1 - ratio * T)``), U an independent
+    uniform in [0, 1) (randomised rounding: E[floor(x + U)] = x for every x). So the expected
+    length is ``ratio * T`` exactly and every row keeps step 0 shown and step T - 1 hidden. Needs
+    ``1 <= ratio * T <= T - 1`` (ratio 0.25-0.75 for any T >= 4).
+    """
+    ratio = _check_ratio(ratio)
+    mean = ratio * num_steps
+    if not 1.0 <= mean <= num_steps - 1.0:
+        raise ValueError(
+            f"the suffix profile needs 1 <= ratio * T <= T - 1 (a shown and a hidden step per row), "
+            f"got ratio {ratio} with T = {num_steps} steps"
+        )
+    half_width = min(mean - 1.0, num_steps - 1.0 - mean)
+    sample, agent, _ = _grid_keys(index, num_agents, num_steps)
+    length_draw = uniform([seed, _STREAM_SUFFIX_LENGTH, epoch, sample, agent], index.device)  # [B, N, 1]
+    rounding_draw = uniform([seed, _STREAM_SUFFIX_ROUND, epoch, sample, agent], index.device)  # [B, N, 1]
+    length = torch.floor(mean - half_width + 2.0 * half_width * length_draw + rounding_draw).to(torch.int64)
+    return length.clamp(1, num_steps - 1).squeeze(-1)  # the clamp only guards float rounding
+
+
+def suffix_mask(
+    index: torch.Tensor, num_agents: int, num_steps: int, ratio: float, seed: int = 0, epoch: int = 0
+) -> torch.Tensor:
+    """Each agent row hides its last ``suffix_lengths`` steps: shown = step < T - length.
+
+    The cut is on the grid and never looks at validity (a mask that did would tell the network
+    where a hidden track ends). ``index``: [B] sample ids. Returns shown [B, N, T] bool, not yet
+    combined with validity; along each row every hidden step comes after every shown one.
+    """
+    length = suffix_lengths(index, num_agents, num_steps, ratio, seed, epoch)  # [B, N]
+    step = torch.arange(num_steps, device=index.device).reshape(1, 1, -1)
+    return step < (num_steps - length)[..., None]  # [B, N, T]
 
 
 # ----------------------------------------------------------------------------- task masks
@@ -521,7 +573,9 @@ class MaskConfig:
 
     ``task``: ``"pretrain"`` (a random ``profile`` over history and future), ``"motion"``,
     ``"conditional"`` or ``"occlusion"``. ``ratio``: expected share of cells a profile hides, in
-    (0, 1). ``patch_seconds``: patch size range of ``"patchwise"`` in seconds. ``target_policy``:
+    (0, 1). ``patch_seconds``: patch size range of ``"patchwise"`` in seconds;
+    ``long_patch_seconds``: the same for ``"long_patch"`` (a dataclass default only: a training-config
+    key would make every saved run config differ on ``--resume``). ``target_policy``:
     ``"hidden"`` or ``"all"`` (see ``loss_target``). ``always_show_ego``: show every cell of the
     ego's row on top of the mask (any task). ``hide_out_of_view``: the occlusion task also hides
     ``OUT_OF_VIEW`` history cells. ``profile_on_task``: for a task other than ``"pretrain"``, also
@@ -537,6 +591,7 @@ class MaskConfig:
     always_show_ego: bool = False
     hide_out_of_view: bool = True
     profile_on_task: bool = False
+    long_patch_seconds: tuple[float, float] = (1.5, 3.0)
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -548,6 +603,9 @@ class MaskConfig:
         if len(tuple(self.patch_seconds)) != 2:
             raise ValueError(f"patch_seconds must be (low, high) in seconds, got {self.patch_seconds!r}")
         self.patch_seconds = (float(self.patch_seconds[0]), float(self.patch_seconds[1]))
+        if len(tuple(self.long_patch_seconds)) != 2:
+            raise ValueError(f"long_patch_seconds must be (low, high) in seconds, got {self.long_patch_seconds!r}")
+        self.long_patch_seconds = (float(self.long_patch_seconds[0]), float(self.long_patch_seconds[1]))
         if self.uses_profile:
             self.ratio = _check_ratio(self.ratio)
 
@@ -585,6 +643,7 @@ class Masker:
         self.seed = int(seed)
         self.time_step = float(time_step)
         self.min_patch_steps, self.max_patch_steps = patch_steps(self.config.patch_seconds, self.time_step)
+        self.min_long_patch_steps, self.max_long_patch_steps = patch_steps(self.config.long_patch_seconds, self.time_step)
 
     def __repr__(self) -> str:
         return f"Masker({self.config}, seed={self.seed}, time_step={self.time_step})"
@@ -599,6 +658,12 @@ class Masker:
             return pointwise_mask(index, num_agents, num_steps, config.ratio, self.seed, epoch)
         if config.profile == "time":
             return time_mask(index, num_agents, num_steps, config.ratio, self.seed, epoch)
+        if config.profile == "suffix":
+            return suffix_mask(index, num_agents, num_steps, config.ratio, self.seed, epoch)
+        if config.profile == "long_patch":
+            return patchwise_mask(
+                index, num_agents, num_steps, config.ratio, self.seed, epoch, self.min_long_patch_steps, self.max_long_patch_steps
+            )
         return patchwise_mask(
             index, num_agents, num_steps, config.ratio, self.seed, epoch, self.min_patch_steps, self.max_patch_steps
         )

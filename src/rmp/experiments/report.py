@@ -27,7 +27,8 @@ METRIC_LABELS = {
     "joint_brier_min_fde": "joint brier-minFDE_{k}",
 }
 CONVENTION_LABELS = {"argoverse": "AV", "nuscenes": "nuSc", "nuscenes_keyframes": "nuSc keyframes"}
-INIT_COLOURS = {"rmp": "tab:blue", "scratch": "tab:orange", "scratch_time": "tab:red", "scratch_ft": "tab:gray"}
+INIT_COLOURS = {"rmp": "tab:blue", "scratch": "tab:orange", "scratch_time": "tab:red", "scratch_ft": "tab:gray",
+                "scratch_plateau": "tab:green"}
 
 
 def load_results(folder: Path, study: str | None = None) -> list[dict[str, Any]]:
@@ -115,6 +116,10 @@ class Row:
         if partial:
             wall += f" ({partial} resumed stage{'s' if partial > 1 else ''} left out: the time of the last start only)"
         unit = first["unit"]
+        if any(first["stages"][s].get("cap") for s in stages):  # trained to a plateau: the steps differ by seed
+            steps = " + ".join(f"{np.mean([r['compute']['stages'][s]['steps'] for r in self.results]):.0f}" for s in stages)
+            stops = [r["compute"]["stages"][stages[-1]].get("stopped") for r in self.results]
+            return f"{steps} steps × {batch} (mean; to a plateau: {stops.count('plateau')}/{len(stops)} stopped on it)", wall
         if unit == "steps":
             return f"{steps} steps × {batch} = {samples:,} scenarios{matched}", wall
         budget = " + ".join(f"{np.mean([r['compute']['stages'][s]['budget'] for r in self.results]):.1f}" for s in stages)
@@ -209,7 +214,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         "for the measured pretraining + fine-tuning time of the RMP run of the same seed (a pretraining step costs more than a "
         "task step), and a `scratch (fine-tuning budget only)` row for the fine-tuning budget alone. Wall-clock is each stage's "
         "mean over seeds on the machine that ran it.",
-        "- **Evaluated state**: the last checkpoint of each run (the end of its cosine schedule; nothing picked on validation).",
+        _evaluated_state(results),
         f"- **Metrics**: K = {k}; minADE (AV) is the ADE of the mode with the best endpoint (Argoverse), minADE (nuSc) the minimum "
         "ADE over modes (nuScenes, the convention of the RMP paper); minFDE, MR (endpoint error > 2 m) and brier-minFDE in the "
         "Argoverse convention. All in metres except MR; lower is better. ± is the sample standard deviation over seeds (n − 1).",
@@ -228,6 +233,13 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
     if study.notes:
         lines += ["## Notes", "", study.notes, ""]
     return "\n".join(lines)
+
+
+def _evaluated_state(results: list[dict[str, Any]]) -> str:
+    if all(r["evaluation"].get("checkpoint", "last") == "last" for r in results):
+        return "- **Evaluated state**: the last checkpoint of each run (the end of its cosine schedule; nothing picked on validation)."
+    return ("- **Evaluated state**: runs trained to a plateau (`budget.plateau`, `scratch (own plateau)`) in their best validated "
+            "state (`best.ckpt`: the lowest validation minADE); fixed-budget runs in their last (the end of the cosine schedule).")
 
 
 def _tables(study: Study, rows: list[Row], results: list[dict[str, Any]], metrics: list[str], k: int, planned: dict[str, int],

@@ -2,7 +2,8 @@
 
 For each run (see ``rmp.experiments.spec``) the runner trains its stages with the training API
 (``rmp.training.commands.fit``), evaluates the last state (the end of the cosine schedule; no
-checkpoint is picked on validation) on the study's split in both minADE conventions (Argoverse: the
+checkpoint is picked on validation; a run trained to its plateau, ``budget.plateau`` or
+``scratch_plateau``: the best validated state) on the study's split in both minADE conventions (Argoverse: the
 ADE of the mode with the best endpoint; nuScenes: the minimum ADE over modes, as the RMP paper),
 scores constant velocity on the same split and agents, reads the validation curve from the CSV logs
 and writes ``RESULTS/RUN.json`` atomically. A run whose JSON exists is skipped, so a study can be
@@ -28,18 +29,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import shutil
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from omegaconf import OmegaConf
 
-from rmp.experiments.spec import INIT_LABELS, Run, Study, list_studies, load_study
+from rmp.experiments.spec import DEFAULT_CAP_FACTOR, DEFAULT_PATIENCE, INIT_LABELS, Plateau, Run, Study, list_studies, load_study
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +49,9 @@ CONVENTIONS = ("argoverse", "nuscenes")
 # observer views of the evaluation split an ``occluded_subsets`` study needs (at least; more are used)
 VIEWS = 8
 CURVE_METRIC = "val/min_ade"
+# the validation metric a plateau is measured on: the pretraining module's own (the reconstruction
+# minADE of the hidden cells), the task stages' minADE (the curves' metric)
+PLATEAU_MONITOR = {"pretrain": "val/hidden_min_ade", "finetune": CURVE_METRIC, "scratch": CURVE_METRIC}
 # config keys that change how a run is shown or fed, not what it trains: a finished stage is reused
 # when only these differ
 # keys that change how a run reports or where it runs, not what it learns: a finished stage that
@@ -120,26 +125,38 @@ def _budget_overrides(unit: str, amount: float, validate_every: int) -> list[str
             f"trainer.min_steps={validate_every}"]
 
 
+def _plateau_overrides(stage: str, plateau: Plateau) -> list[str]:
+    """Train until ``PLATEAU_MONITOR[stage]`` stops improving (``trainer.early_stopping``), at most
+    ``plateau.max_steps`` steps; the cosine schedule's horizon is that cap."""
+    return [f"trainer.max_steps={plateau.max_steps}", "trainer.max_epochs=-1", "trainer.max_time=null",
+            f"trainer.early_stopping.monitor={PLATEAU_MONITOR[stage]}", f"trainer.early_stopping.patience={plateau.patience}",
+            f"trainer.early_stopping.min_delta={float(plateau.min_delta)}"]
+
+
 def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: Path, *, pretrained: str | None = None,
                  limit_train: int | None = None, amount: float | None = None, train_windows: int | None = None,
-                 unit: str | None = None):
+                 unit: str | None = None, plateau: Plateau | None = None):
     """The training config of one stage (``pretrain``, ``finetune`` or ``scratch``) of a run.
 
-    ``amount``: the stage's budget in the study's unit (default: the pretraining or fine-tuning budget);
+    ``amount``: the stage's budget in the study's unit (default: the pretraining or fine-tuning budget,
+    or, under ``budget.plateau``, that plateau); ``plateau``: train to this plateau instead of a budget;
     ``train_windows``: the training windows of the data root (read from its cache if not given);
     ``unit``: ``steps`` or ``minutes`` (default: the study's)."""
     from rmp.training.config import load_config
 
     settings = study.settings(run.model)
     files = [f"sumo/{run.model}/{stage}.yaml", *settings.configs]
-    if amount is None:
+    if plateau is None and amount is None:
+        plateau = study.budget.plateau
+    if plateau is None and amount is None:
         amount = study.budget.pretrain if stage == "pretrain" else study.budget.finetune
     overrides = [
         # progress bars fill log files; the runner logs one line per stage instead
         "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",
         *study.overrides, *settings.overrides,
         f"data.root={data_root}", f"seed={run.seed}", f"run_dir={run_dir}",
-        *_budget_overrides(unit or study.budget.unit, amount, study.budget.validate_every),
+        *(_plateau_overrides(stage, plateau) if plateau is not None
+          else _budget_overrides(unit or study.budget.unit, amount, study.budget.validate_every)),
     ]
     if not run.anchor:  # only when off, so an anchored stage's config is the one earlier studies saved
         overrides.append("model.anchor=false")
@@ -173,6 +190,31 @@ def scratch_amount(study: Study, run: Run, batch_sizes: dict[str, int]) -> float
     if steps != int(steps):
         raise ValueError(f"{run.name}: {samples:g} scenarios are not a whole number of scratch batches of {batch_sizes['scratch']}")
     return steps
+
+
+def plateau_for(study: Study, run: Run, batch_sizes: dict[str, int]) -> Plateau:
+    """The plateau a ``scratch_plateau`` run trains to: the study's ``budget.plateau``, else (a steps
+    budget) ``DEFAULT_PATIENCE`` validations and a cap of ``DEFAULT_CAP_FACTOR`` x the ``scratch``
+    baseline's equal total budget, rounded up to a validation."""
+    if study.budget.plateau is not None:
+        return study.budget.plateau
+    every = study.budget.validate_every
+    total = scratch_amount(study, replace(run, init="scratch"), batch_sizes)
+    return Plateau(patience=DEFAULT_PATIENCE, max_steps=every * math.ceil(DEFAULT_CAP_FACTOR * total / every))
+
+
+def _measured_steps(study: Study, run: Run, layout: "Layout", batch_sizes: dict[str, int]) -> tuple[int, str]:
+    """(steps, what they match) of a ``scratch`` or ``scratch_ft`` run under a plateau budget: the
+    scenarios its RMP pair saw (pretraining + fine-tuning, or fine-tuning only) in scratch batches."""
+    pair = study.wall_clock_pair(run)
+    path = layout.results / f"{pair.name}.json"
+    if not path.exists():
+        raise ValueError(f"{run.name}: trains for the steps of {pair.name} (a plateau budget has no fixed one), which has "
+                         f"no result yet; run it first (rmp experiment {study.name} --only {pair.name})")
+    stages = json.loads(path.read_text())["compute"]["stages"]
+    samples = stages["finetune"]["samples"] + (stages["pretrain"]["samples"] if run.init == "scratch" else 0)
+    matched = "pretraining + fine-tuning" if run.init == "scratch" else "fine-tuning only"
+    return max(round(samples / batch_sizes["scratch"]), 1), matched
 
 
 def _train_windows(data_root: Path) -> int:
@@ -253,6 +295,8 @@ def shared_stage(config, studies_root: Path) -> dict[str, Any] | None:
             continue
         summary = json.loads(summary_file.read_text())
         summary.update(reused=True, shared_from=str(folder), last=str(last), run_dir=str(folder))
+        if (folder / "checkpoints" / "best.ckpt").exists():
+            summary["best"] = str(folder / "checkpoints" / "best.ckpt")
         return summary
     return None
 
@@ -384,17 +428,20 @@ def constant_velocity_figures(config: dict[str, Any], data_root: Path, split: st
     return figures
 
 
-def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, config: dict[str, Any]) -> dict[str, Any]:
+def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, config: dict[str, Any],
+                 state: str = "last") -> dict[str, Any]:
     """Both conventions: the headline metrics (``metrics``: on the study's scored agents), every
-    other set the evaluation gave (``details``) and constant velocity on the same agents."""
+    other set the evaluation gave (``details``) and constant velocity on the same agents.
+    ``state``: which checkpoint ``checkpoint`` is (``last``, or ``best`` for a plateau run), recorded
+    as ``evaluation.checkpoint``."""
     from rmp.evaluation.evaluate import evaluate_checkpoint
 
     evaluation = study.evaluation
     task = evaluation.task or run.task
     if evaluation.scored == "occluded_subsets":
-        return _occlusion_subsets(checkpoint, data_root, evaluation.split)
+        return _occlusion_subsets(checkpoint, data_root, evaluation.split, state)
     if evaluation.scored == "conditional_subsets":
-        return _conditional_subsets(checkpoint, data_root, evaluation.split)
+        return _conditional_subsets(checkpoint, data_root, evaluation.split, state)
     selection = None
     if evaluation.scored != "model":
         selection = scored_selection(checkpoint, data_root, evaluation.split, evaluation.scored)
@@ -421,14 +468,14 @@ def evaluate_run(study: Study, run: Run, checkpoint: str, data_root: Path, confi
     agents = result["agents"] if evaluation.scored == "model" else evaluation.scored
     evaluated = {"metrics": metrics, "details": details,
                  "evaluation": {"split": evaluation.split, "task": task, "scored": evaluation.scored, "agents": agents,
-                                "scenarios": result["scenarios"], "checkpoint": "last"},
+                                "scenarios": result["scenarios"], "checkpoint": state},
                  "constant_velocity": constant_velocity_figures(config, data_root, evaluation.split, evaluation.scored, selection)}
     if evaluation.scored == "model" and agents != "focal" and task == "motion":
         evaluated["focal_agent"] = focal_agent_figures(config, data_root, evaluation.split, predictions)
     return evaluated
 
 
-def _occlusion_subsets(checkpoint: str, data_root: Path, split: str) -> dict[str, Any]:
+def _occlusion_subsets(checkpoint: str, data_root: Path, split: str, state: str = "last") -> dict[str, Any]:
     """``evaluate.scored: occluded_subsets``: every observer view of the split under the occlusion mask
     (``rmp.evaluation.occlusion``); the headline metrics are the occluded agents', ``subsets`` holds
     every subset (``subsets.NAME.CONVENTION.METRIC``) and ``constant_velocity`` the reference from the
@@ -440,13 +487,13 @@ def _occlusion_subsets(checkpoint: str, data_root: Path, split: str) -> dict[str
     return {"metrics": figures["subsets"]["occluded"], "subsets": figures["subsets"],
             "evaluation": {"split": split, "task": "occlusion", "scored": "occluded_subsets", "agents": "occluded_subsets",
                            "scenarios": figures["scenarios"], "views": figures["views"], "windows_per_view": figures["windows"],
-                           "definitions": figures["definitions"], "checkpoint": "last"},
+                           "definitions": figures["definitions"], "checkpoint": state},
             "constant_velocity": {"agents": "shown_cells", **references["shown_cells"]["occluded"]},
             "constant_velocity_stored": {"agents": "stored_velocity", **references["stored_velocity"]["occluded"]},
             "subsets_constant_velocity": references}
 
 
-def _conditional_subsets(checkpoint: str, data_root: Path, split: str) -> dict[str, Any]:
+def _conditional_subsets(checkpoint: str, data_root: Path, split: str, state: str = "last") -> dict[str, Any]:
     """``evaluate.scored: conditional_subsets``: each run under its own task mask on the conditional set
     and the agents the ego influences (``rmp.evaluation.conditional``); the headline metrics are the
     whole set's, ``subsets`` holds every subset, ``paper`` the RMP paper's figures (every step of
@@ -458,7 +505,7 @@ def _conditional_subsets(checkpoint: str, data_root: Path, split: str) -> dict[s
     return {"metrics": figures["subsets"]["all"], "subsets": figures["subsets"],
             "evaluation": {"split": split, "task": figures["task"], "scored": "conditional_subsets", "agents": "conditional_subsets",
                            "scenarios": figures["scenarios"], "followers_known": figures["followers_known"],
-                           "definitions": figures["definitions"], "checkpoint": "last"},
+                           "definitions": figures["definitions"], "checkpoint": state},
             "constant_velocity": {"agents": "shown_cells", **references["shown_cells"]["all"]},
             "subsets_constant_velocity": references,
             "paper": {"rmp_paper": figures["paper"]["model"]}, "paper_constant_velocity": {"rmp_paper": figures["paper"]["shown_cells"]}}
@@ -480,13 +527,19 @@ def validation_curve(summary: dict[str, Any], offset_seconds: float = 0.0) -> di
 # --------------------------------------------------------------------------- one run
 
 
-def _stage_compute(summary: dict[str, Any], config: dict[str, Any], budget: float) -> dict[str, Any]:
-    """Budget, steps done, scenarios seen and seconds of one stage; ``last_step``: the step of the
-    ``last.ckpt`` the next stage starts from or the evaluation reads (the steps done, as validation
-    falls on the final step)."""
+def _stage_compute(summary: dict[str, Any], config: dict[str, Any], budget: float | None) -> dict[str, Any]:
+    """Budget (a plateau stage's: its step cap), steps done, scenarios seen and seconds of one stage;
+    ``last_step``: the step of the ``last.ckpt`` the next stage starts from or the evaluation reads (the
+    steps done, as validation falls on the final step); ``best_step`` and ``best_value``: the validation
+    with the best ``monitor`` value (``best.ckpt``); ``stopped``: ``plateau``, ``cap``, ``budget`` or
+    ``time`` (``rmp.training.commands.stop_reason``); ``patience``, ``min_delta``, ``cap``: the early
+    stopping's (None for a fixed budget). Summaries written before these were recorded give None."""
     from rmp.training.checkpoints import read_checkpoint
 
     batch = int(config["data"]["batch_size"])
+    early = config["trainer"].get("early_stopping") or {}
+    if early:
+        budget = config["trainer"]["max_steps"]
     last_step = int(read_checkpoint(summary["last"]).get("global_step", -1))
     if budget_unit(config) == "steps" and last_step != int(summary["steps"]):
         log.warning("%s: last.ckpt holds step %d of %d", summary["run_dir"], last_step, summary["steps"])
@@ -494,7 +547,10 @@ def _stage_compute(summary: dict[str, Any], config: dict[str, Any], budget: floa
                "samples": int(summary["steps"]) * batch, "seconds": float(summary["train_seconds"]),
                "resumed": bool(summary.get("resumed", False)), "reused": bool(summary.get("reused", False)),
                # the seconds count every start of a resumed training (a summary that has this_start_seconds)
-               "time_every_start": "this_start_seconds" in summary}
+               "time_every_start": "this_start_seconds" in summary,
+               "monitor": summary.get("monitor"), "best_step": summary.get("best_step"), "best_value": summary.get("best_value"),
+               "stopped": summary.get("stopped"), "patience": early.get("patience"),
+               "min_delta": float(early.get("min_delta") or 0.0) if early else None, "cap": budget if early else None}
     if "shared_from" in summary:  # another study's training of the same config (``shared_stage``)
         compute["shared_from"] = summary["shared_from"]
     return compute
@@ -524,27 +580,35 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
     if run.pretrained:
         pre_config = stage_config(study, run, "pretrain", data_root, layout.runs / "pretrain" / run.pretrain_key,
                                   train_windows=train_windows)
-        log.info("%s: pretraining %s (%g %s)", run.name, run.pretrain_key, budget.pretrain, budget.unit)
+        log.info("%s: pretraining %s (%s)", run.name, run.pretrain_key, _amount_text(budget.pretrain, budget))
         pre = train_or_share(pre_config, layout.runs.parent)
         stages["pretrain"] = _stage_compute(pre, to_dict(pre_config), budget.pretrain)
         configs["pretrain"] = to_dict(pre_config)
-        task_config = stage_config(study, run, "finetune", data_root, run_root / "finetune", pretrained=pre["last"],
+        # a pretraining trained to its plateau hands on its best state, a fixed budget its last
+        handed = pre["best"] if budget.plateau is not None else pre["last"]
+        task_config = stage_config(study, run, "finetune", data_root, run_root / "finetune", pretrained=handed,
                                    limit_train=limit, train_windows=train_windows)
-        log.info("%s: fine-tuning (%g %s)", run.name, budget.finetune, budget.unit)
+        log.info("%s: fine-tuning (%s)", run.name, _amount_text(budget.finetune, budget))
         task = train_or_share(task_config, layout.runs.parent)
         stages["finetune"] = _stage_compute(task, to_dict(task_config), budget.finetune)
         configs["finetune"] = to_dict(task_config)
         matched = None
     else:
-        unit = budget.unit
+        unit, plateau = budget.unit, None
         if run.init == "scratch_time":
             unit, amount, matched = "minutes", *_wall_clock_budget(study, run, layout)
+        elif run.init == "scratch_plateau":
+            plateau = plateau_for(study, run, batch_sizes)
+            amount, matched = plateau.max_steps, "own plateau"
+        elif budget.plateau is not None:  # no fixed RMP budget to match: the steps its RMP pair took
+            amount, matched = _measured_steps(study, run, layout, batch_sizes)
         else:
             amount = scratch_amount(study, run, batch_sizes)
             matched = "pretraining + fine-tuning" if run.init == "scratch" else "fine-tuning only"
         task_config = stage_config(study, run, "scratch", data_root, run_root / "scratch", limit_train=limit, amount=amount,
-                                   train_windows=train_windows, unit=unit)
-        log.info("%s: training from scratch (%g %s)", run.name, amount, unit)
+                                   train_windows=train_windows, unit=unit, plateau=plateau)
+        log.info("%s: training from scratch (%s)", run.name,
+                 f"{plateau.describe()}" if plateau is not None else f"{amount:g} {unit}")
         task = train_or_share(task_config, layout.runs.parent)
         stages["scratch"] = _stage_compute(task, to_dict(task_config), amount)
         configs["scratch"] = to_dict(task_config)
@@ -553,13 +617,20 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
                "total_budget": sum(s["budget"] for s in stages.values()),
                "total_steps": sum(s["steps"] for s in stages.values()), "total_samples": sum(s["samples"] for s in stages.values()),
                "total_seconds": train_seconds, "matched_to": matched,
-               "rule": "scratch = RMP's pretraining + fine-tuning budget (steps x batch, or minutes); scratch_time = the "
-                       "measured wall-clock of the same-seed RMP run; scratch_ft = the fine-tuning budget only"}
-    log.info("%s: evaluating %s", run.name, task["last"])
-    evaluation = evaluate_run(study, run, task["last"], data_root, configs.get("finetune") or configs["scratch"])
+               "plateau": asdict(budget.plateau) if budget.plateau is not None else None,
+               "rule": "scratch = RMP's pretraining + fine-tuning budget (steps x batch, or minutes; under a plateau budget "
+                       "the steps x batch the same-seed RMP run took); scratch_time = the measured wall-clock of the same-seed "
+                       "RMP run; scratch_ft = the fine-tuning budget only; scratch_plateau = its own plateau"}
+    task_config = configs.get("finetune") or configs["scratch"]
+    # a stage trained to its plateau is read in its best state, a fixed budget in its last
+    state = "best" if task_config["trainer"].get("early_stopping") else "last"
+    log.info("%s: evaluating %s", run.name, task[state])
+    evaluation = evaluate_run(study, run, task[state], data_root, task_config, state=state)
     pre_seconds = stages.get("pretrain", {}).get("seconds", 0.0)
     result = {
-        "study": study.name, "run": run.name, "group": run.group, "label": INIT_LABELS[run.init], "fields": run.fields(),
+        "study": study.name, "run": run.name, "group": run.group, "label": INIT_LABELS[run.init],
+        # windows: the task stage's training windows (data.task_train_windows), for tables grouped by data size
+        "fields": {**run.fields(), "windows": limit or train_windows},
         "seed": run.seed,
         "quick": study.quick,
         "data": {"root": str(data_root), "train_windows": train_windows, "task_train_windows": limit or train_windows},
@@ -573,6 +644,11 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     return result
+
+
+def _amount_text(amount: float | None, budget) -> str:
+    """A stage's budget for the log: ``400 steps``, or the plateau it trains to."""
+    return budget.plateau.describe() if budget.plateau is not None else f"{amount:g} {budget.unit}"
 
 
 def _wall_clock_budget(study: Study, run: Run, layout: Layout) -> tuple[float, str]:
@@ -684,8 +760,8 @@ def run_study(study: Study, data: Path | None = None, layout: Layout | None = No
     layout = layout or Layout.for_study(study)
     runs = study.select(only)
     todo = [r for r in runs if not (layout.results / f"{r.name}.json").exists()]
-    # a scratch_time run's budget is the measured time of its RMP pair: those run first
-    todo.sort(key=lambda r: r.init == "scratch_time")
+    # a scratch_time run's budget (under a plateau budget a scratch run's too) is measured on its RMP pair: those run first
+    todo.sort(key=study.needs_pair)
     log.info("study %s: %d runs selected, %d done, %d to run (results in %s)", study.name, len(runs), len(runs) - len(todo), len(todo),
              layout.results)
     if not todo:

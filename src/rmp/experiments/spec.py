@@ -11,7 +11,8 @@ model           backbone: ``configs/sumo/MODEL/{pretrain,finetune,scratch}.yaml`
 init            ``rmp`` (pretrain, then fine-tune), ``scratch`` (the pretraining + fine-tuning budget in
                 steps x batch), ``scratch_time`` (the measured wall-clock of the same-seed RMP run:
                 pretraining steps cost more than task steps), ``scratch_ft`` (the fine-tuning budget
-                only: equal fine-tuning compute, labelled so)
+                only: equal fine-tuning compute, labelled so), ``scratch_plateau`` (trained to its
+                own plateau of validation minADE: the study's ``budget.plateau``, or a default one)
 task            the training task mask: motion | conditional | occlusion
 seed            one seed for every stage of the run (the study's ``seeds`` unless a grid sets it)
 profile, ratio  the pretraining mask (pointwise | patchwise | time, share hidden)
@@ -42,9 +43,9 @@ from omegaconf import OmegaConf
 from rmp.training.config import CONFIG_DIR
 
 STUDY_DIR = CONFIG_DIR / "experiments"
-INITS = ("rmp", "scratch", "scratch_time", "scratch_ft")
+INITS = ("rmp", "scratch", "scratch_time", "scratch_ft", "scratch_plateau")
 TASKS = ("motion", "conditional", "occlusion")
-PROFILES = ("pointwise", "patchwise", "time")
+PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
 AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor")
 # what each evaluation scores: the model's own agent set, the conditional set (ego and samples
@@ -56,7 +57,11 @@ SCORED = ("model", "conditional", "occluded", "occluded_subsets", "conditional_s
 UNITS = ("steps", "minutes")
 MODEL_LABELS = {"autobot_ego": "AutoBot-Ego", "autobot_joint": "AutoBot-Joint", "hivt64": "HiVT-64", "hivt128": "HiVT-128"}
 INIT_LABELS = {"rmp": "RMP + fine-tune", "scratch": "scratch (equal total budget)", "scratch_time": "scratch (equal wall-clock)",
-               "scratch_ft": "scratch (fine-tuning budget only)"}
+               "scratch_ft": "scratch (fine-tuning budget only)", "scratch_plateau": "scratch (own plateau)"}
+# a ``scratch_plateau`` run of a study with a steps budget: this patience (validations), and a cap of
+# this many times the scratch baseline's equal total budget
+DEFAULT_PATIENCE = 5
+DEFAULT_CAP_FACTOR = 4
 
 
 @dataclass(frozen=True)
@@ -147,23 +152,43 @@ def _percent(value: float) -> str:
 
 
 @dataclass(frozen=True)
+class Plateau:
+    """Train a stage until validation stops improving: ``patience`` validations without an improvement of
+    more than ``min_delta`` in the stage's validation metric, or ``max_steps`` (the safety net)."""
+
+    patience: int
+    max_steps: int
+    min_delta: float = 0.0
+
+    def describe(self) -> str:
+        delta = f" by more than {self.min_delta:g}" if self.min_delta else ""
+        return f"until validation has not improved{delta} for {self.patience} validations (at most {self.max_steps} steps)"
+
+
+@dataclass(frozen=True)
 class Budget:
-    """Training budget per stage: ``steps`` (of ``data.batch_size`` scenarios) or ``minutes``.
+    """Training budget per stage: ``steps`` (of ``data.batch_size`` scenarios) or ``minutes``, or
+    ``plateau``: every stage to its own plateau (``pretrain`` and ``finetune`` are None then).
 
     RMP gets ``pretrain`` + ``finetune``; the scratch baseline the same total (``scratch_total``),
-    the ``scratch_ft`` variant ``finetune`` only. Validation runs every ``validate_every`` steps
-    (steps budgets must be multiples of it, so the last state is validated and saved)."""
+    the ``scratch_ft`` variant ``finetune`` only (with ``plateau``: the steps x batch the same-seed RMP
+    run took). Validation runs every ``validate_every`` steps (steps budgets and the plateau's cap
+    must be multiples of it, so the last state is validated and saved)."""
 
     unit: str
-    pretrain: float
-    finetune: float
+    pretrain: float | None
+    finetune: float | None
     validate_every: int
+    plateau: Plateau | None = None
 
     @property
     def scratch_total(self) -> float:
         return self.pretrain + self.finetune
 
     def describe(self) -> str:
+        if self.plateau is not None:
+            return (f"every stage (pretraining, fine-tuning, scratch_plateau) {self.plateau.describe()}, validating every "
+                    f"{self.validate_every} steps; scratch: the steps x batch of the same-seed RMP run")
         unit = "steps" if self.unit == "steps" else "min"
         return (f"RMP: {self.pretrain:g} {unit} pretraining + {self.finetune:g} {unit} fine-tuning; scratch: "
                 f"{self.scratch_total:g} {unit} (the same total)")
@@ -227,9 +252,15 @@ class Study:
     def settings(self, model: str) -> ModelSettings:
         return self.models.get(model, ModelSettings())
 
+    def needs_pair(self, run: Run) -> bool:
+        """Whether a run's budget is measured on its RMP pair (``wall_clock_pair``), which runs first:
+        ``scratch_time`` always, ``scratch`` and ``scratch_ft`` under a plateau budget."""
+        return run.init == "scratch_time" or (self.budget.plateau is not None and run.init in ("scratch", "scratch_ft"))
+
     def wall_clock_pair(self, run: Run) -> Run:
         """The RMP run (the study's default pretraining recipe, same model, task, data and seed) whose
-        measured wall-clock a ``scratch_time`` run gets."""
+        measured wall-clock a ``scratch_time`` run gets (and, under a plateau budget, whose steps a
+        ``scratch`` or ``scratch_ft`` run gets)."""
         recipe = {axis: self.defaults[axis] for axis in PRETRAIN_AXES}
         pair = make_run({**run.fields(), **recipe, "init": "rmp"})
         if pair not in self.runs:
@@ -318,16 +349,20 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
         estimate=str(raw.get("estimate") or "").strip(),
     )
     for run in runs:
-        if run.init == "scratch_time":
+        if study.needs_pair(run):
             study.wall_clock_pair(run)
+        if run.init == "scratch_plateau" and budget.unit != "steps":
+            raise ValueError(f"{path}: {run.name}: scratch_plateau needs a steps budget or budget.plateau (its cap is in steps)")
     return study
 
 
 def _budget(raw: dict[str, Any] | None, path: Path) -> Budget:
     raw = dict(raw or {})
-    unknown = set(raw) - {"unit", "pretrain", "finetune", "validate_every"}
+    unknown = set(raw) - {"unit", "pretrain", "finetune", "validate_every", "plateau"}
     if unknown:
         raise ValueError(f"{path}: unknown keys in 'budget' {sorted(unknown)}")
+    if raw.get("plateau") is not None:
+        return _plateau_budget(raw, path)
     try:
         budget = Budget(unit=str(raw.get("unit", "steps")), pretrain=float(raw["pretrain"]), finetune=float(raw["finetune"]),
                         validate_every=int(raw.get("validate_every", 100)))
@@ -343,6 +378,34 @@ def _budget(raw: dict[str, Any] | None, path: Path) -> Budget:
             if value != int(value) or int(value) % budget.validate_every:
                 raise ValueError(f"{path}: budget.{stage}={value:g} steps is not a multiple of validate_every="
                                  f"{budget.validate_every} (the last state would not be validated and saved)")
+    return budget
+
+
+def _plateau_budget(raw: dict[str, Any], path: Path) -> Budget:
+    """``budget: {plateau: {patience, max_steps, min_delta}, validate_every}``: every stage to its plateau."""
+    given = raw["plateau"]
+    if not isinstance(given, dict):
+        raise ValueError(f"{path}: budget.plateau must be a mapping {{patience, max_steps, min_delta}}, got {given!r}")
+    unknown = set(given) - {"patience", "max_steps", "min_delta"}
+    if unknown:
+        raise ValueError(f"{path}: unknown keys in 'budget.plateau' {sorted(unknown)}; known: ['max_steps', 'min_delta', 'patience']")
+    fixed = [key for key in ("pretrain", "finetune") if key in raw]
+    if fixed:
+        raise ValueError(f"{path}: budget.plateau trains every stage to its plateau; budget.{fixed[0]} is not used with it "
+                         "(remove it, or remove budget.plateau for a fixed budget)")
+    if raw.get("unit", "steps") != "steps":
+        raise ValueError(f"{path}: budget.plateau counts steps (its max_steps is the cap); budget.unit must be steps")
+    try:
+        plateau = Plateau(patience=int(given["patience"]), max_steps=int(given["max_steps"]),
+                          min_delta=float(given.get("min_delta", 0.0)))
+    except KeyError as missing:
+        raise ValueError(f"{path}: budget.plateau needs {missing.args[0]!r}") from None
+    budget = Budget(unit="steps", pretrain=None, finetune=None, validate_every=int(raw.get("validate_every", 100)), plateau=plateau)
+    if plateau.patience < 1 or plateau.max_steps < 1 or plateau.min_delta < 0 or budget.validate_every < 1:
+        raise ValueError(f"{path}: budget.plateau needs patience >= 1, max_steps >= 1, min_delta >= 0, got {given}")
+    if plateau.max_steps % budget.validate_every:
+        raise ValueError(f"{path}: budget.plateau.max_steps={plateau.max_steps} is not a multiple of validate_every="
+                         f"{budget.validate_every} (the last state would not be validated and saved)")
     return budget
 
 

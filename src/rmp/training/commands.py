@@ -8,6 +8,11 @@ or slim, the newest checkpoint that resumes) with the run's own config: a config
 one stored in that checkpoint and in ``config.yaml`` is refused, listing the differing keys, unless
 ``--allow-change KEY`` names each of them; a checkpoint of another stage is always refused.
 
+``trainer.early_stopping: {monitor, patience, min_delta}`` trains until validation stops improving
+(Lightning's ``EarlyStopping``; ``trainer.max_steps`` stays the safety net) and ``best.ckpt`` then follows
+its monitor; ``train_summary.json`` records the steps done, the best checkpoint's step and value and why
+training stopped (``plateau``, ``cap``, ``budget`` or ``time``: ``stop_reason``).
+
 Faults: SIGTERM (to the main process or its whole group, loader workers included) saves
 ``last.ckpt`` at the stop point and exits 143, SIGINT (Ctrl+C) likewise with 130; the resumed run
 is the run that was not stopped (the training order's position is in the checkpoint). A non-finite
@@ -31,7 +36,8 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint, Timer
+from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint, Timer
+from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import OmegaConf
@@ -42,6 +48,7 @@ from rmp.training.checkpoints import (
     SafeCheckpointIO,
     freeze,
     newest_resumable,
+    read_checkpoint,
     remove_temporary,
     transfer_pretrained,
 )
@@ -186,6 +193,28 @@ class CheckpointOnSigterm(Callback):
             self.saved = True
 
 
+def checkpoint_monitor(config: dict[str, Any]) -> tuple[str, str]:
+    """(metric, mode) the best checkpoint follows: ``trainer.early_stopping.monitor`` when early stopping
+    names one (so ``best.ckpt`` is the state the plateau is measured from), else the stage's ``MONITOR``."""
+    monitor, mode = MONITOR[config["stage"]]
+    early = config["trainer"].get("early_stopping") or {}
+    return early.get("monitor") or monitor, mode
+
+
+def stop_reason(trainer: L.Trainer) -> str:
+    """Why a finished training stopped: ``plateau`` (early stopping's patience ran out), ``time``
+    (``trainer.max_time``), ``cap`` (``trainer.max_steps`` with early stopping: the safety net),
+    ``budget`` (``trainer.max_steps`` or ``max_epochs`` of a fixed budget)."""
+    early = next((c for c in trainer.callbacks if isinstance(c, EarlyStopping)), None)
+    if early is not None and early.stopping_reason == EarlyStoppingReason.PATIENCE_EXHAUSTED:
+        return "plateau"
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    remaining = None if timer is None else timer.time_remaining("train")
+    if remaining is not None and remaining <= 0:
+        return "time"
+    return "budget" if early is None else "cap"
+
+
 def experiment_loggers(choice: str, run_dir: Path) -> list:
     """The loggers of a run: the experiment tracker ``trainer.logger`` names (``tensorboard``: RUN/logs/
     tensorboard; ``wandb``: Weights & Biases, offline with ``WANDB_MODE=offline``, the project
@@ -217,8 +246,15 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     (``resolve_accelerator``, ``resolve_precision``)."""
     quiet_lightning()
     tcfg = {key: value for key, value in config["trainer"].items() if value is not None}
-    monitor, mode = MONITOR[config["stage"]]
+    monitor, mode = checkpoint_monitor(config)
     folder = run_dir / "checkpoints"
+    # trainer.early_stopping: stop after `patience` validations without an improvement of more than
+    # `min_delta` in the monitored metric (the best checkpoint follows the same metric); checked at
+    # every validation, mid-epoch ones included
+    early = tcfg.pop("early_stopping", None)
+    stoppers = [] if early is None else [
+        EarlyStopping(monitor=monitor, mode=mode, patience=int(early["patience"]), min_delta=float(early.get("min_delta") or 0.0),
+                      check_on_train_epoch_end=False, verbose=False)]
     best = FiniteCheckpoint(dirpath=folder, filename="best", monitor=monitor, mode=mode, save_top_k=1,
                             save_on_train_epoch_end=False, enable_version_counter=False)
     # the latest state after every validation, whether or not it is the best (for --resume)
@@ -235,7 +271,8 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     options = {"gradient_clip_val": config["optim"]["grad_clip"], "deterministic": False, "num_sanity_val_steps": 0, **tcfg}
     return L.Trainer(
         default_root_dir=run_dir,
-        callbacks=[best, last, timer, ValidateAtMaxSteps(), LearningRateMonitor(logging_interval="epoch")] + guards + (extra_callbacks or []),
+        callbacks=[best, last, timer, ValidateAtMaxSteps(), LearningRateMonitor(logging_interval="epoch")] + stoppers + guards
+        + (extra_callbacks or []),
         plugins=[SafeCheckpointIO()],
         logger=loggers,
         **options,
@@ -252,9 +289,12 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
 
 
 def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """Dotted keys whose values differ between two configs (missing on one side counts)."""
+    """Dotted keys whose values differ between two configs (missing on one side counts, except a key
+    the old config lacks that is null in the new one: an option added since the run started, left
+    off, such as ``trainer.early_stopping``)."""
     a, b = _flatten(old), _flatten(new)
-    return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
+    return sorted(k for k in set(a) | set(b)
+                  if a.get(k, "<absent>") != b.get(k, "<absent>") and not (k not in a and b[k] is None))
 
 
 # what may differ on --resume without being named: the budget (extending a run is what resuming is
@@ -398,10 +438,23 @@ def fit(config_node, resume: bool = False, allow_change: list[str] = ()) -> dict
                "steps": trainer.global_step, "this_start_seconds": this_start,
                "precision": str(trainer.precision),  # trainer.precision=auto resolved (resolve_precision)
                "device": str(trainer.strategy.root_device), "world_size": trainer.world_size}  # trainer.accelerator=auto resolved
+    summary.update(_best_and_stop(trainer, config, best))
     summary["global_rank"] = trainer.global_rank
     if trainer.is_global_zero:
         (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _best_and_stop(trainer: L.Trainer, config: dict[str, Any], best: str) -> dict[str, Any]:
+    """The summary's stopping record: the monitored metric, the step of the best checkpoint and its value,
+    why training stopped (``stop_reason``) and the early stopping's patience / min_delta and step cap
+    (None for a fixed budget)."""
+    score = trainer.checkpoint_callback.best_model_score
+    early = config["trainer"].get("early_stopping") or {}
+    return {"monitor": checkpoint_monitor(config)[0], "best_step": int(read_checkpoint(best).get("global_step", -1)),
+            "best_value": None if score is None else float(score), "stopped": stop_reason(trainer),
+            "patience": early.get("patience"), "min_delta": float(early.get("min_delta") or 0.0) if early else None,
+            "cap": trainer.max_steps if early and trainer.max_steps > 0 else None}
 
 
 # --------------------------------------------------------------------------- CLI

@@ -37,7 +37,7 @@ DEFAULTS: dict[str, Any] = {
     "model": {"name": "autobot_joint", "num_modes": 6},
     "mask": {
         "task": "pretrain",  # pretrain | motion | conditional | occlusion
-        "profile": "pointwise",  # pointwise | patchwise | time
+        "profile": "pointwise",  # pointwise | patchwise | time | suffix | long_patch
         "ratio": 0.75,
         "patch_seconds": [0.5, 1.0],
         "target_policy": "all",  # all | hidden
@@ -71,6 +71,10 @@ DEFAULTS: dict[str, Any] = {
         "log_every_n_steps": 20,
         "enable_progress_bar": True,
         "val_check_interval": None,
+        # stop when the validation metric stops improving (Lightning's EarlyStopping): {monitor (null: the
+        # stage's checkpoint metric), patience (validations), min_delta}; the best checkpoint then follows
+        # the same monitor. null: train for the budget
+        "early_stopping": None,
     },
     "eval": {
         "convention": "argoverse",  # argoverse | nuscenes | nuscenes_keyframes (rmp.metrics.CONVENTIONS)
@@ -178,6 +182,7 @@ def _check(config: DictConfig) -> None:
     max_time = config.trainer.get("max_time")
     if max_time is not None and not (isinstance(max_time, str) and re.fullmatch(r"\d+:\d\d:\d\d:\d\d", max_time.strip())):
         raise ValueError(f"trainer.max_time must be DD:HH:MM:SS (e.g. 00:01:30:00 for 90 minutes) or null, got {max_time!r}")
+    _check_early_stopping(config.trainer.get("early_stopping"))
     if config.stage not in ("pretrain", "finetune", "scratch"):
         raise ValueError(f"stage must be pretrain, finetune or scratch, got {config.stage!r}")
     if config.stage == "pretrain" and config.mask.task != "pretrain":
@@ -192,6 +197,30 @@ def _check(config: DictConfig) -> None:
             raise ValueError(
                 f"pretrain.decode_rows is for autobot_ego (each row decoded as its own ego); {config.model.get('name')} decodes every agent jointly"
             )
+
+
+EARLY_STOPPING_KEYS = ("monitor", "patience", "min_delta")
+
+
+def _check_early_stopping(early: Any) -> None:
+    """``trainer.early_stopping``: null, or {monitor (a logged metric, or null), patience (validations
+    without an improvement, >= 1), min_delta (the smallest improvement that counts, >= 0)}."""
+    if early is None:
+        return
+    if not isinstance(early, DictConfig):
+        raise ValueError(f"trainer.early_stopping must be null or a group {{monitor, patience, min_delta}}, got {early!r}")
+    extra = set(early.keys()) - set(EARLY_STOPPING_KEYS)
+    if extra:
+        raise ValueError(f"unknown keys in 'trainer.early_stopping': {sorted(extra)}; known: {list(EARLY_STOPPING_KEYS)}")
+    patience = early.get("patience")
+    if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
+        raise ValueError(f"trainer.early_stopping.patience must be a whole number of validations >= 1, got {patience!r}")
+    min_delta = early.get("min_delta", 0.0)
+    if isinstance(min_delta, bool) or not isinstance(min_delta, (int, float)) or min_delta < 0:
+        raise ValueError(f"trainer.early_stopping.min_delta must be a number >= 0, got {min_delta!r}")
+    monitor = early.get("monitor")
+    if monitor is not None and not (isinstance(monitor, str) and monitor.startswith("val/")):
+        raise ValueError(f"trainer.early_stopping.monitor must be a validation metric (val/...) or null, got {monitor!r}")
 
 
 def _check_constructor_keys(config: DictConfig) -> None:

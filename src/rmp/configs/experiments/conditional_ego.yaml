@@ -45,6 +45,15 @@ report:
   references:
     - {label: "vs the same recipe without the ego's plan", set: {task: motion}}
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+notes: >
+  Can the data carry it? A learning-free check before any training (`python benchmarks/conditional_rule.py
+  ROOT`, 1,000 test windows of a small benchmark simulated for the check, 2026-12-24): constant velocity
+  predicts every agent, and a rule that knows the ego's true future moves each in-lane follower by the
+  ego's deviation from constant velocity 0.5 s later. With `--ego interacting` the rule cuts ADE on
+  the 1,039 followers by 15.9 % (1.795 to 1.509 m), on the 2,722 influenced agents by 6.7 % and on
+  the whole conditional set (7,431 agents) by 3.1 %; with random egos no follower is stored and the
+  rule changes nothing (constant velocity ADE 0.684 on 8,564 agents). So the plan is worth something
+  to the influenced agents here, and little to the set as a whole.
 estimate: >
   4 runs and 1 pretraining a seed (12 runs, 3 pretrainings): AutoBot-Joint on the CPU preset takes
   about 0.8 s a task step and 1.3 s a pretraining step with the cores idle (11 min a scratch run,
