@@ -112,12 +112,15 @@ def test_hard_occlusion_study_scores_every_subset_over_several_observers(synthet
         assert occluded == result["metrics"]["argoverse"] and occluded["num_agents"] > 0
         for subset in SUBSETS:  # every subset is part of the occluded agents
             assert result["subsets"][subset]["nuscenes"]["num_agents"] <= occluded["num_agents"]
+        full = result["subsets_full_history"]  # the same checkpoint given every history cell, on the same agents
+        assert {n: full[n]["argoverse"]["num_agents"] for n in SUBSETS} == {n: result["subsets"][n]["argoverse"]["num_agents"] for n in SUBSETS}
         fair = result["constant_velocity"]["argoverse"]
         assert fair["num_agents"] == occluded["num_agents"] and result["constant_velocity_stored"]["argoverse"]["min_ade"] != fair["min_ade"]
     # the same agents for every run (the subsets depend on the data and the mask, not on the weights)
     assert len({r["subsets"]["hidden_5"]["argoverse"]["num_agents"] for r in results.values()}) == 1
     report = (tmp_path / "report" / "occlusion_hard.md").read_text()
     assert "Subset `hidden_5`" in report and "from their shown cells" in report and "unanchored head" in report
+    assert "given the full history, subset `hidden_5`" in report
 
 
 def test_interacting_ego_study_scores_both_tasks_on_the_same_subsets(synthetic_root, tmp_path):

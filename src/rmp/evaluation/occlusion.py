@@ -89,13 +89,16 @@ def windows_with_occlusion(dataset, batch_size: int = 256) -> list[int]:
 
 
 def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, split: str = "test", batch_size: int = 64,
-                             observers: int | None = None, references: bool = True) -> dict[str, Any]:
+                             observers: int | None = None, references: bool = True, full_history: bool = True) -> dict[str, Any]:
     """A task checkpoint under the occlusion mask of every observer view of ``DATA_ROOT/SPLIT``.
 
     Returns ``{"subsets": {SUBSET: {CONVENTION: metrics}}, "constant_velocity": {REFERENCE: {SUBSET:
     {CONVENTION: metrics}}}, "views": V, "windows": [windows scored per view], "scenarios": N}``, each
     metrics dict with ``num_agents``. ``observers``: the first so many views (default: every view
-    the labels have). ``references=False`` leaves the constant-velocity figures out."""
+    the labels have). ``references=False`` leaves the constant-velocity figures out. ``full_history``:
+    also ``"full_history": {SUBSET: {CONVENTION: metrics}}``, the same checkpoint under the motion mask
+    (every history cell shown) on the same agents, which tells a model that breaks on gaps from one
+    that is weak everywhere."""
     from rmp.data.loader import ScenarioDataset, make_loader
     from rmp.training.checkpoints import load_module
 
@@ -115,17 +118,24 @@ def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, spli
         views = observers
     k, joint = int(config["model"]["num_modes"]), is_joint(config["model"]["name"])
     future, time_step = first.future_steps, first.time_step
-    scores = SubsetScores(SUBSETS, k, joint, float(config["eval"]["miss_threshold"]), REFERENCES if references else ())
-    windows = []
+    miss = float(config["eval"]["miss_threshold"])
+    scores = SubsetScores(SUBSETS, k, joint, miss, REFERENCES if references else ())
+    full_scores = SubsetScores(SUBSETS, k, joint, miss) if full_history else None
+    datasets = [ScenarioDataset(path, config["data"]["max_agents"], config["data"]["max_polylines"], observer=view)
+                for view in range(views)]
+    chosen_per_view = [windows_with_occlusion(dataset) for dataset in datasets]
     with torch.no_grad():
-        for view in range(views):
-            dataset = ScenarioDataset(path, config["data"]["max_agents"], config["data"]["max_polylines"], observer=view)
-            chosen = windows_with_occlusion(dataset)
-            windows.append(len(chosen))
+        # the same checkpoint given every history cell (the motion mask) on the windows any view scores:
+        # what the occlusion costs it on the same agents
+        unmasked = _full_history_outputs(checkpoint, first, sorted(set().union(*chosen_per_view)), batch_size) if full_history else {}
+        for view, (dataset, chosen) in enumerate(zip(datasets, chosen_per_view)):
             if not chosen:
                 continue
             for index, batch in enumerate(make_loader(torch.utils.data.Subset(dataset, chosen), batch_size, shuffle=False)):
                 out = module.predict_step(batch, index)
+                if full_scores is not None:
+                    rows = [unmasked[int(i)] for i in batch["index"]]
+                    full_scores.update({key: torch.stack([row[key] for row in rows]) for key in rows[0]}, subset_masks(out))
                 predictions = {}
                 if references:
                     masked = module.masker(batch, epoch=0)  # the same (fixed) evaluation mask as predict_step
@@ -134,18 +144,25 @@ def evaluate_occlusion_views(checkpoint: str | Path, data_root: str | Path, spli
                                    "stored_velocity": stored_velocity(masked, future, time_step)[:, :, :rows]}
                 scores.update(out, subset_masks(out), predictions)
     subsets, reference_figures = scores.compute()
-    result: dict[str, Any] = {"subsets": subsets, "views": views, "windows": windows, "scenarios": len(first),
-                              "definitions": {"hidden_steps": HIDDEN_STEPS, "few_shown": FEW_SHOWN}}
+    result: dict[str, Any] = {"subsets": subsets, "views": views, "windows": [len(c) for c in chosen_per_view],
+                              "scenarios": len(first), "definitions": {"hidden_steps": HIDDEN_STEPS, "few_shown": FEW_SHOWN}}
+    if full_scores is not None:
+        result["full_history"] = full_scores.compute()[0]
     if references:
         result["constant_velocity"] = reference_figures
     return result
 
-    result: dict[str, Any] = {
-        "subsets": {name: {c: values(model_metrics[name][c], name) for c in CONVENTIONS} for name in SUBSETS},
-        "views": views, "windows": windows, "scenarios": len(first),
-        "definitions": {"hidden_steps": HIDDEN_STEPS, "few_shown": FEW_SHOWN},
-    }
-    if references:
-        result["constant_velocity"] = {ref: {name: {c: values(reference_metrics[ref][name][c], name) for c in CONVENTIONS}
-                                             for name in SUBSETS} for ref in REFERENCES}
-    return result
+
+def _full_history_outputs(checkpoint: str | Path, dataset, indices: list[int], batch_size: int) -> dict[int, dict[str, torch.Tensor]]:
+    """Per window (cache index) the checkpoint's prediction, probabilities, truth and valid under the
+    motion mask, each in that pass's own scene frame (the metrics do not depend on the frame)."""
+    from rmp.data.loader import make_loader
+    from rmp.training.checkpoints import load_module
+
+    module = load_module(checkpoint, {"mask": {"task": "motion"}}).eval()
+    outputs: dict[int, dict[str, torch.Tensor]] = {}
+    for index, batch in enumerate(make_loader(torch.utils.data.Subset(dataset, indices), batch_size, shuffle=False)):
+        out = module.predict_step(batch, index)
+        for row, window in enumerate(batch["index"].tolist()):
+            outputs[window] = {key: out[key][row] for key in ("prediction", "probabilities", "truth", "valid")}
+    return outputs

@@ -205,7 +205,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         f"(`results/{study.name}/*.json`) on {time.strftime('%Y-%m-%d')}; edit the study (`configs/experiments/{study.name}.yaml`), "
         "not this page.*",
         "",
-        f"- **Data**: `{first['data']['root']}` ({first['data']['train_windows']:,} training windows), evaluated on the "
+        f"- **Data**: {_data_text(results)}, evaluated on the "
         f"`{evaluation['split']}` split ({evaluation['scenarios']:,} scenarios) under the `{evaluation['task']}` mask; "
         f"scored agents: {_scored_text(evaluation)}.",
         f"- **Budget**: {study.budget.describe()}; seeds {', '.join(map(str, study.seeds))}. "
@@ -235,6 +235,19 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
     return "\n".join(lines)
 
 
+def _data_text(results: list[dict[str, Any]]) -> str:
+    """The task data roots of the results (training windows of each), and the pretraining's where it differs."""
+    def listed(key: str, count: str) -> str:
+        roots = dict.fromkeys((r["data"].get(key), r["data"].get(count)) for r in results if r["data"].get(key))
+        return ", ".join(f"`{root}` ({windows:,} training windows)" if windows else f"`{root}`" for root, windows in roots)
+
+    text = listed("root", "train_windows")
+    pretrain = {r["data"].get("pretrain_root") for r in results if r["data"].get("pretrain_root")}
+    if pretrain - {r["data"]["root"] for r in results}:
+        text += f"; pretraining on the train and val splits of {listed('pretrain_root', 'pretrain_train_windows')}"
+    return text
+
+
 def _evaluated_state(results: list[dict[str, Any]]) -> str:
     if all(r["evaluation"].get("checkpoint", "last") == "last" for r in results):
         return "- **Evaluated state**: the last checkpoint of each run (the end of its cosine schedule; nothing picked on validation)."
@@ -243,7 +256,7 @@ def _evaluated_state(results: list[dict[str, Any]]) -> str:
 
 
 def _tables(study: Study, rows: list[Row], results: list[dict[str, Any]], metrics: list[str], k: int, planned: dict[str, int],
-            title: str = "Results", suffix: str = "") -> list[str]:
+            title: str = "Results", suffix: str = "", references: bool = True) -> list[str]:
     """The results table (every row, the constant-velocity rows) and one relative-change table per
     reference of the study."""
     lines = [
@@ -262,7 +275,7 @@ def _tables(study: Study, rows: list[Row], results: list[dict[str, Any]], metric
         lines.append(f"| {label} | – | " + " | ".join(cells) + " | – | – |")
     lines.append("")
     by_name = {row.name: row for row in rows}
-    for ref_label, changes in study.report.references:
+    for ref_label, changes in study.report.references if references else ():
         pairs = []
         for row in rows:
             if dict(changes).get("init") == "rmp" and row.fields["init"] != "rmp":
@@ -333,6 +346,14 @@ def _subset_sections(study: Study, results: list[dict[str, Any]], metrics: list[
         rows = build_rows(views, study)
         lines += _tables(study, rows, views, metrics, k, planned, f"Subset `{name}`: {SUBSET_TITLES.get(name, name)} ({count:,} agents)",
                          f", `{name}`")
+    with_full = [r for r in with_subsets if r.get("subsets_full_history")]
+    for name in names if with_full else ():
+        views = [{**r, "metrics": r["subsets_full_history"][name], "constant_velocity": {}, "constant_velocity_stored": {}}
+                 for r in with_full]
+        count = views[0]["metrics"].get(metrics[0].partition("/")[0], {}).get("num_agents", 0)
+        lines += _tables(study, build_rows(views, study), views, metrics, k, planned,
+                         f"The same checkpoints given the full history, subset `{name}` ({count:,} agents; no cell hidden: "
+                         "what the occlusion costs each model)", f", `{name}`, full history", references=False)
     with_paper = [r for r in with_subsets if r.get("paper")]
     if with_paper:
         views = [paper_view(r) for r in with_paper]
@@ -400,7 +421,7 @@ def _figure_caption(study: Study) -> str:
                 "RMP's curve starts after its pretraining time. Seconds are estimated as step × the stage's mean seconds per step.")
     what = f"{spec.figure_metric} (mean ± std over seeds)"
     if spec.figure == "lines":
-        return f"{what} against {spec.figure_x}."
+        return f"{what} against {_X_AXES.get(spec.figure_x, (1.0, spec.figure_x))[1]}."
     return f"{what}; vertical broken lines: constant velocity on the same agents (one style per agent set, in the legend)."
 
 
@@ -458,22 +479,23 @@ def study_figure(study: Study, results: list[dict[str, Any]]):
         ax.set_ylabel(f"validation minADE_{k} (m, Argoverse convention)")
     elif spec.figure == "lines":
         fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
-        series: dict[str, list[Row]] = {}
-        for row in rows:
-            f = row.fields
-            series.setdefault(f"{_model_label(f)}, {f['task']}, {INIT_LABELS[f['init']]}", []).append(row)
         scale, x_label = _X_AXES.get(spec.figure_x, (1.0, f"{spec.figure_x} (value of the run field)"))
+        placed = [(row, x) for row in rows if (x := figure_x_value(row, spec.figure_x)) is not None]
+        series = line_series([row for row, _ in placed], spec.figure_x)
+        x_of = {id(row): x for row, x in placed}
+        styles = {network: ("-", "--", ":", "-.")[index % 4]
+                  for index, network in enumerate(dict.fromkeys(row.fields.get("network") for row, _ in placed))}
         for name, members in series.items():
-            members = sorted(members, key=lambda r: float(r.fields[spec.figure_x]))
-            xs = [scale * float(r.fields[spec.figure_x]) for r in members]
+            members = sorted(members, key=lambda r: x_of[id(r)])
+            xs = [scale * x_of[id(r)] for r in members]
             stats = [r.stats(spec.figure_metric) for r in members]
             ax.errorbar(xs, [s[0] for s in stats], yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker="o", capsize=3,
-                        label=name, color=INIT_COLOURS.get(members[0].fields["init"]))
+                        label=name, color=INIT_COLOURS.get(members[0].fields["init"]), ls=styles[members[0].fields.get("network")])
         handles = ax.get_legend_handles_labels()[0]
-        if spec.figure_x == "fraction":
+        if spec.figure_x in ("fraction", "windows") and placed:  # data sizes: a log axis, a tick at every size run
             ax.set_xscale("log")
-            shares = sorted({100 * float(r.fields["fraction"]) for r in rows})
-            ax.set_xticks(shares, [f"{share:g}" for share in shares])
+            ticks = sorted({scale * x for _, x in placed})
+            ax.set_xticks(ticks, [f"{tick:,g}" for tick in ticks])
             ax.minorticks_off()
         ax.set_xlabel(x_label)
         ax.set_ylabel(f"{metric_label(spec.figure_metric, k)} (m, mean ± std over seeds)")
@@ -504,8 +526,46 @@ def study_figure(study: Study, results: list[dict[str, Any]]):
 # figure_x: (scale, axis label) of the run fields a "lines" figure can run over
 _X_AXES = {
     "fraction": (100.0, "share of the training windows for the task stage (%)"),
+    "windows": (1.0, "training windows of the task stage (log scale)"),
     "ratio": (100.0, "pretraining mask ratio (% of the valid cells hidden)"),
 }
+
+
+def figure_x_value(row: Row, axis: str) -> float | None:
+    """A row's value on a lines figure's x axis; ``windows``: the task stage's training windows (the
+    axis value, else what the run saw: results written before ``fields.windows`` lack it). None: not placed."""
+    value = row.fields.get(axis)
+    if value is None and axis == "windows":
+        value = row.results[0].get("data", {}).get("task_train_windows")
+    return None if value is None else float(value)
+
+
+def line_series(rows: list[Row], axis: str) -> dict[str, list[Row]]:
+    """Rows joined into the lines of a figure over ``axis``: one line per recipe (every field but the
+    axis and the seed; ``fraction`` and ``windows`` count as one axis, so results of either meet), named
+    by model, task, init and network, plus the fields that tell apart two lines of one such name."""
+    neutral = {"fraction": None, "windows": None} if axis in ("fraction", "windows") else {axis: None}
+    keyed: dict[str, tuple[dict[str, Any], list[Row]]] = {}
+    for row in rows:
+        # results written before an axis existed lack it: its value then
+        fields = {k: v for k, v in {"anchor": True, "network": None, **row.fields, **neutral}.items() if k != "seed"}
+        keyed.setdefault(json.dumps(fields, sort_keys=True, default=str), (fields, []))[1].append(row)
+    named: dict[str, list[tuple[dict[str, Any], list[Row]]]] = {}
+    for fields, members in keyed.values():
+        named.setdefault(_series_label(fields), []).append((fields, members))
+    series: dict[str, list[Row]] = {}
+    for label, entries in named.items():
+        keys = list(dict.fromkeys(k for fields, _ in entries for k in fields))
+        differing = [k for k in keys if len({json.dumps(fields.get(k), default=str) for fields, _ in entries}) > 1]
+        for fields, members in entries:
+            extra = ", ".join(f"{k} {fields.get(k)}" for k in differing)
+            series[f"{label} ({extra})" if extra else label] = members
+    return series
+
+
+def _series_label(fields: dict[str, Any]) -> str:
+    label = f"{_model_label(fields)}, {fields['task']}, {INIT_LABELS[fields['init']]}"
+    return label + (f", network {fields['network']}" if fields.get("network") is not None else "")
 
 
 def _model_label(fields: dict[str, Any]) -> str:

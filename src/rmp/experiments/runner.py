@@ -19,6 +19,10 @@ whose config is the same in every key but its folder is used where it lies (``sh
 the motion, conditional and occlusion studies pretrain each AutoBot-Joint seed once and train each
 motion-task model once.
 
+Data: a study's pretraining reads its ``pretrain_data`` (train and val caches), fine-tuning, scratch and the
+evaluation its ``data`` (both with the run's ``network`` put in for ``{network}``); ``prepare_data``
+checks every root before anything trains and names the command that makes a missing one.
+
 Layout: ``results/NAME/`` (committed), ``runs/experiments/NAME/`` (checkpoints, logs: not in git),
 ``docs/results/NAME.md`` (``--report``). ``--quick`` runs the study at a tiny size into a temporary
 folder (or ``--out``), never into ``results/``.
@@ -31,13 +35,14 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import subprocess
 import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from omegaconf import OmegaConf
 
@@ -224,8 +229,18 @@ def _train_windows(data_root: Path) -> int:
 
 
 def limit_for(run: Run, train_windows: int, batch_size: int) -> int | None:
-    """``data.limit_train`` for a run's fraction of the training windows (None: all of them);
-    at least one batch, since training batches drop the last incomplete one."""
+    """``data.limit_train`` for a run's fraction, or its ``windows``, of the training windows (None: all
+    of them); a fraction gives at least one batch, since training batches drop the last incomplete one.
+    ``data.limit_train`` takes the first N windows, so the sets of one data root are nested (the 200
+    inside the 1,000) and the same for every init and seed."""
+    if run.windows is not None:
+        if run.windows > train_windows:
+            raise ValueError(f"{run.name}: windows={run.windows:,}, but the task data's training split holds "
+                             f"{train_windows:,} windows; choose windows <= {train_windows:,} or simulate more (--train-windows)")
+        if run.windows < batch_size:
+            raise ValueError(f"{run.name}: windows={run.windows} is less than one training batch ({batch_size}); "
+                             "training batches drop an incomplete one")
+        return None if run.windows == train_windows else run.windows
     if run.fraction >= 1.0:
         return None
     return max(int(round(run.fraction * train_windows)), batch_size)
@@ -479,7 +494,8 @@ def _occlusion_subsets(checkpoint: str, data_root: Path, split: str, state: str 
     """``evaluate.scored: occluded_subsets``: every observer view of the split under the occlusion mask
     (``rmp.evaluation.occlusion``); the headline metrics are the occluded agents', ``subsets`` holds
     every subset (``subsets.NAME.CONVENTION.METRIC``) and ``constant_velocity`` the reference from the
-    shown cells (the stored-velocity one under ``constant_velocity_stored``)."""
+    shown cells (the stored-velocity one under ``constant_velocity_stored``); ``subsets_full_history``
+    the same checkpoint on the same agents given every history cell (the cost of the occlusion)."""
     from rmp.evaluation.occlusion import evaluate_occlusion_views
 
     figures = evaluate_occlusion_views(checkpoint, data_root, split)
@@ -490,7 +506,7 @@ def _occlusion_subsets(checkpoint: str, data_root: Path, split: str, state: str 
                            "definitions": figures["definitions"], "checkpoint": state},
             "constant_velocity": {"agents": "shown_cells", **references["shown_cells"]["occluded"]},
             "constant_velocity_stored": {"agents": "stored_velocity", **references["stored_velocity"]["occluded"]},
-            "subsets_constant_velocity": references}
+            "subsets_constant_velocity": references, "subsets_full_history": figures["full_history"]}
 
 
 def _conditional_subsets(checkpoint: str, data_root: Path, split: str, state: str = "last") -> dict[str, Any]:
@@ -560,11 +576,13 @@ def budget_unit(config: dict[str, Any]) -> str:
     return "minutes" if config["trainer"].get("max_time") else "steps"
 
 
-def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str, Any]:
-    """Train and evaluate one run; returns its result (not yet written)."""
+def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_root: Path | None = None) -> dict[str, Any]:
+    """Train and evaluate one run; returns its result (not yet written). ``data_root``: the task data
+    (fine-tuning, scratch, evaluation); ``pretrain_root``: the pretraining's (default: ``data_root``)."""
     from rmp.training.config import to_dict
 
     started = time.perf_counter()
+    pretrain_root = Path(pretrain_root) if pretrain_root is not None else Path(data_root)
     train_windows = _train_windows(data_root)
     run_root = layout.runs / run.name
     stages: dict[str, dict[str, Any]] = {}
@@ -577,9 +595,10 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
                                            train_windows=train_windows).data.batch_size)
                    for stage in ("pretrain", "finetune", "scratch")}
     limit = limit_for(run, train_windows, batch_sizes["scratch" if not run.pretrained else "finetune"])
+    pretrain_windows = _train_windows(pretrain_root) if run.pretrained else None
     if run.pretrained:
-        pre_config = stage_config(study, run, "pretrain", data_root, layout.runs / "pretrain" / run.pretrain_key,
-                                  train_windows=train_windows)
+        pre_config = stage_config(study, run, "pretrain", pretrain_root, layout.runs / "pretrain" / run.pretrain_key,
+                                  train_windows=pretrain_windows)
         log.info("%s: pretraining %s (%s)", run.name, run.pretrain_key, _amount_text(budget.pretrain, budget))
         pre = train_or_share(pre_config, layout.runs.parent)
         stages["pretrain"] = _stage_compute(pre, to_dict(pre_config), budget.pretrain)
@@ -633,7 +652,9 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout) -> dict[str
         "fields": {**run.fields(), "windows": limit or train_windows},
         "seed": run.seed,
         "quick": study.quick,
-        "data": {"root": str(data_root), "train_windows": train_windows, "task_train_windows": limit or train_windows},
+        "data": {"root": str(data_root), "train_windows": train_windows, "task_train_windows": limit or train_windows,
+                 # the pretraining's data (None for a run without one)
+                 "pretrain_root": str(pretrain_root) if run.pretrained else None, "pretrain_train_windows": pretrain_windows},
         **evaluation,
         "steps": compute["total_steps"], "wall_seconds": train_seconds,
         "compute": compute,
@@ -705,25 +726,123 @@ def label_splits(study: Study, runs: list[Run]) -> list[str]:
     return list(dict.fromkeys(splits))
 
 
-def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layout) -> Path:
-    """The data root of a run: ``--data``, else the study's (full size), else a tiny simulated SUMO
-    benchmark (quick). Quick runs label a copy for occlusion; full runs ask for ``rmp label-occlusion``."""
+# how to make the data roots the studies name: (path pattern, command); ``{network}`` is the network the
+# path names, ``{others}`` every other SUMO network
+DATA_COMMANDS = (
+    (r"data/sumo", "rmp data sumo data/sumo"),
+    (r"data/sumo-interacting", "rmp data sumo data/sumo-interacting --ego interacting"),
+    (r"data/sumo-pool", "rmp data sumo data/sumo-pool --train-windows 100000 --val-windows 3000 --test-windows 100 --seed 7"),
+    (r"data/sumo-transfer/without-(?P<network>\w+)", "rmp data sumo data/sumo-transfer/without-{network} --networks {others} "
+                                                     "--train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13"),
+    (r"data/sumo-transfer/(?P<network>\w+)", "rmp data sumo data/sumo-transfer/{network} --networks {network} "
+                                             "--train-windows 3000 --val-windows 1000 --test-windows 3000 --seed 11"),
+)
+
+
+def data_command(root: Path) -> str | None:
+    """The command that makes a data root a study names (``DATA_COMMANDS``), or None."""
+    from rmp.data.sumo import NETWORKS
+
+    for pattern, command in DATA_COMMANDS:
+        match = re.fullmatch(pattern, Path(root).as_posix())
+        if match:
+            network = match.groupdict().get("network")
+            return command.format(network=network, others=",".join(spec.name for spec in NETWORKS if spec.name != network))
+    return None
+
+
+class DataRoots(NamedTuple):
+    """The data one run reads: ``task`` (fine-tuning, scratch, evaluation), ``pretrain`` (its pretraining's train and val)."""
+
+    task: Path
+    pretrain: Path
+
+
+def _check_root(root: Path, splits: tuple[str, ...], what: str, option: str) -> None:
+    for split in dict.fromkeys(splits):
+        if not (root / split / "manifest.json").exists():
+            command = data_command(root)
+            hint = f" (make it with `{command}`)" if command else ""
+            raise ValueError(f"{root / split}: no cache there for {what}{hint}; pass {option} ROOT with {'/'.join(dict.fromkeys(splits))} "
+                             "caches")
+
+
+def _check_windows(runs: list[Run], roots: dict[str, Path]) -> None:
+    """Every ``windows`` run against its task data's training split, before anything trains."""
     from rmp.data.cache import ScenarioCache
 
-    root = Path(data) if data is not None else (None if study.quick else study.data)
-    if root is None:
-        root = layout.runs.parent / "data"
-        if not (root / "test" / "manifest.json").exists():
+    counts: dict[Path, int] = {}
+    for run in runs:
+        if run.windows is None:
+            continue
+        root = roots[run.name]
+        if root not in counts:
+            counts[root] = len(ScenarioCache(root / "train"))
+        if run.windows > counts[root]:
+            command = data_command(root)
+            hint = f" (made by `{command}`)" if command else ""
+            raise ValueError(f"{run.name}: windows={run.windows:,}, but {root / 'train'} holds {counts[root]:,} training windows{hint}; "
+                             f"choose windows <= {counts[root]:,} or simulate a larger training split (--train-windows)")
+
+
+def _quick_copy(source: Path, target: Path, splits: tuple[str, ...]) -> Path:
+    for split in splits:
+        if not (target / split / "manifest.json").exists():
+            shutil.rmtree(target / split, ignore_errors=True)
+            shutil.copytree(source / split, target / split)
+    return target
+
+
+def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layout,
+                 pretrain_data: Path | None = None) -> dict[str, DataRoots]:
+    """Run name -> the data roots it reads, every root checked before anything trains.
+
+    The task data: ``--data``, else the study's ``data`` (full size), else a tiny simulated SUMO
+    benchmark (quick). The pretraining's: ``--pretrain-data``, else, for a study with its own
+    ``pretrain_data``, that (quick: a copy of the task data's train and val, so that the stages read
+    different roots), else the task data. Both with the run's network put in for ``{network}``. A
+    missing root is refused with the command that makes it, a ``windows`` larger than its training
+    split too. Quick runs label a copy for occlusion; full runs ask for ``rmp label-occlusion``."""
+    from rmp.experiments.spec import fill_root
+
+    template = Path(data) if data is not None else (None if study.quick else study.data)
+    if template is None:
+        template = layout.runs.parent / "data"
+        if not (template / "test" / "manifest.json").exists():
             from rmp.data.sumo import NETWORKS, generate_benchmark
 
-            log.info("simulating a tiny SUMO benchmark into %s", root)
-            generate_benchmark(root, train_windows=64, val_windows=32, test_windows=32, seed=0, workers=1, progress=False,
+            log.info("simulating a tiny SUMO benchmark into %s", template)
+            generate_benchmark(template, train_windows=64, val_windows=32, test_windows=32, seed=0, workers=1, progress=False,
                                networks=[spec for spec in NETWORKS if spec.name == "grid"])
-    for split in ("train", "val", study.evaluation.split):
-        if not (root / split / "manifest.json").exists():
-            hint = {Path("data/sumo"): " (simulate the SUMO benchmark with `rmp data sumo data/sumo`)",
-                    Path("data/sumo-interacting"): " (simulate it with `rmp data sumo data/sumo-interacting --ego interacting`)"}.get(root, "")
-            raise ValueError(f"{root / split}: no cache there{hint}; pass --data ROOT with train/val/test caches")
+    given = {run.name: fill_root(template, run) for run in runs}
+    distinct = list(dict.fromkeys(given.values()))
+    for root in distinct:
+        _check_root(root, ("train", "val", study.evaluation.split), f"the task data of study {study.name}", "--data")
+    # the pretraining's own root, where it has one (else it reads the task data, as before the key existed)
+    pretraining: dict[str, Path] = {}
+    own = pretrain_data is not None or (study.pretrain_data is not None and not study.quick)
+    if own:
+        pretraining = {run.name: fill_root(pretrain_data, run) if pretrain_data is not None else study.pretrain_root(run)
+                       for run in runs if run.pretrained}
+        for root in dict.fromkeys(pretraining.values()):
+            _check_root(root, ("train", "val"), f"the pretraining data of study {study.name}", "--pretrain-data")
+    _check_windows(runs, given)
+    if not own and study.pretrain_data is not None:  # quick: a copy of the task data, read apart
+        pretraining = {run.name: _quick_copy(given[run.name], layout.runs.parent / ("pretrain-data" + (
+            f"-{run.network}" if run.network is not None else "")), ("train", "val")) for run in runs if run.pretrained}
+    labelled = {root: _labelled(study, runs, root, layout, "data-labelled" if len(distinct) == 1 else f"data-labelled-{index}")
+                for index, root in enumerate(distinct)}
+    roots = {}
+    for run in runs:
+        task = labelled[given[run.name]]
+        roots[run.name] = DataRoots(task, pretraining.get(run.name, task))
+    return roots
+
+
+def _labelled(study: Study, runs: list[Run], root: Path, layout: Layout, name: str) -> Path:
+    """``root``, or (quick) a copy of it under ``name`` with the occlusion labels the runs need."""
+    from rmp.data.cache import ScenarioCache
+
     views = VIEWS if study.evaluation.scored == "occluded_subsets" else 1
 
     def unlabelled(folder: Path, split: str) -> bool:
@@ -741,12 +860,9 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
         raise ValueError(f"study {study.name} needs occlusion labels in {missing}: run {commands}")
     from rmp.occlusion import label_cache
 
-    labelled = layout.runs.parent / "data-labelled"
-    for split in ("train", "val", study.evaluation.split):
-        if not (labelled / split / "manifest.json").exists():
-            shutil.rmtree(labelled / split, ignore_errors=True)
-            shutil.copytree(root / split, labelled / split)
-        if split in missing and unlabelled(labelled, split):
+    labelled = _quick_copy(root, layout.runs.parent / name, tuple(dict.fromkeys(("train", "val", study.evaluation.split))))
+    for split in missing:
+        if unlabelled(labelled, split):
             log.info("labelling occlusion in %s", labelled / split)
             label_cache(labelled / split, observers=views if split == study.evaluation.split else 1)
     return labelled
@@ -755,8 +871,10 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
 # --------------------------------------------------------------------------- the study
 
 
-def run_study(study: Study, data: Path | None = None, layout: Layout | None = None, only: list[str] | None = None) -> dict[str, Any]:
-    """Run every selected run whose result JSON is missing; returns counts and the layout."""
+def run_study(study: Study, data: Path | None = None, layout: Layout | None = None, only: list[str] | None = None,
+              pretrain_data: Path | None = None) -> dict[str, Any]:
+    """Run every selected run whose result JSON is missing; returns counts and the layout. ``data``,
+    ``pretrain_data``: roots in place of the study's (``prepare_data``)."""
     layout = layout or Layout.for_study(study)
     runs = study.select(only)
     todo = [r for r in runs if not (layout.results / f"{r.name}.json").exists()]
@@ -766,11 +884,11 @@ def run_study(study: Study, data: Path | None = None, layout: Layout | None = No
              layout.results)
     if not todo:
         return {"ran": [], "skipped": [r.name for r in runs], "layout": layout}
-    root = prepare_data(study, todo, data, layout)
+    roots = prepare_data(study, todo, data, layout, pretrain_data)
     ran = []
     for index, run in enumerate(todo, 1):
         log.info("[%d/%d] %s", index, len(todo), run.name)
-        result = execute(study, run, root, layout)
+        result = execute(study, run, roots[run.name].task, layout, roots[run.name].pretrain)
         write_json(layout.results / f"{run.name}.json", result)
         ran.append(run.name)
     return {"ran": ran, "skipped": [r.name for r in runs if r not in todo], "layout": layout}
@@ -784,7 +902,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="tiny data, networks and budgets, into a temporary folder (never results/)")
     parser.add_argument("--report", action="store_true", help="only turn the result JSONs into the report (table + figure)")
-    parser.add_argument("--data", type=Path, default=None, help="data root with train/val/test caches (default: the study's)")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="data root with train/val/test caches (default: the study's data; {network} is put in); the "
+                             "pretraining reads it too unless the study names its own pretrain_data")
+    parser.add_argument("--pretrain-data", type=Path, default=None,
+                        help="data root with train/val caches for the pretraining (default: the study's pretrain_data)")
     parser.add_argument("--only", nargs="+", default=None, metavar="RUN",
                         help="run names or groups, shell patterns allowed ('*-rmp-*')")
     parser.add_argument("--out", type=Path, default=None,
@@ -807,7 +929,7 @@ def run(args: argparse.Namespace) -> int:
               f"{study.budget.describe()}")
         return 0
     if not args.report:
-        outcome = run_study(study, args.data, layout, args.only)
+        outcome = run_study(study, args.data, layout, args.only, args.pretrain_data)
         print(f"study {study.name}: ran {len(outcome['ran'])}, skipped {len(outcome['skipped'])} (results exist) -> {layout.results}")
         if not study.quick:
             print(f"report: rmp experiment {args.name} --report")

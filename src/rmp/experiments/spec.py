@@ -20,20 +20,30 @@ target_policy   the pretraining loss: on ``all`` cells or the ``hidden`` ones on
 init_decoder    fine-tuning starts from the pretrained decoder too (else a fresh task decoder)
 freeze_encoder  fine-tuning keeps the pretrained encoder fixed
 fraction        share of the training windows the task stage (fine-tuning or scratch) sees
+windows         the number of training windows the task stage sees (200, 1000, ...; in place of ``fraction``:
+                a run sets one or the other); the first N of the task data's training split
+                (``data.limit_train``), so the smaller sets lie inside the larger and every init of a seed
+                sees the same windows
+network         a name put in for ``{network}`` in the study's ``data`` and ``pretrain_data`` (e.g. the held-out
+                SUMO network of a transfer study)
 anchor          AutoBot's output head: offsets from each cell's anchor (``true``, the default) or the
                 published AutoBots head, scene-frame positions directly (``false``: ``model.anchor``);
                 every stage of the run, the pretraining included
 ==============  =====================================================================================
 
 The pretraining axes (``profile`` ... ``freeze_encoder``) mean nothing for a scratch run and are
-``None`` there. Runs that need the same pretraining (model, profile, ratio, target policy, seed)
-share one checkpoint (``Run.pretrain_key``).
+``None`` there. Runs that need the same pretraining (model, profile, ratio, target policy, seed and
+network: the pretraining data) share one checkpoint (``Run.pretrain_key``).
+
+The pretraining reads the study's ``pretrain_data`` (train and val caches; default: its ``data``),
+fine-tuning, scratch and the evaluation read ``data``.
 """
 
 from __future__ import annotations
 
 import fnmatch
 import itertools
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -47,7 +57,8 @@ INITS = ("rmp", "scratch", "scratch_time", "scratch_ft", "scratch_plateau")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
-AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor")
+AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network")
+NETWORK_NAME = re.compile(r"[A-Za-z0-9_]+")
 # what each evaluation scores: the model's own agent set, the conditional set (ego and samples
 # whose ego is the focal agent left out, for every run), or the agents occluded at a history step
 # ``occluded_subsets``: the occluded agents of every observer view of the split, and the hard subsets
@@ -77,8 +88,10 @@ class Run:
     target_policy: str | None
     init_decoder: bool | None
     freeze_encoder: bool | None
-    fraction: float
+    fraction: float | None  # None: the run sets ``windows`` instead
     anchor: bool = True
+    windows: int | None = None
+    network: str | None = None
 
     @property
     def pretrained(self) -> bool:
@@ -99,7 +112,10 @@ class Run:
         if not self.pretrained:
             return None
         unanchored = "" if self.anchor else "-unanchored"
-        return f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}{unanchored}-seed{self.seed}"
+        # the network picks the pretraining data (``{network}`` in ``pretrain_data``): one pretraining per network
+        network = f"-net_{self.network}" if self.network is not None else ""
+        return (f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}{unanchored}{network}"
+                f"-seed{self.seed}")
 
     def fields(self) -> dict[str, Any]:
         return asdict(self)
@@ -107,7 +123,7 @@ class Run:
 
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
-                   "fraction": 1.0, "anchor": True}
+                   "fraction": 1.0, "anchor": True, "windows": None, "network": None}
 
 
 def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELDS) -> str:
@@ -122,8 +138,14 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
             parts.append("decoder_transferred" if fields["init_decoder"] else "decoder_fresh")
         if fields["freeze_encoder"] != defaults["freeze_encoder"]:
             parts.append("encoder_frozen" if fields["freeze_encoder"] else "encoder_tuned")
-    if float(fields["fraction"]) != defaults["fraction"]:
+    # a result's ``fields.windows`` is set for every run (the windows it saw); the run set the windows
+    # axis when its fraction is None
+    if fields["fraction"] is None:
+        parts.append(f"w{int(fields['windows'])}")
+    elif float(fields["fraction"]) != defaults["fraction"]:
         parts.append(f"data{_percent(fields['fraction'])}")
+    if fields.get("network") is not None:  # results written before the axis existed have none
+        parts.append(f"net_{fields['network']}")
     if not fields.get("anchor", True):  # results written before the axis existed are anchored
         parts.append("unanchored")
     return "-".join(parts)
@@ -141,8 +163,12 @@ def group_label(fields: dict[str, Any]) -> str:
         details.append("transferred decoder" if fields["init_decoder"] else "fresh decoder")
         if fields["freeze_encoder"]:
             details.append("frozen encoder")
-    if float(fields["fraction"]) != 1.0:
+    if fields["fraction"] is None:
+        details.append(f"{int(fields['windows']):,} training windows")
+    elif float(fields["fraction"]) != 1.0:
         details.append(f"{_percent(fields['fraction'])} % of the training windows")
+    if fields.get("network") is not None:
+        details.append(f"network {fields['network']}")
     return label + (f" ({', '.join(details)})" if details else "")
 
 
@@ -238,6 +264,15 @@ class Study:
     quick: bool = False
     notes: str = ""
     estimate: str = ""
+    pretrain_data: Path | None = None  # None: the pretraining reads ``data`` too
+
+    def data_root(self, run: Run) -> Path:
+        """The task data of a run (fine-tuning, scratch, evaluation): ``data``, ``{network}`` put in."""
+        return fill_root(self.data, run)
+
+    def pretrain_root(self, run: Run) -> Path:
+        """The data a run's pretraining reads (train and val): ``pretrain_data`` (else ``data``), ``{network}`` put in."""
+        return fill_root(self.pretrain_data if self.pretrain_data is not None else self.data, run)
 
     def select(self, patterns: list[str] | None) -> list[Run]:
         """The runs whose name or group matches one of ``patterns`` (shell-style, e.g. ``'*-rmp-*'``)."""
@@ -268,6 +303,16 @@ class Study:
         return pair
 
 
+def fill_root(template: str | Path, run: Run) -> Path:
+    """A data root template with the run's network put in for ``{network}`` (the only placeholder)."""
+    text = str(template)
+    if "{network}" not in text:
+        return Path(text)
+    if run.network is None:
+        raise ValueError(f"{run.name}: the data root {text} names {{network}}, but the run sets no network axis")
+    return Path(text.replace("{network}", run.network))
+
+
 def study_path(name: str | Path) -> Path:
     """``configs/experiments/NAME.yaml`` for a study name, or the YAML file given as a path."""
     path = Path(name)
@@ -286,14 +331,15 @@ def list_studies() -> list[str]:
     return sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
 
 
-_TOP_KEYS = {"study", "title", "description", "data", "seeds", "budget", "models", "overrides", "defaults", "runs", "evaluate",
-             "report", "quick", "notes", "estimate"}
-_QUICK_KEYS = {"seeds", "budget", "models", "overrides", "keep", "data"}
+_TOP_KEYS = {"study", "title", "description", "data", "pretrain_data", "seeds", "budget", "models", "overrides", "defaults", "runs",
+             "evaluate", "report", "quick", "notes", "estimate"}
+# ``runs``: the quick mode's grids, in place of the study's (e.g. window counts that fit a tiny data set)
+_QUICK_KEYS = {"seeds", "budget", "models", "overrides", "keep", "data", "pretrain_data", "runs"}
 
 
 def load_study(name: str | Path, quick: bool = False) -> Study:
     """Read a study YAML; with ``quick`` its ``quick:`` section is merged in (tiny budgets and
-    networks, fewer seeds, ``keep``: the axis values kept)."""
+    networks, fewer seeds, ``keep``: the axis values kept, ``runs``: grids in place of the study's)."""
     path = study_path(name)
     raw = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     if not isinstance(raw, dict):
@@ -307,7 +353,7 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
         raise ValueError(f"{path}: unknown keys in 'quick' {sorted(unknown)}; known: {sorted(_QUICK_KEYS)}")
     keep: dict[str, list[Any]] = {}
     if quick:
-        for key in ("seeds", "data"):
+        for key in ("seeds", "data", "pretrain_data", "runs"):
             if key in quick_part:
                 raw[key] = quick_part[key]
         raw["budget"] = {**raw.get("budget", {}), **quick_part.get("budget", {})}
@@ -347,7 +393,20 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
         overrides=tuple(raw.get("overrides") or ()), evaluation=evaluation, report=_report(raw.get("report") or {}, path),
         runs=runs, source=path, defaults=defaults, quick=quick, notes=str(raw.get("notes") or "").strip(),
         estimate=str(raw.get("estimate") or "").strip(),
+        pretrain_data=Path(str(raw["pretrain_data"])) if raw.get("pretrain_data") else None,
     )
+    templates = [str(t) for t in (study.data, study.pretrain_data) if t is not None]
+    for template in templates:
+        placeholders = set(re.findall(r"\{([^{}]*)\}", template)) - {"network"}
+        if placeholders:
+            raise ValueError(f"{path}: the data root {template} names {sorted(placeholders)}; only {{network}} is put in")
+    templated = any("{network}" in t for t in templates)
+    for run in runs:
+        if templated and run.network is None:
+            raise ValueError(f"{path}: {run.name} sets no network, but the data roots name {{network}} ({', '.join(templates)})")
+        if not templated and run.network is not None:
+            raise ValueError(f"{path}: {run.name} sets network={run.network}, but neither data nor pretrain_data names "
+                             "{network} (the axis would change nothing)")
     for run in runs:
         if study.needs_pair(run):
             study.wall_clock_pair(run)
@@ -433,6 +492,8 @@ def expand(grids: list[dict[str, Any]], defaults: dict[str, Any], seeds: tuple[i
         unknown = set(grid) - set(AXES)
         if unknown:
             raise ValueError(f"{path}: runs[{index}] has unknown axes {sorted(unknown)}; axes: {list(AXES)}")
+        if "fraction" in grid and "windows" in grid:
+            raise ValueError(f"{path}: runs[{index}] sets both fraction and windows; a run sets one or the other")
         axes = {axis: grid.get(axis, defaults.get(axis)) for axis in AXES}
         if axes["seed"] is None:
             axes["seed"] = list(seeds)
@@ -453,13 +514,26 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
         raise ValueError(f"{where}: init must be one of {INITS}, got {fields['init']!r}")
     if fields["task"] not in TASKS:
         raise ValueError(f"{where}: task must be one of {TASKS}, got {fields['task']!r}")
-    fraction = float(fields["fraction"])
-    if not 0 < fraction <= 1:
-        raise ValueError(f"{where}: fraction must be in (0, 1], got {fraction}")
+    fraction, windows = fields.get("fraction", 1.0), fields.get("windows")
+    if windows is not None:
+        if isinstance(windows, bool) or not isinstance(windows, int) or windows < 1:
+            raise ValueError(f"{where}: windows must be a whole number of training windows >= 1, got {windows!r}")
+        if fraction is not None and float(fraction) != 1.0:
+            raise ValueError(f"{where}: sets fraction={fraction} and windows={windows}; a run sets one or the other")
+        fraction = None
+    elif fraction is None:
+        raise ValueError(f"{where}: sets neither fraction nor windows")
+    else:
+        fraction = float(fraction)
+        if not 0 < fraction <= 1:
+            raise ValueError(f"{where}: fraction must be in (0, 1], got {fraction}")
+    network = fields.get("network")
+    if network is not None and not (isinstance(network, str) and NETWORK_NAME.fullmatch(network)):
+        raise ValueError(f"{where}: network must be a name of letters, digits and _ (put in for {{network}}), got {network!r}")
     anchor = fields.get("anchor", True)
     if not isinstance(anchor, bool):
         raise ValueError(f"{where}: anchor must be true or false, got {anchor!r}")
-    values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor)
+    values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor, windows=windows, network=network)
     if fields["init"] == "rmp":
         if values["profile"] not in PROFILES:
             raise ValueError(f"{where}: profile must be one of {PROFILES}, got {values['profile']!r}")

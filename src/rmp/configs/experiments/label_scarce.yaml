@@ -1,0 +1,81 @@
+# Label-scarce regime: pretrain once per seed on a large pool of windows that the task stage never
+# sees, then fine-tune on the first 200 / 1,000 / 5,000 / 20,000 training windows of data/sumo;
+# scratch on the same windows, for RMP's total budget and to its own plateau. Plus a mask ablation
+# at 1,000 windows.
+# Data (once each; the pool has another seed than data/sumo, so no window is shared):
+#   rmp data sumo data/sumo
+#   rmp data sumo data/sumo-pool --train-windows 100000 --val-windows 3000 --test-windows 100 --seed 7
+#   rmp experiment label_scarce [--report | --quick]
+study: label_scarce
+title: "Label-scarce SUMO (AutoBot-Ego): pretraining on a 100,000-window pool, the task stage on 200-20,000 windows"
+description: >
+  Where pretraining may pay: the task stage has few windows, the pretraining many more. RMP
+  pretrains on `data/sumo-pool` (100,000 training windows simulated with another seed than
+  `data/sumo`, read as unlabelled data: the pretraining reconstructs masked cells, no task mask),
+  once per seed, and that pretraining serves every window count. The task stage (fine-tuning with a
+  fresh decoder, scratch, scratch to its own plateau) reads the first 200, 1,000, 5,000 or 20,000
+  training windows of `data/sumo` (`data.limit_train`: the first N, so the smaller sets lie inside
+  the larger and every init of a seed sees the same windows) and is tested on its 3,000 test
+  windows. The SUMO cache stores one simulation run of one network per 1,000 windows: 200 and
+  1,000 windows are one run of the grid network, 5,000 five networks (not RiLSA), 20,000 all six,
+  while the test split holds all six; small sets are less varied as well as smaller. Every stage
+  trains to its plateau (5 validations of 50 steps without improvement, at most 2,000 steps);
+  `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
+  epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
+  overtrain. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
+  default pointwise 75 % and fine-tunes each on 1,000 windows.
+data: data/sumo
+pretrain_data: data/sumo-pool
+seeds: [0, 1, 2]
+budget:                          # steps of 32 scenarios, every stage to its plateau
+  plateau: {patience: 5, max_steps: 2000, min_delta: 0.0}
+  validate_every: 50             # 200 windows are 6 batches: a validation every 10 epochs of 5 batches
+models:
+  autobot_ego: {configs: [presets/cpu.yaml]}
+overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+defaults:
+  model: autobot_ego
+  init_decoder: false            # a fresh decoder: the better recipe of the motion study
+runs:
+  - windows: [200, 1000, 5000, 20000]
+    init: [scratch, scratch_plateau, rmp]
+  # the mask ablation at 1,000 windows (pointwise 75 %, the default, is the grid above's RMP row)
+  - windows: 1000
+    init: rmp
+    profile: [suffix, long_patch]
+    ratio: 0.5
+evaluate:
+  split: test
+  scored: model
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+  figure: lines
+  figure_x: windows
+  figure_metric: nuscenes/min_ade
+  references:
+    - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+    - {label: "vs scratch (own plateau)", set: {init: scratch_plateau}}
+estimate: >
+  Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
+  100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows: about 13 min on one worker
+  at 130 windows/s, about 6 GB). 42 runs, 9 pretrainings (3 masks x 3 seeds). At the caps a seed takes
+  about 2 h 45 min: 3 pretrainings of at most 2,000 steps (0.45 s a step: 15 min each), 6 fine-tunings
+  and 4 scratch_plateau runs of at most 2,000 task steps (0.19 s a step: 6 min each), 4 scratch runs of
+  at most 4,000 steps (13 min each), evaluation about 0.3 min a run; stages on few windows stop on
+  their plateau well before the cap, so expect about 5-6 h for the study on 2 otherwise idle cores (up
+  to twice that under other jobs). The seconds a step are those measured in the motion and
+  data_efficiency studies (batch 32, CPU preset).
+quick:
+  seeds: [0]
+  budget: {plateau: {patience: 1, max_steps: 4}, validate_every: 2}
+  overrides: [data.workers=0, data.max_agents=6, data.max_polylines=16, data.batch_size=16, data.eval_batch_size=32,
+              trainer.limit_val_batches=1, trainer.log_every_n_steps=1, optim.warmup_steps=2]
+  models:
+    autobot_ego: {overrides: [model.hidden_dim=32, model.num_heads=4, model.feedforward_dim=64]}
+  runs:                          # window counts that fit a tiny data set (the synthetic one holds 96)
+    - windows: [48]
+      init: [scratch, scratch_plateau, rmp]
+    - windows: 48
+      init: rmp
+      profile: [suffix, long_patch]
+      ratio: 0.5

@@ -1,0 +1,71 @@
+# Transfer to a held-out road network: pretrain on five SUMO networks, fine-tune and test on the
+# sixth (grid, then rilsa) with 500 or 2,000 of its windows; scratch sees the held-out network only.
+# Data (once each; seeds other than data/sumo's):
+#   rmp data sumo data/sumo-transfer/grid --networks grid --train-windows 3000 --val-windows 1000 --test-windows 3000 --seed 11
+#   rmp data sumo data/sumo-transfer/rilsa --networks rilsa --train-windows 3000 --val-windows 1000 --test-windows 3000 --seed 11
+#   rmp data sumo data/sumo-transfer/without-grid --networks spider,rand,braunschweig,a10,rilsa --train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13
+#   rmp data sumo data/sumo-transfer/without-rilsa --networks grid,spider,rand,braunschweig,a10 --train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13
+#   rmp experiment transfer [--report | --quick]
+study: transfer
+title: "Transfer to a held-out SUMO network (AutoBot-Ego): pretraining on five networks, 500 or 2,000 windows of the sixth"
+description: >
+  Does pretraining on other road networks help on one the task stage has few windows of? For each
+  held-out network (`grid`: generated grids; `rilsa`: the RiLSA junction shipped with SUMO) RMP
+  pretrains on `data/sumo-transfer/without-NETWORK` (20,000 windows of the other five networks),
+  once per network and seed; the task stage (fine-tuning with a fresh decoder, scratch, scratch to
+  its own plateau) reads the first 500 or 2,000 training windows of `data/sumo-transfer/NETWORK`
+  (that network only: half of one simulation run, or two runs) and is tested on its 3,000 test
+  windows, so no run sees the test network except through its own task windows. Every stage trains
+  to its plateau (5 validations of 50 steps without improvement, at most 2,000 steps); `scratch`
+  trains for the steps x batch of the same-seed RMP run, `scratch (own plateau)` to its plateau.
+data: data/sumo-transfer/{network}
+pretrain_data: data/sumo-transfer/without-{network}
+seeds: [0, 1, 2]
+budget:                          # steps of 32 scenarios, every stage to its plateau
+  plateau: {patience: 5, max_steps: 2000, min_delta: 0.0}
+  validate_every: 50
+models:
+  autobot_ego: {configs: [presets/cpu.yaml]}
+overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+defaults:
+  model: autobot_ego
+  init_decoder: false            # a fresh decoder: the better recipe of the motion study
+runs:
+  - network: [grid, rilsa]
+    windows: [500, 2000]
+    init: [scratch, scratch_plateau, rmp]
+evaluate:
+  split: test
+  scored: model
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+  figure: lines
+  figure_x: windows
+  figure_metric: nuscenes/min_ade
+  references:
+    - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+    - {label: "vs scratch (own plateau)", set: {init: scratch_plateau}}
+estimate: >
+  Data first (about 60,000 windows: about 8 min on one worker at 130 windows/s, about 3.6 GB):
+  `rmp data sumo data/sumo-transfer/grid --networks grid --train-windows 3000 --val-windows 1000
+  --test-windows 3000 --seed 11`, the same for rilsa (`data/sumo-transfer/rilsa --networks rilsa`),
+  `rmp data sumo data/sumo-transfer/without-grid --networks spider,rand,braunschweig,a10,rilsa
+  --train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13` and `rmp data sumo
+  data/sumo-transfer/without-rilsa --networks grid,spider,rand,braunschweig,a10 --train-windows 20000
+  --val-windows 3000 --test-windows 100 --seed 13`. 36 runs, 6 pretrainings (2 networks x 3 seeds).
+  At the caps a network and seed take about 1 h 10 min: a pretraining of at most 2,000 steps (0.45 s a
+  step: 15 min), 2 fine-tunings and 2 scratch_plateau runs of at most 2,000 task steps (0.19 s a step:
+  6 min each), 2 scratch runs of at most 4,000 steps (13 min each), evaluation about 0.3 min a run;
+  about 7 h for the study at the caps, expect about 4 h on 2 otherwise idle cores (up to twice that
+  under other jobs).
+quick:
+  seeds: [0]
+  budget: {plateau: {patience: 1, max_steps: 4}, validate_every: 2}
+  overrides: [data.workers=0, data.max_agents=6, data.max_polylines=16, data.batch_size=16, data.eval_batch_size=32,
+              trainer.limit_val_batches=1, trainer.log_every_n_steps=1, optim.warmup_steps=2]
+  models:
+    autobot_ego: {overrides: [model.hidden_dim=32, model.num_heads=4, model.feedforward_dim=64]}
+  runs:                          # window counts that fit a tiny data set (the synthetic one holds 96)
+    - network: [grid, rilsa]
+      windows: [48]
+      init: [scratch, scratch_plateau, rmp]
