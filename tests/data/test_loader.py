@@ -1,3 +1,4 @@
+import pytest
 import numpy as np
 import torch
 
@@ -64,3 +65,21 @@ def test_epoch_shuffle_depends_only_on_seed_and_epoch():
     b.set_epoch(1)
     assert list(a) == list(b) != first
     assert sorted(first) == list(range(50))
+
+
+def test_spread_limits_are_nested_spread_over_the_split_and_the_same_for_every_seed(synthetic_root):
+    from rmp.data.loader import ScenarioDataModule, limited_indices
+
+    small, large = limited_indices(96, 20, "spread"), limited_indices(96, 50, "spread")
+    assert set(small) <= set(large) and len(set(large)) == 50 and list(large) == sorted(large)
+    assert small.max() > 40  # not the first windows: spread over the split
+    assert list(limited_indices(96, 20, "first")) == list(range(20))
+    # what a training run reads: the same windows whatever its seed, and only those
+    seen = []
+    for seed in (0, 1):
+        module = ScenarioDataModule(synthetic_root, batch_size=4, workers=0, seed=seed, limit_train=20, limit_order="spread")
+        indices = sorted(int(i) for batch in module.train_dataloader() for i in batch["index"])
+        seen.append(indices)
+    assert seen[0] == seen[1] == [int(i) for i in small]
+    with pytest.raises(ValueError, match="limit_order"):
+        ScenarioDataModule(synthetic_root, limit_order="random")

@@ -299,8 +299,12 @@ class ScenarioDataModule(L.LightningDataModule):
         workers: int = 2,
         seed: int = 0,
         limit_train: int | None = None,
+        limit_order: str = "first",
     ):
         super().__init__()
+        if limit_order not in LIMIT_ORDERS:
+            raise ValueError(f"data.limit_order must be one of {LIMIT_ORDERS}, got {limit_order!r}")
+        self.limit_order = limit_order
         self.root = Path(root)
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
@@ -321,7 +325,7 @@ class ScenarioDataModule(L.LightningDataModule):
     def _subset(self, dataset: ScenarioDataset, limit: int | None) -> Dataset:
         if limit is None or limit >= len(dataset):
             return dataset
-        return _Subset(dataset, limit)
+        return _Subset(dataset, limit, self.limit_order)
 
     def train_dataloader(self) -> DataLoader:
         data = self._subset(self.dataset("train"), self.limit_train)
@@ -354,17 +358,32 @@ class ScenarioDataModule(L.LightningDataModule):
         return self.test_dataloader()
 
 
-class _Subset(Dataset):
-    """The first ``limit`` scenarios of a dataset, keeping batched reads."""
+LIMIT_ORDERS = ("first", "spread")
+SPREAD_SEED = 20_261_224  # one permutation for every run: the sets of every size and seed are nested
 
-    def __init__(self, dataset: ScenarioDataset, limit: int):
+
+def limited_indices(size: int, limit: int, order: str = "first") -> np.ndarray:
+    """The ``limit`` scenarios of a dataset of ``size`` a limited training set reads, in cache order:
+    ``first``, the first ones (a cache stores whole simulation runs or recordings one after another,
+    so a small set comes from few of them); ``spread``, the first ``limit`` of one fixed permutation,
+    so every set is spread over the whole split and the smaller sets lie inside the larger ones."""
+    if order == "first":
+        return np.arange(limit)
+    return np.sort(np.random.default_rng(SPREAD_SEED).permutation(size)[:limit])
+
+
+class _Subset(Dataset):
+    """``limit`` scenarios of a dataset (``limited_indices``), keeping batched reads."""
+
+    def __init__(self, dataset: ScenarioDataset, limit: int, order: str = "first"):
         self.dataset, self.limit = dataset, limit
+        self.indices = limited_indices(len(dataset), limit, order)
 
     def __len__(self) -> int:
         return self.limit
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        return self.dataset[index]
+        return self.dataset[int(self.indices[index])]
 
     def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
-        return self.dataset.__getitems__(indices)
+        return self.dataset.__getitems__(self.indices[np.asarray(indices, dtype=np.int64)].tolist())

@@ -485,12 +485,16 @@ def study_figure(study: Study, results: list[dict[str, Any]]):
         x_of = {id(row): x for row, x in placed}
         styles = {network: ("-", "--", ":", "-.")[index % 4]
                   for index, network in enumerate(dict.fromkeys(row.fields.get("network") for row, _ in placed))}
+        markers: dict[str, int] = {}  # lines of one init (one colour), e.g. two pretraining masks: a marker each
         for name, members in series.items():
             members = sorted(members, key=lambda r: x_of[id(r)])
             xs = [scale * x_of[id(r)] for r in members]
             stats = [r.stats(spec.figure_metric) for r in members]
-            ax.errorbar(xs, [s[0] for s in stats], yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker="o", capsize=3,
-                        label=name, color=INIT_COLOURS.get(members[0].fields["init"]), ls=styles[members[0].fields.get("network")])
+            init, network = members[0].fields["init"], members[0].fields.get("network")
+            marker = "osD^v"[markers.setdefault(f"{init}/{network}", 0) % 5]
+            markers[f"{init}/{network}"] += 1
+            ax.errorbar(xs, [s[0] for s in stats], yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker=marker, capsize=3,
+                        label=name, color=INIT_COLOURS.get(init), ls=styles[network])
         handles = ax.get_legend_handles_labels()[0]
         if spec.figure_x in ("fraction", "windows") and placed:  # data sizes: a log axis, a tick at every size run
             ax.set_xscale("log")

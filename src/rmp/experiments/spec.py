@@ -334,7 +334,7 @@ def list_studies() -> list[str]:
 _TOP_KEYS = {"study", "title", "description", "data", "pretrain_data", "seeds", "budget", "models", "overrides", "defaults", "runs",
              "evaluate", "report", "quick", "notes", "estimate"}
 # ``runs``: the quick mode's grids, in place of the study's (e.g. window counts that fit a tiny data set)
-_QUICK_KEYS = {"seeds", "budget", "models", "overrides", "keep", "data", "pretrain_data", "runs"}
+_QUICK_KEYS = {"seeds", "budget", "models", "overrides", "keep", "data", "runs"}
 
 
 def load_study(name: str | Path, quick: bool = False) -> Study:
@@ -353,7 +353,7 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
         raise ValueError(f"{path}: unknown keys in 'quick' {sorted(unknown)}; known: {sorted(_QUICK_KEYS)}")
     keep: dict[str, list[Any]] = {}
     if quick:
-        for key in ("seeds", "data", "pretrain_data", "runs"):
+        for key in ("seeds", "data", "runs"):
             if key in quick_part:
                 raw[key] = quick_part[key]
         raw["budget"] = {**raw.get("budget", {}), **quick_part.get("budget", {})}

@@ -74,7 +74,7 @@ def datamodule(config: dict[str, Any]) -> ScenarioDataModule:
     return ScenarioDataModule(
         data["root"], batch_size=data["batch_size"], eval_batch_size=data["eval_batch_size"],
         max_agents=data["max_agents"], max_polylines=data["max_polylines"], workers=data["workers"],
-        seed=config["seed"], limit_train=data["limit_train"],
+        seed=config["seed"], limit_train=data["limit_train"], limit_order=data.get("limit_order") or "first",
     )
 
 

@@ -32,6 +32,10 @@ DEFAULTS: dict[str, Any] = {
         "max_polylines": 128,
         "workers": 2,
         "limit_train": None,
+        # which limit_train windows: null / first (the first N, as the cache stores them: whole simulation
+        # runs, so a small set sees one network) or spread (a fixed permutation's first N, sorted: nested
+        # sets spread over the whole split, the same for every seed)
+        "limit_order": None,
     },
     # the rest of a model's keys are its constructor's (configs/*/MODEL/model.yaml; rmp.models)
     "model": {"name": "autobot_joint", "num_modes": 6},

@@ -13,12 +13,10 @@ description: >
   pretrains on `data/sumo-pool` (100,000 training windows simulated with another seed than
   `data/sumo`, read as unlabelled data: the pretraining reconstructs masked cells, no task mask),
   once per seed, and that pretraining serves every window count. The task stage (fine-tuning with a
-  fresh decoder, scratch, scratch to its own plateau) reads the first 200, 1,000, 5,000 or 20,000
-  training windows of `data/sumo` (`data.limit_train`: the first N, so the smaller sets lie inside
-  the larger and every init of a seed sees the same windows) and is tested on its 3,000 test
-  windows. The SUMO cache stores one simulation run of one network per 1,000 windows: 200 and
-  1,000 windows are one run of the grid network, 5,000 five networks (not RiLSA), 20,000 all six,
-  while the test split holds all six; small sets are less varied as well as smaller. Every stage
+  fresh decoder, scratch, scratch to its own plateau) reads 200, 1,000, 5,000 or 20,000 training
+  windows of `data/sumo` (`data.limit_train` with `data.limit_order=spread`: the first N of one fixed
+  permutation, so each set is spread over all six networks, the smaller sets lie inside the larger
+  and every init and seed sees the same windows) and is tested on its 3,000 test windows. Every stage
   trains to its plateau (5 validations of 50 steps without improvement, at most 2,000 steps);
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
@@ -32,7 +30,7 @@ budget:                          # steps of 32 scenarios, every stage to its pla
   validate_every: 50             # 200 windows are 6 batches: a validation every 10 epochs of 5 batches
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
-overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
 defaults:
   model: autobot_ego
   init_decoder: false            # a fresh decoder: the better recipe of the motion study

@@ -26,7 +26,7 @@ budget:                          # steps of 32 scenarios, every stage to its pla
   validate_every: 50
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
-overrides: [data.batch_size=32, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
 defaults:
   model: autobot_ego
   init_decoder: false            # a fresh decoder: the better recipe of the motion study
