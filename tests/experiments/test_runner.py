@@ -195,3 +195,27 @@ def test_another_studys_finished_training_of_the_same_config_is_used(quick_motio
         assert runner.shared_stage(config(own), studies) is None
     finally:
         shutil.rmtree(other)
+
+
+def test_finished_stages_are_kept_slim_and_serve_a_fresh_clone(quick_motion, synthetic_root, tmp_path):
+    from rmp.training.checkpoints import read_checkpoint
+
+    out, results = quick_motion
+    kept = out / "results" / "motion" / "stages"
+    pretraining = kept / "pretrain" / "autobot_ego-pointwise-r75-all-seed0"
+    assert (pretraining / "train_summary.json").exists() and (pretraining / "config.yaml").exists()
+    slim = read_checkpoint(pretraining / "checkpoints" / "last.ckpt")
+    assert "optimizer_states" not in slim and slim["state_dict"]
+    assert (kept / "autobot_ego-motion-rmp-seed0" / "finetune" / "checkpoints" / "last.ckpt").exists()
+    # a later session: the committed results and stages, no run folders; a run whose JSON is gone is
+    # evaluated again from its kept stages, nothing trained
+    clone = tmp_path / "clone"
+    shutil.copytree(out / "results", clone / "results")
+    name = "autobot_ego-motion-rmp-seed0"
+    (clone / "results" / "motion" / f"{name}.json").unlink()
+    assert main(["experiment", "motion", "--quick", "--data", str(synthetic_root), "--out", str(clone), "--only", name]) == 0
+    again = json.loads((clone / "results" / "motion" / f"{name}.json").read_text())
+    assert all(stage["reused"] for stage in again["compute"]["stages"].values())
+    assert again["metrics"] == results[name]["metrics"]
+    restored = json.loads((clone / "runs" / "motion" / "pretrain" / "autobot_ego-pointwise-r75-all-seed0" / "train_summary.json").read_text())
+    assert restored["restored_from"].endswith("stages/pretrain/autobot_ego-pointwise-r75-all-seed0")

@@ -316,13 +316,86 @@ def shared_stage(config, studies_root: Path) -> dict[str, Any] | None:
     return None
 
 
-def train_or_share(config, studies_root: Path) -> dict[str, Any]:
-    """``shared_stage`` if another study finished this training, else ``train_stage``."""
+def train_or_share(config, studies_root: Path, kept: Path | None = None) -> dict[str, Any]:
+    """``shared_stage`` if another study finished this training, else ``train_stage``. ``kept``: the
+    study's committed stages (``results/STUDY/stages``, ``keep_stage``): a finished stage kept there is
+    put back into an empty run folder first (a later session, a fresh clone), and a stage that
+    finishes here is kept there."""
+    relative = Path(*Path(config.run_dir).relative_to(studies_root).parts[1:])  # pretrain/KEY or RUN/STAGE
+    if kept is not None:
+        restore_stage(kept / relative, Path(config.run_dir))
     summary = shared_stage(config, studies_root)
     if summary is not None:
         log.info("using the finished training %s (same config as %s)", summary["shared_from"], config.run_dir)
         return summary
-    return train_stage(config)
+    summary = train_stage(config)
+    if kept is not None:
+        keep_stage(Path(config.run_dir), kept / relative)
+    return summary
+
+
+KEPT_FILES = ("config.yaml", "train_summary.json")
+
+
+def _runs_root(run_dir: Path, kept: Path) -> Path | None:
+    """The study's run folder a stage folder lies in: ``run_dir`` without the two parts it shares with
+    its kept copy (``pretrain/KEY`` or ``RUN/STAGE``)."""
+    parts = run_dir.parts
+    return Path(*parts[:-2]) if len(parts) > 2 and parts[-2:] == kept.parts[-2:] else None
+
+
+def keep_stage(run_dir: Path, kept: Path) -> None:
+    """Copy a finished stage into the study's committed folder: its config, its summary, its CSV logs and slim
+    copies (``rmp.training.checkpoints.slim_checkpoint``: weights and config, a third of the size) of
+    ``last.ckpt`` (and ``best.ckpt`` under a plateau budget, which evaluates it); written whole or not at all. A slim stage serves fine-tuning and
+    evaluation, not a resume; nothing is written when the folder holds that stage already."""
+    from rmp.training.checkpoints import slim_checkpoint
+
+    if (kept / "train_summary.json").exists() or not (run_dir / "train_summary.json").exists():
+        return
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{kept.name}.", dir=kept.parent))
+    try:
+        (staging / "checkpoints").mkdir()
+        # best.ckpt only where a plateau budget reads it (fine-tuning and evaluation read last.ckpt otherwise)
+        plateau = json.loads((run_dir / "train_summary.json").read_text()).get("patience") is not None
+        for name in ("last.ckpt", "best.ckpt") if plateau else ("last.ckpt",):
+            if (run_dir / "checkpoints" / name).exists():
+                slim_checkpoint(run_dir / "checkpoints" / name, staging / "checkpoints" / name)
+        for name in KEPT_FILES:
+            shutil.copy2(run_dir / name, staging / name)
+        if (run_dir / "logs" / "csv").exists():  # the validation curve a result records
+            shutil.copytree(run_dir / "logs" / "csv", staging / "logs" / "csv")
+        os.replace(staging, kept)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
+def restore_stage(kept: Path, run_dir: Path) -> bool:
+    """Put a kept stage (``keep_stage``) back into ``run_dir`` when that folder holds no training yet;
+    its summary then points at the restored checkpoints. Returns whether it did."""
+    if not (kept / "train_summary.json").exists() or (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
+        return False
+    summary = json.loads((kept / "train_summary.json").read_text())
+    config = OmegaConf.load(kept / "config.yaml")
+    # a fine-tuning names its pretraining by path: the folder the stage was trained in, moved to this one
+    then, now = _runs_root(Path(summary["run_dir"]), kept), _runs_root(run_dir, kept)
+    pretrained = OmegaConf.select(config, "finetune.pretrained")
+    if then is not None and now is not None and isinstance(pretrained, str) and pretrained.startswith(str(then)):
+        config.finetune.pretrained = str(now) + pretrained[len(str(then)):]
+    (run_dir / "checkpoints").mkdir(parents=True)
+    for checkpoint in (kept / "checkpoints").glob("*.ckpt"):
+        shutil.copy2(checkpoint, run_dir / "checkpoints" / checkpoint.name)
+    OmegaConf.save(config, run_dir / "config.yaml")
+    if (kept / "logs" / "csv").exists():
+        shutil.copytree(kept / "logs" / "csv", run_dir / "logs" / "csv")
+    summary.update(run_dir=str(run_dir), last=str(run_dir / "checkpoints" / "last.ckpt"), restored_from=str(kept))
+    if (run_dir / "checkpoints" / "best.ckpt").exists():
+        summary["best"] = str(run_dir / "checkpoints" / "best.ckpt")
+    (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    log.info("restored the finished stage %s from %s", run_dir, kept)
+    return True
 
 
 def _changed_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -600,7 +673,7 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_ro
         pre_config = stage_config(study, run, "pretrain", pretrain_root, layout.runs / "pretrain" / run.pretrain_key,
                                   train_windows=pretrain_windows)
         log.info("%s: pretraining %s (%s)", run.name, run.pretrain_key, _amount_text(budget.pretrain, budget))
-        pre = train_or_share(pre_config, layout.runs.parent)
+        pre = train_or_share(pre_config, layout.runs.parent, layout.results / "stages")
         stages["pretrain"] = _stage_compute(pre, to_dict(pre_config), budget.pretrain)
         configs["pretrain"] = to_dict(pre_config)
         # a pretraining trained to its plateau hands on its best state, a fixed budget its last
@@ -608,7 +681,7 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_ro
         task_config = stage_config(study, run, "finetune", data_root, run_root / "finetune", pretrained=handed,
                                    limit_train=limit, train_windows=train_windows)
         log.info("%s: fine-tuning (%s)", run.name, _amount_text(budget.finetune, budget))
-        task = train_or_share(task_config, layout.runs.parent)
+        task = train_or_share(task_config, layout.runs.parent, layout.results / "stages")
         stages["finetune"] = _stage_compute(task, to_dict(task_config), budget.finetune)
         configs["finetune"] = to_dict(task_config)
         matched = None
@@ -628,7 +701,7 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_ro
                                    train_windows=train_windows, unit=unit, plateau=plateau)
         log.info("%s: training from scratch (%s)", run.name,
                  f"{plateau.describe()}" if plateau is not None else f"{amount:g} {unit}")
-        task = train_or_share(task_config, layout.runs.parent)
+        task = train_or_share(task_config, layout.runs.parent, layout.results / "stages")
         stages["scratch"] = _stage_compute(task, to_dict(task_config), amount)
         configs["scratch"] = to_dict(task_config)
     train_seconds = sum(stage["seconds"] for stage in stages.values())
