@@ -124,7 +124,12 @@ def _autocast(dtype: str):
 
 def run_config(config: dict[str, Any]) -> dict[str, Any]:
     """One (mode, dtype) measurement; meant to run in its own process."""
-    torch.set_num_threads(config.get("threads", THREADS))
+    threads = config.get("threads", THREADS)
+    if threads == "auto":  # the library's own policy, as rmp predict applies it
+        from rmp.threads import inference_threads, training_threads
+
+        threads = inference_threads(1) if config["mode"] == "infer" else training_threads()
+    torch.set_num_threads(threads)
     torch.manual_seed(0)
     _register_cpu_attention_flops()
     model = create_model(config["model"], **config["model_config"])
@@ -255,7 +260,11 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=["infer", "train"], choices=["infer", "train"])
     parser.add_argument("--tuned-malloc", action="store_true", help="run the measurements with " + " ".join(f"{k}={v}" for k, v in TUNED_MALLOC.items()))
     parser.add_argument("--preset", default="paper", choices=["paper", "cpu"], help="cpu: configs/presets/cpu.yaml (d=64, 4 heads, batch 32, 64 polylines)")
-    parser.add_argument("--threads", type=int, default=THREADS, help="torch threads of the measured process")
+    parser.add_argument("--threads", default=str(THREADS),
+                        help="torch threads of the measured process, or auto: rmp.threads' policy (and its OpenMP wait policy)")
+    parser.add_argument("--omp-wait", choices=["active", "passive", "default"], default=None,
+                        help="OMP_WAIT_POLICY of the measured processes (default: auto's policy with --threads auto, "
+                             "else the environment's)")
     parser.add_argument("--load", type=int, default=0, help="busy competitor processes running during the measurements")
     parser.add_argument("--export", action="store_true", help="also time the rmp export program (fp32, motion inputs)")
     parser.add_argument("--compile", action="store_true", help="inference through torch.compile (inductor; compiled once before timing)")
@@ -264,8 +273,20 @@ def main() -> None:
     parser.add_argument("--json", help="also write the results here")
     parser.add_argument("--compare", help="an earlier --json file: print each figure's ratio to it")
     args = parser.parse_args()
-    if args.load < 0 or args.threads < 1:
-        parser.error("--load must be >= 0 and --threads >= 1")
+    if args.threads != "auto":
+        if not args.threads.isdigit() or int(args.threads) < 1:
+            parser.error(f"--threads must be auto or >= 1, got {args.threads!r}")
+        args.threads = int(args.threads)
+    if args.load < 0:
+        parser.error("--load must be >= 0")
+    if args.omp_wait is None and args.threads == "auto":
+        from rmp.threads import set_wait_policy  # what `rmp` sets before torch starts
+
+        set_wait_policy()
+    elif args.omp_wait in ("active", "passive"):  # read by libgomp when each spawned child imports torch
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait.upper()
+    elif args.omp_wait == "default":
+        os.environ.pop("OMP_WAIT_POLICY", None)
     if args.tuned_malloc:  # read by glibc when each spawned child starts
         os.environ.update(TUNED_MALLOC)
     shapes = dict(batch=args.batch, agents=8, history=20, future=30, polylines=100, points=10)
@@ -311,6 +332,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
     print(f"CPU: {machine['cpu']}; bf16 matrix units (AMX): {'yes' if machine['native_bf16'] else 'no (bf16 is emulated: slow)'}", flush=True)
     print(
         f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())} ({os.cpu_count()} CPUs, {args.threads} threads,"
+        f" OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')},"
         f" {args.load} busy competitors); {args.preset} preset; best of {args.repeats}",
         flush=True,
     )
@@ -318,7 +340,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
         # emulated bf16 (no AMX) runs a 2048^3 product at ~0.3 GFLOP/s (a minute each): measure it smaller
         emulated = dtype.startswith("bf16") and not machine["native_bf16"]
         peak = matmul_peak("bf16" if dtype.startswith("bf16") else dtype, size=512 if emulated else 2048,
-                           repeats=2 if emulated else 10, threads=args.threads)
+                           repeats=2 if emulated else 10, threads=THREADS if args.threads == "auto" else args.threads)
         modes = [mode for mode in args.modes if not (dtype == "bf16-body" and mode == "train")]  # inference only
         runs = [(mode, inputs, False) for mode in modes for inputs in args.inputs]
         if args.export and dtype == "fp32" and "infer" in args.modes and "motion" in args.inputs:
@@ -336,7 +358,7 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
             if "error" in result:
                 raise RuntimeError(f"{dtype} {mode} failed: {result['error']}")
             result.update(matmul_peak_flops_per_s=peak, preset=args.preset, threads=args.threads, load=args.load, decode_rows=args.decode_rows,
-                          **machine)
+                          omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "unset"), **machine)
             results.append(result)
             if mode == "train":
                 line = f"train {result['scenes_per_s']:6.2f} scenes/s (step {result['best_s'] * 1e3:7.1f} ms best, {result['median_s'] * 1e3:7.1f} median)"

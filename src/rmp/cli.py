@@ -131,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command. Every failure ends as ``rmp: error: <what>`` and exit 1 (130 on Ctrl-C;
     argparse's usage errors exit 2); ``--debug`` lets the exception through with its traceback."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    from rmp.threads import set_wait_policy
+
+    set_wait_policy()  # before any command imports torch: OpenMP reads it once (rmp.threads)
     # a deprecation inside Lightning itself, printed on every run; nothing a user can act on
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
     debug = "--debug" in argv

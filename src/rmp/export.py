@@ -17,6 +17,14 @@ back). B, N, S and P are fixed at export (those of the data the check runs on: t
 
 The export is checked before it is written: on scenes of the data's split, the program's outputs
 must equal the eager network's to ``TOLERANCE`` (metres for positions).
+
+``--compile`` compiles the checked program ahead of time with AOTInductor (C++ kernels built by the
+system's compiler, packaged with the weights into the same ``.pt2`` name): it is checked against the
+eager network the same way, and where compiling fails (no C++ compiler, an operator the compiler
+does not take) or its outputs differ, the plain program is written instead and the reason printed.
+``load_program(path)`` reads either kind; without this package,
+``torch._inductor.aoti_load_package(path)`` runs a compiled one, ``torch.export.load(path).module()``
+a plain one.
 """
 
 from __future__ import annotations
@@ -24,7 +32,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import zipfile
 from pathlib import Path
+from typing import Callable
 
 import torch
 from torch import nn
@@ -129,11 +139,54 @@ def max_difference(program: nn.Module, predictor: MotionPredictor, inputs: list[
     return worst
 
 
+def is_compiled_package(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an AOTInductor package (compiled kernels inside) rather than a plain
+    ``torch.export`` program: both are zip archives, only a package holds ``data/aotinductor/``."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any("/data/aotinductor/" in f"/{name}" for name in archive.namelist())
+    except zipfile.BadZipFile as error:
+        raise ExportError(f"{path}: not an exported program (.pt2 is a zip archive): {error}") from error
+
+
+def load_program(path: str | os.PathLike) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """An ``rmp export`` file as a callable with the contract above: the compiled package
+    (``--compile``) or the plain program, whichever the file holds."""
+    path = Path(path)
+    if not path.is_file():
+        raise ExportError(f"{path}: no such exported program")
+    if is_compiled_package(path):
+        return torch._inductor.aoti_load_package(str(path))
+    return torch.export.load(path).module()
+
+
+def compile_program(program: torch.export.ExportedProgram, package: Path, predictor: MotionPredictor,
+                    inputs: list[tuple[torch.Tensor, ...]]) -> tuple[str | None, float]:
+    """AOTInductor-compile ``program`` into ``package`` (a name ending .pt2) and check it against the
+    eager predictor on ``inputs``. Returns (None, the largest difference) when the package is good,
+    else (why not, NaN), and ``package`` is removed."""
+    try:
+        torch._inductor.aoti_compile_and_package(program, package_path=str(package))
+        compiled = torch._inductor.aoti_load_package(str(package))
+        with torch.inference_mode():
+            difference = max_difference(compiled, predictor, inputs)
+    except Exception as error:  # a missing compiler, an unsupported operator...: the plain program is the fallback
+        package.unlink(missing_ok=True)
+        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        return f"AOTInductor compilation failed ({type(error).__name__}: {first[:300]})", math.nan
+    if not difference <= TOLERANCE:  # NaN included
+        package.unlink(missing_ok=True)
+        return f"the compiled program differs from the network by {difference:.3g} (> {TOLERANCE:g})", math.nan
+    return None, difference
+
+
 def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, data: Path, split: str = "test", check: int = 8,
-                      device: str = "cpu") -> dict:
+                      device: str = "cpu", compile: bool = False) -> dict:
     """Export for ``device`` (``rmp.training.config.resolve_device``: cpu, cuda, cuda:N, auto; the
     program's weights and steps are on it, so a CUDA program runs on CUDA), check it against the
-    eager network on the same device on ``check`` scenes, write ``out`` atomically. Returns a summary."""
+    eager network on the same device on ``check`` scenes, write ``out`` atomically. ``compile``:
+    AOTInductor-compile the checked program (falling back to it, with the reason in the summary's
+    ``fallback``). Returns a summary."""
     from rmp.training.config import resolve_device
 
     device = resolve_device(device)
@@ -151,17 +204,24 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, dat
         raise ExportError(f"{checkpoint}: the exported program differs from the network by {difference:.3g} (> {TOLERANCE:g})")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.pt2")  # AOTInductor wants the .pt2 suffix
+    fallback, kind, compiled_difference = None, "program", None
     try:
-        torch.export.save(program, tmp)
-        reloaded = torch.export.load(tmp)
-        if not max_difference(reloaded.module(), predictor, inputs[:1]) <= TOLERANCE:
-            raise ExportError(f"{out}: the saved program does not reload to the same outputs")
+        if compile:
+            fallback, compiled_difference = compile_program(program, tmp, predictor, inputs)
+        if compile and fallback is None:
+            kind = "aoti"
+        else:
+            compiled_difference = None
+            torch.export.save(program, tmp)
+            if not max_difference(load_program(tmp), predictor, inputs[:1]) <= TOLERANCE:
+                raise ExportError(f"{out}: the saved program does not reload to the same outputs")
         os.replace(tmp, out)
     finally:
         Path(tmp).unlink(missing_ok=True)
     shapes = {name: list(tensor.shape) for name, tensor in zip(INPUTS, inputs[0])}
-    return {"out": str(out), "max_difference": difference, "checked_scenes": len(inputs), "inputs": shapes, "device": str(device)}
+    return {"out": str(out), "max_difference": difference if compiled_difference is None else compiled_difference,
+            "checked_scenes": len(inputs), "inputs": shapes, "device": str(device), "kind": kind, "fallback": fallback}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -177,13 +237,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     # cpu by default: a program exported for CUDA holds CUDA weights and runs on CUDA only
     add_device_argument(parser, default="cpu", what="the device the program is exported for and checked on (a cuda program runs on CUDA only)")
+    parser.add_argument("--compile", action="store_true",
+                        help="compile the program ahead of time (AOTInductor: needs a C++ compiler; about a minute), checked "
+                             "against the network like the plain one; falls back to the plain program with the reason printed")
 
 
 def run(args: argparse.Namespace) -> int:
     from rmp.training.config import inference_device
 
-    summary = export_checkpoint(args.checkpoint, args.out, args.data, args.split, args.check, device=inference_device(args))
+    summary = export_checkpoint(args.checkpoint, args.out, args.data, args.split, args.check, device=inference_device(args),
+                                compile=args.compile)
     shapes = ", ".join(f"{name} {shape}" for name, shape in summary["inputs"].items())
-    print(f"wrote {summary['out']} for {summary['device']}: max difference to the network {summary['max_difference']:.2g} on "
+    if summary["fallback"]:
+        print(f"rmp export: not compiled: {summary['fallback']}; writing the plain program")
+    what = "compiled program (AOTInductor)" if summary["kind"] == "aoti" else "program"
+    print(f"wrote {summary['out']}, a {what} for {summary['device']}: max difference to the network {summary['max_difference']:.2g} on "
           f"{summary['checked_scenes']} scenes; inputs {shapes}")
     return 0

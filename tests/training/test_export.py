@@ -105,3 +105,63 @@ def test_the_shipped_sumo_model_loads_and_predicts(synthetic_root, file, name, r
     assert prediction.shape[:2] == (3, 6) and prediction.shape[2] in (1, rows) and prediction.shape[3:] == (30, 2)
     assert torch.isfinite(prediction).all()
     assert probabilities.max() > 1.0 / 6 + 0.01  # a trained mode head, not a uniform one
+
+
+def test_compiled_export_equals_the_network_and_loads_alone(scratch_run, synthetic_root, tmp_path, capsys):
+    """``rmp export --compile``: an AOTInductor package, checked against eager, run by torch alone."""
+    from rmp.export import is_compiled_package, load_program
+
+    out = tmp_path / "compiled.pt2"
+    assert main(["export", scratch_run["best"], str(out), "--data", str(synthetic_root), "--check", "2", "--compile"]) == 0
+    printed = capsys.readouterr().out
+    if "not compiled" in printed:  # no C++ toolchain here: the fallback is the checked plain program
+        assert not is_compiled_package(out) and "writing the plain program" in printed
+        pytest.skip(f"AOTInductor could not compile on this machine: {printed.strip()}")
+    assert "compiled program (AOTInductor)" in printed and is_compiled_package(out)
+    compiled = torch._inductor.aoti_load_package(str(out))  # torch alone reads it
+    assert type(load_program(out)) is type(compiled)
+    module = load_module(scratch_run["best"]).eval()
+    dataset = ScenarioDataset(synthetic_root / "test", module.config["data"]["max_agents"], module.config["data"]["max_polylines"])
+    for index in (3, 11):
+        batch = module._masked(dataset.__getitems__([index]), train=False)
+        with torch.inference_mode():
+            expected = module(batch)
+            loc, scale, rho, logits = compiled(*predictor_inputs(batch, module.history_steps))
+        torch.testing.assert_close(loc, expected["loc"], atol=1e-4, rtol=0)
+        torch.testing.assert_close(logits, expected["mode_logits"], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("failure", ["compiler", "different"])
+def test_compile_falls_back_to_the_plain_program(scratch_run, synthetic_root, tmp_path, monkeypatch, failure):
+    """A compilation that fails, or a compiled program that does not reproduce the network, leaves the
+    checked plain program, and the summary says why."""
+    from rmp.export import check_batches, is_compiled_package, load_program
+
+    if failure == "compiler":
+        def broken(program, package_path=None, **_):
+            raise RuntimeError("C++ compile error: cc1plus not found\nmore detail")
+        monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", broken)
+    else:
+        def shifted(program, package_path=None, **_):
+            Path(package_path).write_bytes(b"compiled")
+            return str(package_path)
+
+        def load(path, **_):
+            assert Path(path).read_bytes() == b"compiled"
+            plain = program.module()
+            return lambda *inputs: (plain(*inputs)[0] + 1e-3, *plain(*inputs)[1:])  # 1 mm off
+        module = load_module(scratch_run["best"]).eval()
+        example = check_batches(module, synthetic_root, "test", 1)[0]
+        with torch.no_grad():
+            program = torch.export.export(MotionPredictor(module.network, module.history_steps, module.future_steps).eval(),
+                                          example, strict=False)
+        monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", shifted)
+        monkeypatch.setattr(torch._inductor, "aoti_load_package", load)
+    out = tmp_path / "model.pt2"
+    summary = export_checkpoint(scratch_run["best"], out, synthetic_root, check=2, compile=True)
+    assert summary["kind"] == "program" and not is_compiled_package(out)
+    expected = "cc1plus not found" if failure == "compiler" else "differs from the network by 0.001"
+    assert expected in summary["fallback"] and summary["max_difference"] <= 1e-4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt2"]  # no package left behind
+    loc = load_program(out)(*check_batches(load_module(scratch_run["best"]).eval(), synthetic_root, "test", 1)[0])[0]
+    assert loc.shape[-1] == 2

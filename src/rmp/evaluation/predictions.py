@@ -25,7 +25,8 @@ PRECISIONS = ("fp32", "bf16")
 def add_inference_arguments(parser: argparse.ArgumentParser) -> None:
     """``--threads``, ``--precision`` and ``--device``."""
     parser.add_argument("--threads", type=count_argument, default=None,
-                        help="torch threads (default: torch's); 1 keeps latency steady when other processes share the cores")
+                        help="torch threads (default: 1 for batches of up to 4 scenes, which keeps latency steady when "
+                             "other processes share the cores; every core for larger batches; rmp.threads)")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
                         help="inference precision (default fp32); bf16: an AutoBot's weights and activations in bf16 "
                              "except the layers that read and write positions (faster on CPUs with bf16 matrix units; "
@@ -34,10 +35,12 @@ def add_inference_arguments(parser: argparse.ArgumentParser) -> None:
     add_device_argument(parser)
 
 
-def set_threads(args: argparse.Namespace) -> None:
-    """``--threads``, before anything is read."""
-    if getattr(args, "threads", None):
-        torch.set_num_threads(args.threads)
+def set_threads(args: argparse.Namespace) -> int:
+    """``--threads``, or the default for the command's ``--batch-size`` (``rmp.threads``), before
+    anything is read. Returns the count set."""
+    from rmp.threads import apply_inference_threads
+
+    return apply_inference_threads(getattr(args, "threads", None), getattr(args, "batch_size", 64))
 
 
 def set_inference_precision(module, precision: str, checkpoint: str | Path, device: torch.device | None = None) -> None:
