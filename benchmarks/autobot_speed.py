@@ -17,6 +17,7 @@ is its own. The inputs (``--inputs``):
     python benchmarks/autobot_speed.py --preset cpu          # the CPU-scale preset the demo trains (configs/presets/cpu.yaml)
     python benchmarks/autobot_speed.py --modes infer --load 2 --threads 1   # latency with 2 busy competitors
     python benchmarks/autobot_speed.py --json new.json --compare results/speed/autobot_joint_before.json
+    python benchmarks/autobot_speed.py --modes infer --inputs motion --dtypes fp32 --export --aoti --threads auto
 
 ``--load N`` starts N busy competitor processes (each spins one core in pure Python) for the whole
 run, as a planner stack shares the CPU; ``--compare`` prints each figure's ratio to the same
@@ -37,6 +38,7 @@ import resource
 import statistics
 import time
 from contextlib import nullcontext
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -182,13 +184,24 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
             with _autocast(dtype):
                 model(batch, steps=steps)
 
-        if config.get("exported"):  # the rmp export program (motion inputs, fp32)
-            from rmp.export import MotionPredictor, predictor_inputs
+        if config.get("exported"):  # the rmp export program (motion inputs, fp32); "aoti": rmp export --compile's
+            import tempfile
+
+            from rmp.export import MotionPredictor, compile_program, predictor_inputs
 
             predictor = MotionPredictor(model, shapes["history"], shapes["future"]).eval()
             example = predictor_inputs(batch, shapes["history"])
             with torch.no_grad():
-                program = torch.export.export(predictor, example, strict=False).module()
+                exported = torch.export.export(predictor, example, strict=False)
+            program = exported.module()
+            if config["exported"] == "aoti":
+                package = Path(tempfile.mkdtemp()) / "model.pt2"
+                start = time.perf_counter()
+                failure, difference = compile_program(exported, package, predictor, [example])
+                if failure:
+                    raise RuntimeError(failure)
+                print(f"  AOTInductor: compiled in {time.perf_counter() - start:.0f} s, max difference to eager {difference:.2g} m", flush=True)
+                program = torch._inductor.aoti_load_package(str(package))
 
             def step() -> None:
                 with torch.inference_mode():
@@ -204,7 +217,7 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
         "model": config["model"],
         "mode": mode,
         "inputs": inputs,
-        "dtype": dtype + ("-export" if config.get("exported") else "") + ("-compile" if config.get("compiled") and mode == "infer" and not config.get("exported") else ""),
+        "dtype": dtype + {None: "", False: "", True: "-export", "aoti": "-aoti"}[config.get("exported")] + ("-compile" if config.get("compiled") and mode == "infer" and not config.get("exported") else ""),
         "best_s": best,
         "median_s": statistics.median(times),
         "scenes_per_s": scenes / best,
@@ -268,6 +281,8 @@ def main() -> None:
     parser.add_argument("--load", type=int, default=0, help="busy competitor processes running during the measurements")
     parser.add_argument("--export", action="store_true", help="also time the rmp export program (fp32, motion inputs)")
     parser.add_argument("--compile", action="store_true", help="inference through torch.compile (inductor; compiled once before timing)")
+    parser.add_argument("--aoti", action="store_true",
+                        help="also time the rmp export --compile program (AOTInductor; fp32, motion inputs; about a minute to compile)")
     parser.add_argument("--decode-rows", type=int, default=None,
                         help="AutoBot-Ego pretraining input: rows decoded per scene (pretrain.decode_rows; default every row)")
     parser.add_argument("--json", help="also write the results here")
@@ -345,6 +360,8 @@ def _measure(args: argparse.Namespace, shapes: dict, model_config: dict, context
         runs = [(mode, inputs, False) for mode in modes for inputs in args.inputs]
         if args.export and dtype == "fp32" and "infer" in args.modes and "motion" in args.inputs:
             runs.append(("infer", "motion", True))
+        if args.aoti and dtype == "fp32" and "infer" in args.modes and "motion" in args.inputs:
+            runs.append(("infer", "motion", "aoti"))
         for mode, inputs, exported in runs:
             config = dict(exported=exported, compiled=args.compile,
                 model=args.model, model_config=model_config, shapes=shapes, dtype=dtype, mode=mode, inputs=inputs,

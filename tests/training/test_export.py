@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -165,3 +166,53 @@ def test_compile_falls_back_to_the_plain_program(scratch_run, synthetic_root, tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt2"]  # no package left behind
     loc = load_program(out)(*check_batches(load_module(scratch_run["best"]).eval(), synthetic_root, "test", 1)[0])[0]
     assert loc.shape[-1] == 2
+
+
+def test_predict_compile_equals_eager(scratch_run, synthetic_root, tmp_path, monkeypatch):
+    """``rmp predict --compile``: the torch.compile'd network, checked on the first batch, gives the
+    predictions. Dynamo traces the real network here; the C++ kernels are left to the backend that
+    skips the C++ build (``aot_eager``: 2 minutes less): inductor's own numbers are checked by the
+    compiled export above, which builds the same kernels."""
+    import functools
+
+    import numpy as np
+
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend="aot_eager"))
+    eager, compiled = tmp_path / "eager.npz", tmp_path / "compiled.npz"
+    assert main(["predict", scratch_run["best"], "--data", str(synthetic_root), "--batch-size", "64", "--out", str(eager)]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # no fallback warning: the compiled network is used
+        warnings.filterwarnings("ignore", message=".*(deprecated|Lightning|num_workers|treespec).*")
+        assert main(["predict", scratch_run["best"], "--data", str(synthetic_root), "--batch-size", "64", "--compile",
+                     "--out", str(compiled)]) == 0
+    a, b = np.load(eager), np.load(compiled)
+    np.testing.assert_allclose(b["prediction"], a["prediction"], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(b["probabilities"], a["probabilities"], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("failure", ["compiler", "different"])
+def test_checked_compile_falls_back_to_eager(scratch_run, synthetic_root, monkeypatch, failure):
+    from rmp.evaluation.predictions import CheckedCompile
+
+    module = load_module(scratch_run["best"]).eval()
+    dataset = ScenarioDataset(synthetic_root / "test", module.config["data"]["max_agents"], module.config["data"]["max_polylines"])
+    batch = module._masked(dataset.__getitems__([0, 1, 2]), train=False)
+    with torch.no_grad():
+        expected = module(batch)
+
+    def fake_compile(network, **_):
+        if failure == "compiler":
+            def broken(*args, **kwargs):
+                raise RuntimeError("InductorError: C++ compile error\ndetails")
+            return broken
+        return lambda *args, **kwargs: {**network(*args, **kwargs), "loc": network(*args, **kwargs)["loc"] + 0.01}
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    module.network = checked = CheckedCompile(module.network)
+    with pytest.warns(UserWarning, match="runs eager") as caught, torch.no_grad():
+        first = module(batch)
+        second = module(batch)  # eager from now on, no second warning
+    assert len([w for w in caught if "runs eager" in str(w.message)]) == 1
+    assert checked.state == "eager" and ("C++ compile error" if failure == "compiler" else "differs from eager by 0.01") in checked.reason
+    for out in (first, second):
+        torch.testing.assert_close(out["loc"], expected["loc"], rtol=0, atol=0)

@@ -17,7 +17,7 @@ import torch
 
 from rmp.cli import add_data_arguments
 from rmp.data.loader import ScenarioDataset
-from rmp.evaluation.predictions import add_inference_arguments, collect_predictions, set_inference_precision, set_threads
+from rmp.evaluation.predictions import add_inference_arguments, collect_predictions, compile_network, set_inference_precision, set_threads
 from rmp.evaluation.scoring import format_table, metric_sets, score_predictions
 from rmp.scene_modes import decode_every_row, scene_level
 from rmp.training.checkpoints import load_module
@@ -39,6 +39,7 @@ def evaluate_checkpoint(
     precision: str = "fp32",
     scene_modes: bool = False,
     device: str = "auto",
+    compile: bool = False,
 ) -> dict[str, Any]:
     """Metrics of a task checkpoint on one split, the network run on ``device`` (``resolve_device``:
     auto, cpu, cuda, cuda:N; the metrics on the CPU). ``task`` may switch the evaluation mask
@@ -51,7 +52,8 @@ def evaluate_checkpoint(
     (``set_inference_precision``). ``scene_modes``: a marginal model (per-agent modes: HiVT,
     AutoBot-Ego) decodes every row, its modes are combined into K scene-level hypotheses
     (``rmp.scene_modes.combine_marginals``, chosen for the ``agents`` set, default scored) and the
-    metrics are the joint ones; ``metrics_per_agent`` keeps the marginal figures of the same agents."""
+    metrics are the joint ones; ``metrics_per_agent`` keeps the marginal figures of the same agents.
+    ``compile``: the network through ``torch.compile``, checked against eager (``CheckedCompile``)."""
     overrides: dict[str, Any] = {}
     if task:
         overrides.setdefault("mask", {})["task"] = task
@@ -74,6 +76,8 @@ def evaluate_checkpoint(
         raise ValueError(f"{dataset.cache.path}: no occlusion labels; run `rmp label-occlusion {dataset.cache.path}` first")
     module.eval()
     set_inference_precision(module, precision, checkpoint, device)
+    if compile and collected is None:
+        compile_network(module, checkpoint)
     if collected is not None and len(collected["agents"]) != len(dataset):
         raise ValueError(f"{dataset.cache.path}: the collected predictions hold {len(collected['agents'])} scenarios, "
                          f"the split {len(dataset)}")
@@ -149,7 +153,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     set_threads(args)
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.task, args.convention, args.agents, args.batch_size,
-                                  precision=args.precision, scene_modes=args.scene_modes, device=inference_device(args))
+                                  precision=args.precision, scene_modes=args.scene_modes, device=inference_device(args),
+                                  compile=args.compile)
     rows = {"all selected agents": results["metrics"]}
     if "metrics_per_agent" in results:
         rows = {"scene modes (combined)": results["metrics"], "per-agent modes": results["metrics_per_agent"]}

@@ -11,7 +11,7 @@ import numpy as np
 
 from rmp.cli import UsageError, add_data_arguments
 from rmp.data.loader import ScenarioDataset
-from rmp.evaluation.predictions import add_inference_arguments, collect_predictions, set_inference_precision, set_threads
+from rmp.evaluation.predictions import add_inference_arguments, collect_predictions, compile_network, set_inference_precision, set_threads
 from rmp.scenario import to_source_frame
 from rmp.scene_modes import decode_every_row, scene_level
 from rmp.training.checkpoints import load_module
@@ -70,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
     set_inference_precision(module, args.precision, args.checkpoint, device)
     if args.scene_modes:
         decode_every_row(module, args.checkpoint)
+    if args.compile:
+        compile_network(module, args.checkpoint)
     out = collect_predictions(module, dataset, args.batch_size, device=device)
     if args.scene_modes:
         out = scene_level(out, int(config["seed"]))
