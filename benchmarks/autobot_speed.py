@@ -196,8 +196,12 @@ def run_config(config: dict[str, Any]) -> dict[str, Any]:
             program = exported.module()
             if config["exported"] == "aoti":
                 package = Path(tempfile.mkdtemp()) / "model.pt2"
-                start = time.perf_counter()
+                start, threads = time.perf_counter(), torch.get_num_threads()
+                # compiled as rmp export compiles it, with torch's default threads: kernels compiled under
+                # one thread are serial for good, the others follow torch.set_num_threads when they run
+                torch.set_num_threads(THREADS)
                 failure, difference = compile_program(exported, package, predictor, [example])
+                torch.set_num_threads(threads)
                 if failure:
                     raise RuntimeError(failure)
                 print(f"  AOTInductor: compiled in {time.perf_counter() - start:.0f} s, max difference to eager {difference:.2g} m", flush=True)
