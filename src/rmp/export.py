@@ -251,6 +251,6 @@ def run(args: argparse.Namespace) -> int:
     if summary["fallback"]:
         print(f"rmp export: not compiled: {summary['fallback']}; writing the plain program")
     what = "compiled program (AOTInductor)" if summary["kind"] == "aoti" else "program"
-    print(f"wrote {summary['out']}, a {what} for {summary['device']}: max difference to the network {summary['max_difference']:.2g} on "
+    print(f"wrote {summary['out']} for {summary['device']} ({what}): max difference to the network {summary['max_difference']:.2g} on "
           f"{summary['checked_scenes']} scenes; inputs {shapes}")
     return 0
