@@ -205,14 +205,13 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, dat
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.pt2")  # AOTInductor wants the .pt2 suffix
-    fallback, kind, compiled_difference = None, "program", None
+    kind, fallback = "program", None
     try:
         if compile:
             fallback, compiled_difference = compile_program(program, tmp, predictor, inputs)
-        if compile and fallback is None:
-            kind = "aoti"
-        else:
-            compiled_difference = None
+            if fallback is None:
+                kind, difference = "aoti", compiled_difference
+        if kind == "program":
             torch.export.save(program, tmp)
             if not max_difference(load_program(tmp), predictor, inputs[:1]) <= TOLERANCE:
                 raise ExportError(f"{out}: the saved program does not reload to the same outputs")
@@ -220,8 +219,8 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, dat
     finally:
         Path(tmp).unlink(missing_ok=True)
     shapes = {name: list(tensor.shape) for name, tensor in zip(INPUTS, inputs[0])}
-    return {"out": str(out), "max_difference": difference if compiled_difference is None else compiled_difference,
-            "checked_scenes": len(inputs), "inputs": shapes, "device": str(device), "kind": kind, "fallback": fallback}
+    return {"out": str(out), "max_difference": difference, "checked_scenes": len(inputs), "inputs": shapes, "device": str(device),
+            "kind": kind, "fallback": fallback}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
