@@ -154,8 +154,11 @@ def test_missing_roots_and_too_many_windows_are_refused_with_the_way_out(synthet
     ({"runs": [{"init": "scratch", "windows": 0}]}, "windows must be a whole number"),
     ({"runs": [{"init": "scratch", "network": "grid"}]}, "neither data nor pretrain_data names"),
     ({"data": "data/{network}", "runs": [{"init": "scratch"}]}, "sets no network"),
-    ({"data": "data/{net}", "runs": [{"init": "scratch", "network": "grid"}]}, r"only \{network\} is put in"),
+    ({"data": "data/{net}", "runs": [{"init": "scratch", "network": "grid"}]}, r"only \{network\} and \{benchmark\} are put in"),
     ({"data": "data/{network}", "runs": [{"init": "scratch", "network": "a/b"}]}, "network must be a name"),
+    ({"runs": [{"init": "scratch", "benchmark": "sumo_v2"}]}, r"sets benchmark=sumo_v2, but neither data .* \{benchmark\}"),
+    ({"data": "data/{benchmark}", "runs": [{"init": "scratch"}]}, "sets no benchmark"),
+    ({"data": "data/{benchmark}", "runs": [{"init": "scratch", "benchmark": "../x"}]}, "benchmark must be a name"),
 ])
 def test_bad_windows_and_network_specs_are_refused(tmp_path, change, match):
     spec = {"budget": {"pretrain": 2, "finetune": 2, "validate_every": 2}, "defaults": {"model": "autobot_ego"},

@@ -483,18 +483,19 @@ def study_figure(study: Study, results: list[dict[str, Any]]):
         placed = [(row, x) for row in rows if (x := figure_x_value(row, spec.figure_x)) is not None]
         series = line_series([row for row, _ in placed], spec.figure_x)
         x_of = {id(row): x for row, x in placed}
-        styles = {network: ("-", "--", ":", "-.")[index % 4]
-                  for index, network in enumerate(dict.fromkeys(row.fields.get("network") for row, _ in placed))}
+        # one line style per data root: network and benchmark
+        styles = {data: ("-", "--", ":", "-.")[index % 4]
+                  for index, data in enumerate(dict.fromkeys((row.fields.get("network"), row.fields.get("benchmark")) for row, _ in placed))}
         markers: dict[str, int] = {}  # lines of one init (one colour), e.g. two pretraining masks: a marker each
         for name, members in series.items():
             members = sorted(members, key=lambda r: x_of[id(r)])
             xs = [scale * x_of[id(r)] for r in members]
             stats = [r.stats(spec.figure_metric) for r in members]
-            init, network = members[0].fields["init"], members[0].fields.get("network")
-            marker = "osD^v"[markers.setdefault(f"{init}/{network}", 0) % 5]
-            markers[f"{init}/{network}"] += 1
+            init, data = members[0].fields["init"], (members[0].fields.get("network"), members[0].fields.get("benchmark"))
+            marker = "osD^v"[markers.setdefault(f"{init}/{data}", 0) % 5]
+            markers[f"{init}/{data}"] += 1
             ax.errorbar(xs, [s[0] for s in stats], yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker=marker, capsize=3,
-                        label=name, color=INIT_COLOURS.get(init), ls=styles[network])
+                        label=name, color=INIT_COLOURS.get(init), ls=styles[data])
         handles = ax.get_legend_handles_labels()[0]
         if spec.figure_x in ("fraction", "windows") and placed:  # data sizes: a log axis, a tick at every size run
             ax.set_xscale("log")
@@ -552,7 +553,8 @@ def line_series(rows: list[Row], axis: str) -> dict[str, list[Row]]:
     keyed: dict[str, tuple[dict[str, Any], list[Row]]] = {}
     for row in rows:
         # results written before an axis existed lack it: its value then
-        fields = {k: v for k, v in {"anchor": True, "network": None, **row.fields, **neutral}.items() if k != "seed"}
+        fields = {k: v for k, v in {"anchor": True, "network": None, "benchmark": None, **row.fields, **neutral}.items()
+                  if k != "seed"}
         keyed.setdefault(json.dumps(fields, sort_keys=True, default=str), (fields, []))[1].append(row)
     named: dict[str, list[tuple[dict[str, Any], list[Row]]]] = {}
     for fields, members in keyed.values():
@@ -569,7 +571,8 @@ def line_series(rows: list[Row], axis: str) -> dict[str, list[Row]]:
 
 def _series_label(fields: dict[str, Any]) -> str:
     label = f"{_model_label(fields)}, {fields['task']}, {INIT_LABELS[fields['init']]}"
-    return label + (f", network {fields['network']}" if fields.get("network") is not None else "")
+    label += f", network {fields['network']}" if fields.get("network") is not None else ""
+    return label + (f", benchmark {fields['benchmark']}" if fields.get("benchmark") is not None else "")
 
 
 def _model_label(fields: dict[str, Any]) -> str:

@@ -20,8 +20,8 @@ the motion, conditional and occlusion studies pretrain each AutoBot-Joint seed o
 motion-task model once.
 
 Data: a study's pretraining reads its ``pretrain_data`` (train and val caches), fine-tuning, scratch and the
-evaluation its ``data`` (both with the run's ``network`` put in for ``{network}``); ``prepare_data``
-checks every root before anything trains and names the command that makes a missing one.
+evaluation its ``data`` (both with the run's ``network`` and ``benchmark`` put in for ``{network}`` and
+``{benchmark}``); ``prepare_data`` checks every root before anything trains and names the command that makes a missing one.
 
 Layout: ``results/NAME/`` (committed), ``runs/experiments/NAME/`` (checkpoints, logs: not in git),
 ``docs/results/NAME.md`` (``--report``). ``--quick`` runs the study at a tiny size into a temporary
@@ -804,6 +804,7 @@ def label_splits(study: Study, runs: list[Run]) -> list[str]:
 DATA_COMMANDS = (
     (r"data/sumo", "rmp data sumo data/sumo"),
     (r"data/sumo-interacting", "rmp data sumo data/sumo-interacting --ego interacting"),
+    (r"data/sumo_v2", "rmp data sumo data/sumo_v2 --benchmark v2"),
     (r"data/sumo-pool", "rmp data sumo data/sumo-pool --train-windows 100000 --val-windows 3000 --test-windows 100 --seed 7"),
     (r"data/sumo-transfer/without-(?P<network>\w+)", "rmp data sumo data/sumo-transfer/without-{network} --networks {others} "
                                                      "--train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13"),

@@ -26,6 +26,8 @@ windows         the number of training windows the task stage sees (200, 1000, .
                 sees the same windows
 network         a name put in for ``{network}`` in the study's ``data`` and ``pretrain_data`` (e.g. the held-out
                 SUMO network of a transfer study)
+benchmark       a name put in for ``{benchmark}`` in the data roots: the benchmark (version) a run reads, e.g.
+                ``sumo`` and ``sumo_v2`` for ``data/{benchmark}`` (a study that compares benchmark versions)
 anchor          AutoBot's output head: offsets from each cell's anchor (``true``, the default) or the
                 published AutoBots head, scene-frame positions directly (``false``: ``model.anchor``);
                 every stage of the run, the pretraining included
@@ -33,7 +35,7 @@ anchor          AutoBot's output head: offsets from each cell's anchor (``true``
 
 The pretraining axes (``profile`` ... ``freeze_encoder``) mean nothing for a scratch run and are
 ``None`` there. Runs that need the same pretraining (model, profile, ratio, target policy, seed and
-network: the pretraining data) share one checkpoint (``Run.pretrain_key``).
+network and benchmark: the pretraining data) share one checkpoint (``Run.pretrain_key``).
 
 The pretraining reads the study's ``pretrain_data`` (train and val caches; default: its ``data``),
 fine-tuning, scratch and the evaluation read ``data``.
@@ -57,8 +59,10 @@ INITS = ("rmp", "scratch", "scratch_time", "scratch_ft", "scratch_plateau")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
-AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network")
+AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark")
 NETWORK_NAME = re.compile(r"[A-Za-z0-9_]+")
+# the axes a data root template may name, ``{network}`` and ``{benchmark}``
+PLACEHOLDERS = ("network", "benchmark")
 # what each evaluation scores: the model's own agent set, the conditional set (ego and samples
 # whose ego is the focal agent left out, for every run), or the agents occluded at a history step
 # ``occluded_subsets``: the occluded agents of every observer view of the split, and the hard subsets
@@ -92,6 +96,7 @@ class Run:
     anchor: bool = True
     windows: int | None = None
     network: str | None = None
+    benchmark: str | None = None
 
     @property
     def pretrained(self) -> bool:
@@ -114,6 +119,7 @@ class Run:
         unanchored = "" if self.anchor else "-unanchored"
         # the network picks the pretraining data (``{network}`` in ``pretrain_data``): one pretraining per network
         network = f"-net_{self.network}" if self.network is not None else ""
+        network += f"-bench_{self.benchmark}" if self.benchmark is not None else ""
         return (f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}{unanchored}{network}"
                 f"-seed{self.seed}")
 
@@ -123,7 +129,7 @@ class Run:
 
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
-                   "fraction": 1.0, "anchor": True, "windows": None, "network": None}
+                   "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None}
 
 
 def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELDS) -> str:
@@ -146,6 +152,8 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
         parts.append(f"data{_percent(fields['fraction'])}")
     if fields.get("network") is not None:  # results written before the axis existed have none
         parts.append(f"net_{fields['network']}")
+    if fields.get("benchmark") is not None:
+        parts.append(f"bench_{fields['benchmark']}")
     if not fields.get("anchor", True):  # results written before the axis existed are anchored
         parts.append("unanchored")
     return "-".join(parts)
@@ -169,6 +177,8 @@ def group_label(fields: dict[str, Any]) -> str:
         details.append(f"{_percent(fields['fraction'])} % of the training windows")
     if fields.get("network") is not None:
         details.append(f"network {fields['network']}")
+    if fields.get("benchmark") is not None:
+        details.append(f"benchmark {fields['benchmark']}")
     return label + (f" ({', '.join(details)})" if details else "")
 
 
@@ -267,11 +277,11 @@ class Study:
     pretrain_data: Path | None = None  # None: the pretraining reads ``data`` too
 
     def data_root(self, run: Run) -> Path:
-        """The task data of a run (fine-tuning, scratch, evaluation): ``data``, ``{network}`` put in."""
+        """The task data of a run (fine-tuning, scratch, evaluation): ``data``, ``{network}`` and ``{benchmark}`` put in."""
         return fill_root(self.data, run)
 
     def pretrain_root(self, run: Run) -> Path:
-        """The data a run's pretraining reads (train and val): ``pretrain_data`` (else ``data``), ``{network}`` put in."""
+        """The data a run's pretraining reads (train and val): ``pretrain_data`` (else ``data``), placeholders put in."""
         return fill_root(self.pretrain_data if self.pretrain_data is not None else self.data, run)
 
     def select(self, patterns: list[str] | None) -> list[Run]:
@@ -304,13 +314,16 @@ class Study:
 
 
 def fill_root(template: str | Path, run: Run) -> Path:
-    """A data root template with the run's network put in for ``{network}`` (the only placeholder)."""
+    """A data root template with the run's network and benchmark put in for ``{network}`` and ``{benchmark}``."""
     text = str(template)
-    if "{network}" not in text:
-        return Path(text)
-    if run.network is None:
-        raise ValueError(f"{run.name}: the data root {text} names {{network}}, but the run sets no network axis")
-    return Path(text.replace("{network}", run.network))
+    for axis in PLACEHOLDERS:
+        if "{" + axis + "}" not in text:
+            continue
+        value = getattr(run, axis)
+        if value is None:
+            raise ValueError(f"{run.name}: the data root {template} names {{{axis}}}, but the run sets no {axis} axis")
+        text = text.replace("{" + axis + "}", value)
+    return Path(text)
 
 
 def study_path(name: str | Path) -> Path:
@@ -397,16 +410,18 @@ def load_study(name: str | Path, quick: bool = False) -> Study:
     )
     templates = [str(t) for t in (study.data, study.pretrain_data) if t is not None]
     for template in templates:
-        placeholders = set(re.findall(r"\{([^{}]*)\}", template)) - {"network"}
+        placeholders = set(re.findall(r"\{([^{}]*)\}", template)) - set(PLACEHOLDERS)
         if placeholders:
-            raise ValueError(f"{path}: the data root {template} names {sorted(placeholders)}; only {{network}} is put in")
-    templated = any("{network}" in t for t in templates)
-    for run in runs:
-        if templated and run.network is None:
-            raise ValueError(f"{path}: {run.name} sets no network, but the data roots name {{network}} ({', '.join(templates)})")
-        if not templated and run.network is not None:
-            raise ValueError(f"{path}: {run.name} sets network={run.network}, but neither data nor pretrain_data names "
-                             "{network} (the axis would change nothing)")
+            raise ValueError(f"{path}: the data root {template} names {sorted(placeholders)}; only {{network}} and "
+                             "{benchmark} are put in")
+    for axis in PLACEHOLDERS:
+        templated = any("{" + axis + "}" in t for t in templates)
+        for run in runs:
+            if templated and getattr(run, axis) is None:
+                raise ValueError(f"{path}: {run.name} sets no {axis}, but the data roots name {{{axis}}} ({', '.join(templates)})")
+            if not templated and getattr(run, axis) is not None:
+                raise ValueError(f"{path}: {run.name} sets {axis}={getattr(run, axis)}, but neither data nor pretrain_data names "
+                                 f"{{{axis}}} (the axis would change nothing)")
     for run in runs:
         if study.needs_pair(run):
             study.wall_clock_pair(run)
@@ -527,13 +542,15 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
         fraction = float(fraction)
         if not 0 < fraction <= 1:
             raise ValueError(f"{where}: fraction must be in (0, 1], got {fraction}")
-    network = fields.get("network")
-    if network is not None and not (isinstance(network, str) and NETWORK_NAME.fullmatch(network)):
-        raise ValueError(f"{where}: network must be a name of letters, digits and _ (put in for {{network}}), got {network!r}")
+    network, benchmark = fields.get("network"), fields.get("benchmark")
+    for axis, value in (("network", network), ("benchmark", benchmark)):
+        if value is not None and not (isinstance(value, str) and NETWORK_NAME.fullmatch(value)):
+            raise ValueError(f"{where}: {axis} must be a name of letters, digits and _ (put in for {{{axis}}}), got {value!r}")
     anchor = fields.get("anchor", True)
     if not isinstance(anchor, bool):
         raise ValueError(f"{where}: anchor must be true or false, got {anchor!r}")
-    values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor, windows=windows, network=network)
+    values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor, windows=windows, network=network,
+                  benchmark=benchmark)
     if fields["init"] == "rmp":
         if values["profile"] not in PROFILES:
             raise ValueError(f"{where}: profile must be one of {PROFILES}, got {values['profile']!r}")

@@ -3,17 +3,18 @@
 Each *simulation run* (one work item of the cache writer) builds or picks a road network,
 draws random demand for it (cars and other motor vehicles, plus bicycles and pedestrians where
 the network has room for them), runs SUMO at 10 Hz with floating-car-data output and cuts the
-recorded tracks into windows of 2 s history + 3 s future around ego vehicles (any vehicle, or with
-``ego="interacting"`` one that leads or crosses a scored agent, in traffic where some vehicles brake,
-stop or change lanes on command)::
+recorded tracks into windows of 2 s history + 3 s future (6 s in the benchmark version ``v2``)
+around ego vehicles (any vehicle, or with ``ego="interacting"`` one that leads or crosses a scored
+agent, in traffic where some vehicles brake, stop or change lanes on command)::
 
     NetworkSpec + seed --netgenerate / shipped net--> net.net.xml --randomTrips--> trips
         --sumo--> fcd.parquet --read_fcd--> Tracks --cut_windows--> Scenario, Scenario, ...
 
 One module per stage: ``networks`` (specs, netgenerate, network files -> map polylines),
-``traffic`` (demand, the simulation, FCD -> tracks), ``episodes`` (scripted braking, stops and lane
-changes through TraCI), ``egos`` (who leads or crosses whom), ``windows`` (runs per split, tracks ->
-scenario windows, ``rmp data sumo``); ``tools`` runs SUMO's binaries.
+``versions`` (what a window holds and how varied its drivers are), ``traffic`` (demand, the
+simulation, FCD -> tracks), ``episodes`` (scripted braking, stops and lane changes through TraCI),
+``egos`` (who leads or crosses whom), ``windows`` (runs per split, tracks -> scenario windows,
+``rmp data sumo``); ``tools`` runs SUMO's binaries.
 
 Everything runs offline with the binaries of the ``eclipse-sumo`` package (``sumo.SUMO_HOME``).
 Splits come from disjoint simulation seeds, so no window is shared between train, val and test,
@@ -69,7 +70,20 @@ from rmp.data.sumo.traffic import (
     sub_seed,
     sumo_command,
     tracks_from_rows,
+    vehicle_type,
     write_vtypes,
+)
+from rmp.data.sumo.versions import (
+    DRIVER_SEPARATOR,
+    V1,
+    V2,
+    VERSIONS,
+    BenchmarkVersion,
+    DriverSpread,
+    assign_drivers,
+    base_type_id,
+    benchmark_version,
+    draw_driver,
 )
 from rmp.data.sumo.windows import (
     DEFAULT_MAX_AGENTS,
@@ -102,7 +116,8 @@ from rmp.data.sumo.windows import (
 )
 
 __all__ = [
-    "BICYCLE_TYPE", "CROSSING_DISTANCE", "DEFAULT_LANE_WIDTH", "DEFAULT_MAX_AGENTS", "DEFAULT_MAX_POLYLINES",
+    "BICYCLE_TYPE", "BenchmarkVersion", "CROSSING_DISTANCE", "DRIVER_SEPARATOR", "DriverSpread", "V1", "V2", "VERSIONS",
+    "assign_drivers", "base_type_id", "benchmark_version", "draw_driver", "vehicle_type", "DEFAULT_LANE_WIDTH", "DEFAULT_MAX_AGENTS", "DEFAULT_MAX_POLYLINES",
     "DEFAULT_TEST_WINDOWS", "DEFAULT_TRAIN_WINDOWS", "DEFAULT_VAL_WINDOWS", "EGOS_PER_START", "EGO_POLICIES", "EGO_RULES",
     "EPISODE_KINDS", "EPISODE_LEAD_STEPS", "Episode", "EpisodeScript", "FALLBACK_TYPE", "FCD_ATTRIBUTES",
     "FOLLOW_DISTANCE", "FUTURE_STEPS", "HISTORY_STEPS", "NETWORKS", "NetworkError", "NetworkSpec", "PEDESTRIAN_TYPE",

@@ -26,6 +26,7 @@ import numpy as np
 from rmp.data.sumo.episodes import Episode, EpisodeScript, run_scripted
 from rmp.data.sumo.networks import NetworkError, NetworkSpec, RoadMap, build_network, read_network
 from rmp.data.sumo.tools import SumoError, _binary, _call, sumo_home
+from rmp.data.sumo.versions import V1, BenchmarkVersion, assign_drivers, base_type_id
 from rmp.scenario import HEADING, LENGTH, NUM_FEATURES, VX, VY, WIDTH, X, Y, AgentType
 
 
@@ -97,6 +98,11 @@ VEHICLE_TYPES: dict[str, VehicleType] = {
 FALLBACK_TYPE = VehicleType("DEFAULT_VEHTYPE", "passenger", *SUMO_DEFAULT_SIZES["passenger"])
 
 
+def vehicle_type(type_id: str) -> VehicleType:
+    """The ``VehicleType`` of a vType id of ours, a driver's own (``car.17``) included; else SUMO's default."""
+    return VEHICLE_TYPES.get(base_type_id(type_id), FALLBACK_TYPE)
+
+
 @dataclasses.dataclass(frozen=True)
 class SimulationRun:
     """One simulation: a network, a seed and how many windows to cut from it (one work item)."""
@@ -112,6 +118,10 @@ class SimulationRun:
     agent_radius: float = 60.0  # metres around the ego at the last history step
     focal_radius: float = 30.0  # metres around the ego where the focal is looked for
     map_radius: float = 80.0  # metres: half the side of the map box around the ego
+    # the benchmark version (window length, drivers, demand); left out of the run's text, which names
+    # a cache's work items, so a v1 cache keeps the plan it always had (a cache of another version
+    # names it in its manifest's ``extra`` and has other horizons)
+    version: BenchmarkVersion = dataclasses.field(default=V1, repr=False)
 
     @property
     def name(self) -> str:
@@ -166,33 +176,48 @@ def sub_seed(seed: int, purpose: int) -> int:
     return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0] >> 1)
 
 
-def make_demand(spec: NetworkSpec, network: Path, seed: int, duration: float, workdir: Path) -> tuple[list[Path], dict[str, str]]:
-    """Random trips for vehicles (and bicycles, pedestrians where ``spec`` asks for them).
+def make_demand(spec: NetworkSpec, network: Path, seed: int, duration: float, workdir: Path,
+                version: BenchmarkVersion = V1) -> tuple[list[Path], dict[str, str], list[Path]]:  # fmt: skip
+    """Random trips for vehicles (and bicycles, pedestrians where ``spec`` asks for them), at the rates
+    of ``version``; where it spreads drivers, every vehicle and bicycle trip gets a driver vType of its
+    own (``rmp.data.sumo.versions``).
 
-    Returns the trip files (in loading order) and agent id -> vType id.
+    Returns the trip files (in loading order), agent id -> vType id, and the additional files the
+    trips need (the drivers' vTypes; none for ``v1``).
     """
-    files = []
+    files, additional, drivers = [], [], []
+    driver_rng = np.random.default_rng([seed, 4])
+    classes = {vtype.type_id: vtype.vclass for vtype in VEHICLE_TYPES.values()}
+    sizes = {vtype.type_id: (vtype.length, vtype.width) for vtype in VEHICLE_TYPES.values()}
     vehicles = workdir / "vehicles.trips.xml"
     extra = ["--fringe-factor", f"{spec.fringe_factor:g}", "--min-distance", f"{spec.min_trip_distance:g}", "--vclass", "passenger"]
     _random_trips(network, vehicles, sub_seed(seed, 10), duration, spec.vehicle_period, "veh", "car", extra, spec.name, workdir)
     _assign_vehicle_types(vehicles, np.random.default_rng([seed, 2]))
+    if version.drivers is not None:
+        drivers += assign_drivers(vehicles, version.drivers, classes, sizes, driver_rng, TIME_STEP)
     files.append(vehicles)
     if spec.bicycle_period is not None:
         bicycles = workdir / "bicycles.trips.xml"
         extra = ["--vclass", "bicycle", "--min-distance", "100"]
-        period = spec.bicycle_period
+        period = spec.bicycle_period / version.bicycle_rate
         _random_trips(network, bicycles, sub_seed(seed, 11), duration, period, "bike", BICYCLE_TYPE.type_id, extra, spec.name, workdir)
+        if version.drivers is not None:
+            drivers += assign_drivers(bicycles, version.drivers, classes, sizes, driver_rng, TIME_STEP)
         files.append(bicycles)
     if spec.pedestrian_period is not None:
         pedestrians = workdir / "pedestrians.trips.xml"
         extra = ["--pedestrians", "--min-distance", "50", "--max-distance", "600"]
-        period, type_id = spec.pedestrian_period, PEDESTRIAN_TYPE.type_id
+        period, type_id = spec.pedestrian_period / version.pedestrian_rate, PEDESTRIAN_TYPE.type_id
         _random_trips(network, pedestrians, sub_seed(seed, 12), duration, period, "ped", type_id, extra, spec.name, workdir)
         files.append(pedestrians)
     types = read_route_types(files)
     if not types:
         raise NetworkError(f"network {spec.name!r}: randomTrips produced no trips (no usable edges?)")
-    return files, types
+    if drivers:
+        path = workdir / "drivers.add.xml"
+        path.write_text("<additional>\n" + "\n".join(drivers) + "\n</additional>\n")
+        additional.append(path)
+    return files, types, additional
 
 
 def sumo_command(
@@ -336,7 +361,7 @@ def tracks_from_rows(
     order = np.lexsort((steps, codes))
     codes, steps = codes[order], np.asarray(steps, np.int64)[order]
     x, y, angle, speed = (np.asarray(v, np.float64)[order] for v in (x, y, angle, speed))
-    vtypes = [VEHICLE_TYPES.get(types.get(agent, ""), FALLBACK_TYPE) for agent in unique]
+    vtypes = [vehicle_type(types.get(agent, "")) for agent in unique]
     length = np.array([v.length for v in vtypes])[codes]
     width = np.array([v.width for v in vtypes])[codes]
     states = fcd_to_states(x, y, angle, speed, length, width)
@@ -428,14 +453,13 @@ def simulate(
     road = read_network(network, run.network.name)
     vtypes = workdir / "vtypes.add.xml"
     write_vtypes(vtypes)
-    routes, types = make_demand(run.network, network, run.seed, run.duration, workdir)
+    routes, types, drivers = make_demand(run.network, network, run.seed, run.duration, workdir, run.version)
     fcd = workdir / "fcd.parquet"
     if script is None:
-        run_sumo(network, routes, [vtypes], fcd, run.duration, run.seed, run.network.name)
+        run_sumo(network, routes, [vtypes, *drivers], fcd, run.duration, run.seed, run.network.name)
         return Simulation(run, read_fcd(fcd, types), road)
-    command = sumo_command(network, routes, [vtypes], fcd, run.duration, run.seed)
-    motor = {agent for agent, type_id in types.items()
-             if VEHICLE_TYPES.get(type_id, FALLBACK_TYPE).agent_type == AgentType.VEHICLE}  # fmt: skip
+    command = sumo_command(network, routes, [vtypes, *drivers], fcd, run.duration, run.seed)
+    motor = {agent for agent, type_id in types.items() if vehicle_type(type_id).agent_type == AgentType.VEHICLE}
     episodes = run_scripted(command, run.duration, TIME_STEP, run.seed, motor, script, run.network.name, workdir)
     if not fcd.exists():
         raise SumoError(f"sumo wrote no FCD output for network {run.network.name!r} ({fcd})")

@@ -1,5 +1,6 @@
 """Windows: simulation runs planned per split, their tracks cut into scenario windows of 2 s history +
-3 s future around ego vehicles, and ``rmp data sumo``, which writes them as caches.
+3 s future (benchmark ``v1``; 6 s future in ``v2``, ``rmp.data.sumo.versions``) around ego vehicles,
+and ``rmp data sumo``, which writes them as caches.
 
 The ego policy (``--ego``) says which vehicle a window is cut around: ``random`` draws any vehicle
 recorded over the window; ``interacting`` scripts braking, stops and lane changes in the simulation
@@ -31,12 +32,13 @@ from rmp.data.sumo.episodes import Episode, EpisodeScript
 from rmp.data.sumo.networks import NETWORKS, NetworkError, NetworkSpec
 from rmp.data.sumo.tools import SumoError
 from rmp.data.sumo.traffic import TIME_STEP, Simulation, SimulationRun, Tracks, simulate
+from rmp.data.sumo.versions import V1, VERSIONS, BenchmarkVersion, benchmark_version
 from rmp.scenario import AgentType, Scenario
 
 
 SOURCE = "sumo"
-HISTORY_STEPS = 20  # 2 s observed
-FUTURE_STEPS = 30  # 3 s to predict
+HISTORY_STEPS = V1.history_steps  # 2 s observed (v1; other versions: ``rmp.data.sumo.versions``)
+FUTURE_STEPS = V1.future_steps  # 3 s to predict
 WINDOW_STEPS = HISTORY_STEPS + FUTURE_STEPS
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 
@@ -70,13 +72,15 @@ def plan_runs(
     warmup: float = 60.0,
     stride: float = 1.0,
     min_span: float = 60.0,
+    version: str | BenchmarkVersion = V1,
 ) -> list[SimulationRun]:
     """Split ``windows`` of one split over simulation runs, cycling through ``networks``.
 
     Every network gets at least one run; a run's duration (seconds) covers the warm-up, then
     enough start times for its quota at ``EGOS_PER_START`` windows each (at least ``min_span``
-    seconds, or one start per window when the quota is smaller).
+    seconds, or one start per window when the quota is smaller) and one window of ``version``.
     """
+    version = benchmark_version(version)
     if windows <= 0:
         return []
     if not networks:
@@ -90,22 +94,24 @@ def plan_runs(
             continue
         # at least one start time per window up to min_span, for variety in small runs
         span = max(min(min_span, quota * stride), math.ceil(quota / EGOS_PER_START) * stride)
-        duration = warmup + span + WINDOW_STEPS * TIME_STEP
+        duration = warmup + span + version.window_steps * TIME_STEP
         network = networks[index % len(networks)]
-        runs.append(SimulationRun(split, index, network, run_seed(seed, split, index), float(duration), quota, warmup, stride))
+        runs.append(SimulationRun(split, index, network, run_seed(seed, split, index), float(duration), quota, warmup, stride,
+                                  version=version))  # fmt: skip
     return runs
 
 
 # ----------------------------------------------------------------------------- windows
 
 
-def window_candidates(tracks: Tracks, starts: np.ndarray) -> np.ndarray:
-    """All (start step, ego track) pairs [M, 2] where a vehicle track covers the whole window."""
+def window_candidates(tracks: Tracks, starts: np.ndarray, window_steps: int = WINDOW_STEPS) -> np.ndarray:
+    """All (start step, ego track) pairs [M, 2] where a vehicle track covers the whole window of
+    ``window_steps``."""
     vehicles = np.flatnonzero(tracks.agent_type == int(AgentType.VEHICLE))
     if len(vehicles) == 0 or len(starts) == 0:
         return np.zeros((0, 2), np.int64)
     covers = (tracks.first[vehicles][None, :] <= starts[:, None]) & (
-        tracks.last[vehicles][None, :] >= starts[:, None] + WINDOW_STEPS - 1
+        tracks.last[vehicles][None, :] >= starts[:, None] + window_steps - 1
     )  # [starts, vehicles]
     start_index, vehicle_index = np.nonzero(covers)
     return np.stack([starts[start_index], vehicles[vehicle_index]], axis=1).astype(np.int64)
@@ -116,7 +122,7 @@ def window_agents(simulation: Simulation, start: int, ego: int) -> tuple[np.ndar
     first, then every track within ``run.agent_radius`` of it at the last history step, nearest
     first; and their distances [N] to the ego there (metres)."""
     run, tracks = simulation.run, simulation.tracks
-    last_history = start + HISTORY_STEPS - 1
+    last_history = start + run.version.history_steps - 1
     present = np.flatnonzero((tracks.first <= last_history) & (tracks.last >= last_history))
     position = tracks.states[tracks.offset[present] + last_history - tracks.first[present], :2].astype(np.float64)
     ego_position = tracks.states[tracks.offset[ego] + last_history - tracks.first[ego], :2].astype(np.float64)
@@ -139,11 +145,12 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
     if rule not in EGO_RULES:
         raise ValueError(f"unknown ego rule {rule!r}; expected one of {', '.join(EGO_RULES)}")
     run, tracks = simulation.run, simulation.tracks
-    last_history = start + HISTORY_STEPS - 1
+    history, future = run.version.history_steps, run.version.future_steps
+    last_history = start + history - 1
     scenario_id = f"{run.name}-{start:05d}-{tracks.ids[ego]}"
     agents, agent_distance = window_agents(simulation, start, ego)
 
-    steps = np.arange(start, start + WINDOW_STEPS)
+    steps = np.arange(start, start + history + future)
     rows, valid = tracks.rows(agents, steps)  # [N, T]
     states = tracks.states[rows]  # [N, T, F]
     states[~valid] = 0.0
@@ -154,11 +161,11 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
     travelled = np.linalg.norm(np.diff(states[:, :, :2], axis=1), axis=-1).sum(axis=1)  # [N] metres
     movers = full & (travelled >= 1.0)
     movers[0] = False
-    scored = valid[:, HISTORY_STEPS - 1] & valid[:, HISTORY_STEPS:].all(axis=1)
+    scored = valid[:, history - 1] & valid[:, history:].all(axis=1)
     follows = in_lane_followers(tracks, agents, ego, last_history)
     focal_pool = np.zeros(0, dtype=np.int64)
     if rule != "random":  # the focal agent is one whose future the ego's plan constrains
-        focal_pool = np.flatnonzero(movers & scored & (follows | path_crossers(states, valid, 0, HISTORY_STEPS)))
+        focal_pool = np.flatnonzero(movers & scored & (follows | path_crossers(states, valid, 0, history)))
     if len(focal_pool) == 0:
         focal_pool = np.flatnonzero(movers & (agent_distance <= run.focal_radius))
     if len(focal_pool) == 0:
@@ -169,7 +176,7 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
     if tracks.has_lanes:
         metadata["follows_ego"] = follows
 
-    ego_position = states[0, HISTORY_STEPS - 1, :2].astype(np.float64)
+    ego_position = states[0, history - 1, :2].astype(np.float64)
     map_points, map_valid, map_type = simulation.road.query(ego_position, run.map_radius)
     return Scenario(
         scenario_id=scenario_id,
@@ -181,8 +188,8 @@ def make_window(simulation: Simulation, start: int, ego: int, rng: np.random.Gen
         ego_index=0,
         focal_index=focal,
         scored=scored,
-        history_steps=HISTORY_STEPS,
-        future_steps=FUTURE_STEPS,
+        history_steps=history,
+        future_steps=future,
         time_step=TIME_STEP,
         map_points=map_points,
         map_valid=map_valid,
@@ -202,10 +209,11 @@ def ego_episode(simulation: Simulation, start: int, ego: int, by_vehicle: dict[s
     the simulation's episodes grouped by vehicle id, when asking for many windows."""
     if by_vehicle is None:
         by_vehicle = _episodes_by_vehicle(simulation)
-    last_history = start + HISTORY_STEPS - 1
+    version = simulation.run.version
+    last_history = start + version.history_steps - 1
     vehicle = str(simulation.tracks.ids[ego]).split("#")[0]  # pieces after a teleport are "<id>#1"...
     for episode in by_vehicle.get(vehicle, ()):
-        if last_history < episode.start <= last_history + FUTURE_STEPS - EPISODE_LEAD_STEPS:
+        if last_history < episode.start <= last_history + version.future_steps - EPISODE_LEAD_STEPS:
             return episode.kind
     return None
 
@@ -220,14 +228,14 @@ def _episodes_by_vehicle(simulation: Simulation) -> dict[str, list[Episode]]:
 def interacting_rule(simulation: Simulation, start: int, ego: int) -> str | None:
     """``leader`` or ``crossing`` (``rmp.data.sumo.egos``) when track ``ego`` leads or crosses a scored
     agent of the window at ``start``, else None."""
-    tracks = simulation.tracks
+    tracks, history = simulation.tracks, simulation.run.version.history_steps
     agents, _ = window_agents(simulation, start, ego)
-    rows, valid = tracks.rows(agents, np.arange(start, start + WINDOW_STEPS))  # [N, T]
-    scored = valid[:, HISTORY_STEPS - 1] & valid[:, HISTORY_STEPS:].all(axis=1)
+    rows, valid = tracks.rows(agents, np.arange(start, start + simulation.run.version.window_steps))  # [N, T]
+    scored = valid[:, history - 1] & valid[:, history:].all(axis=1)
     scored[0] = False
-    if (in_lane_followers(tracks, agents, ego, start + HISTORY_STEPS - 1) & scored).any():
+    if (in_lane_followers(tracks, agents, ego, start + history - 1) & scored).any():
         return "leader"
-    if (path_crossers(tracks.states[rows], valid, 0, HISTORY_STEPS) & scored).any():
+    if (path_crossers(tracks.states[rows], valid, 0, history) & scored).any():
         return "crossing"
     return None
 
@@ -271,9 +279,9 @@ def cut_windows(simulation: Simulation, ego: str = "random") -> Iterator[Scenari
         return
     stride = max(1, int(round(run.stride / TIME_STEP)))
     first_start = int(round(run.warmup / TIME_STEP))
-    last_start = int(tracks.last.max()) - WINDOW_STEPS + 1
+    last_start = int(tracks.last.max()) - run.version.window_steps + 1
     starts = np.arange(first_start, last_start + 1, stride, dtype=np.int64)
-    pairs = window_candidates(tracks, starts)
+    pairs = window_candidates(tracks, starts, run.version.window_steps)
     rng = np.random.default_rng([run.seed, 3])
     if ego == "interacting":
         for start, track, rule in interacting_pairs(simulation, pairs, rng, run.windows):
@@ -327,16 +335,18 @@ def generate_benchmark(
     windows_per_run: int = 1000,
     config: CacheConfig | None = None,
     ego: str = "random",
+    version: str | BenchmarkVersion = V1,
 ) -> dict[str, CacheSummary]:
     """Simulate and write the SUMO benchmark: ``out_dir/{train,val,test}`` scenario caches.
 
     Each split's windows come from its own simulation runs (seeds from ``run_seed``); one run is one
     work item and one shard, so an interrupted call resumes run by run. ``ego`` is the ego policy
     (``random`` or ``interacting``, module docstring); a cache of another policy than ``random`` names
-    it in its manifest's ``extra`` (and so never resumes into a folder of the other). Returns split
-    -> summary.
+    it in its manifest's ``extra`` (and so never resumes into a folder of the other); so does a
+    benchmark ``version`` other than ``v1`` (``rmp.data.sumo.versions``). Returns split -> summary.
     """
     check_ego_policy(ego)
+    version = benchmark_version(version)
     out = Path(out_dir)
     sizes = {"train": train_windows, "val": val_windows, "test": test_windows}
     summaries: dict[str, CacheSummary] = {}
@@ -345,10 +355,12 @@ def generate_benchmark(
             raise ValueError(f"{split}_windows must be >= 0, got {windows}")
         if windows == 0:
             continue
-        runs = plan_runs(split, windows, seed, networks, windows_per_run)
+        runs = plan_runs(split, windows, seed, networks, windows_per_run, version=version)
         extra = {"seed": seed, "windows": windows, "networks": [spec.name for spec in networks]}
         if ego != "random":  # a random cache's plan stays the one it always was, so it still resumes
             extra["ego"] = ego
+        if version != V1:  # likewise a v1 cache's
+            extra["benchmark"] = version.name
         summary = write_cache(
             out / split,
             runs,
@@ -356,8 +368,8 @@ def generate_benchmark(
             source=SOURCE,
             split=split,
             time_step=TIME_STEP,
-            history_steps=HISTORY_STEPS,
-            future_steps=FUTURE_STEPS,
+            history_steps=version.history_steps,
+            future_steps=version.future_steps,
             config=config or CacheConfig(max_agents=DEFAULT_MAX_AGENTS, max_polylines=DEFAULT_MAX_POLYLINES),
             items_per_shard=1,
             workers=workers,
@@ -387,6 +399,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ego", choices=EGO_POLICIES, default="random",
                         help="which vehicle a window is cut around: any vehicle (random, the default) or one that leads or "
                              "crosses a scored agent, with scripted braking, stops and lane changes (interacting)")
+    parser.add_argument("--benchmark", choices=tuple(VERSIONS), default=V1.name,
+                        help="benchmark version: v1 (the default: 2 s + 3 s, SUMO's default drivers) or v2 (2 s + 6 s, a "
+                             "driver of its own per vehicle, twice the bicycles and pedestrians; docs/data.md)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -411,6 +426,7 @@ def run(args: argparse.Namespace) -> int:
         config=CacheConfig(max_agents=args.max_agents, max_polylines=args.max_polylines),
         networks=networks,
         ego=getattr(args, "ego", "random"),
+        version=getattr(args, "benchmark", V1.name),
     )
     elapsed = time.perf_counter() - began
     total = sum(summary.count for summary in summaries.values())

@@ -1,0 +1,62 @@
+# Does scratch need labels? The data-scaling curve that decides whether pretraining has anything to
+# supply: AutoBot-Ego from scratch, each point trained to its own plateau, on 200 / 1,000 / 5,000 /
+# 20,000 training windows of the benchmark as it always was (v1) and of the harder version (v2).
+# Data (once each):
+#   rmp data sumo data/sumo
+#   rmp data sumo data/sumo_v2 --benchmark v2
+#   rmp experiment label_curve [--report | --quick]
+study: label_curve
+title: "Does scratch need labels? AutoBot-Ego from scratch to its plateau on 200-20,000 windows, SUMO v1 and v2"
+description: >
+  Pretraining can only supply what labels would: if scratch on 200 windows scores as well as on
+  20,000, a label-scarce study has nothing to show. Each point trains AutoBot-Ego (CPU preset) from
+  scratch to its own plateau (5 validations of 50 steps without improvement, at most 2,000 steps)
+  on the first 200, 1,000, 5,000 or 20,000 training windows (`data.limit_order=spread`: one fixed
+  permutation, spread over all six networks) and is tested on the benchmark's 3,000 test windows.
+  `sumo` is the benchmark as it always was (v1: 2 s history + 3 s future, SUMO's default driver of
+  each vehicle type); `sumo_v2` is harder in the ways real data is (a driver of its own per motor
+  vehicle and bicycle, with car-following and lane-changing parameters drawn per driver; twice the
+  bicycles and pedestrians; the 6 s horizon of nuScenes and Argoverse 2). The references read every
+  point against the 20,000-window point of the same benchmark: the label-limited regime the
+  label-scarce study needs is a gap of at least 15 % at 200 windows.
+data: data/{benchmark}
+seeds: [0, 1, 2]
+budget:
+  plateau: {patience: 5, max_steps: 2000, min_delta: 0.0}
+  validate_every: 50
+models:
+  autobot_ego: {configs: [presets/cpu.yaml]}
+overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+defaults:
+  model: autobot_ego
+runs:
+  - benchmark: [sumo, sumo_v2]
+    windows: [200, 1000, 5000, 20000]
+    init: scratch_plateau
+evaluate:
+  split: test
+  scored: model
+report:
+  metrics: [argoverse/min_ade, nuscenes/min_ade, argoverse/min_fde, argoverse/mr, argoverse/brier_min_fde]
+  figure: lines
+  figure_x: windows
+  figure_metric: nuscenes/min_ade
+  references:
+    - {label: "vs 20,000 windows (same benchmark)", set: {windows: 20000}}
+estimate: >
+  Data first: `rmp data sumo data/sumo_v2 --benchmark v2` (26,000 windows of 8 s: about 5 min on 2
+  workers). 24 runs of at most 2,000 steps; on 2 cores a v1 step takes about 0.19 s and a v2 step
+  about 0.3 s (the decoder decodes twice the steps), so a run at the cap takes 6-10 min and the
+  small sets stop on their plateau well before it: about 2-3 h for the study, twice that on one
+  core beside another job.
+quick:
+  seeds: [0]
+  budget: {plateau: {patience: 1, max_steps: 4}, validate_every: 2}
+  overrides: [data.workers=0, data.max_agents=6, data.max_polylines=16, data.batch_size=16, data.eval_batch_size=32,
+              trainer.limit_val_batches=1, trainer.log_every_n_steps=1, optim.warmup_steps=2]
+  models:
+    autobot_ego: {overrides: [model.hidden_dim=32, model.num_heads=4, model.feedforward_dim=64]}
+  runs:                          # window counts that fit the tiny quick data set
+    - benchmark: [sumo, sumo_v2]
+      windows: [16, 48]
+      init: scratch_plateau
