@@ -74,6 +74,49 @@ def test_transfer_copies_encoder_and_frozen_encoder_gets_no_gradient(pretrained,
     assert any(params[n].grad is not None and params[n].grad.abs().sum() > 0 for n in decoder if n in params)
 
 
+def test_encoder_recipe_scales_and_holds_the_pretrained_encoders_learning_rate(pretrained, synthetic_root, tmp_path):
+    """``finetune.encoder_lr_scale`` and ``encoder_warmup_steps``: the encoder's groups get lr x scale,
+    nothing for the first steps (the fresh decoder trains alone), then the schedule; the decoder's
+    groups are untouched."""
+    source = {k[len("network."):]: v for k, v in read_checkpoint(pretrained["best"])["state_dict"].items()}
+
+    def finetune(steps: int, name: str):
+        config = load_config(["sumo/autobot_joint/finetune.yaml"], tiny(
+            synthetic_root, tmp_path / name, f"finetune.pretrained={pretrained['best']}", "finetune.encoder_lr_scale=0.1",
+            "finetune.encoder_warmup_steps=3", "optim.warmup_steps=0", f"trainer.max_steps={steps}", "trainer.max_epochs=50"))
+        module = build_module(to_dict(config), datamodule(to_dict(config)))
+        return config, module
+
+    config, module = finetune(3, "probe")
+    groups = module.configure_optimizers()["optimizer"].param_groups
+    encoder = [group for group in groups if group["encoder"]]
+    task = [group for group in groups if not group["encoder"]]
+    # the schedule's base rates (``initial_lr``); at step 0 the encoder's rate is 0, the decoder's its base
+    assert encoder and task and [g["initial_lr"] for g in encoder] == pytest.approx([0.1 * config.optim.lr] * len(encoder))
+    assert [g["initial_lr"] for g in task] == [config.optim.lr] * len(task)
+    assert [g["lr"] for g in encoder] == [0.0] * len(encoder) and [g["lr"] for g in task] == [config.optim.lr] * len(task)
+    names = {id(p): n for n, p in module.network.named_parameters()}
+    assert all(names[id(p)].startswith(module.network.encoder_prefixes) for g in encoder for p in g["params"])
+    assert sum(len(g["params"]) for g in groups) == len(list(module.network.parameters()))
+
+    def trained(steps: int, name: str) -> dict:
+        summary = fit(load_config(["sumo/autobot_joint/finetune.yaml"], tiny(
+            synthetic_root, tmp_path / name, f"finetune.pretrained={pretrained['best']}", "finetune.encoder_lr_scale=0.1",
+            "finetune.encoder_warmup_steps=3", "optim.warmup_steps=0", f"trainer.max_steps={steps}", "trainer.max_epochs=50")))
+        return {k[len("network."):]: v for k, v in read_checkpoint(summary["last"])["state_dict"].items()}
+
+    held, after = trained(3, "held"), trained(5, "after")
+    prefixes = module.network.encoder_prefixes
+    weights = [n for n in held if n.startswith(prefixes) and n in dict(module.network.named_parameters())]
+    assert weights and all(torch.equal(held[n], source[n]) for n in weights)  # 3 steps: the encoder waits
+    assert any(not torch.equal(held[n], source[n]) for n in held if n.startswith("decoder.") and n in source)
+    assert any(not torch.equal(after[n], source[n]) for n in weights)  # then it trains
+    with pytest.raises(ValueError, match="encoder_lr_scale must be a number > 0"):
+        load_config(["sumo/autobot_joint/finetune.yaml"], ["finetune.encoder_lr_scale=0"])
+    with pytest.raises(ValueError, match="optim.schedule=multistep"):
+        load_config(["sumo/autobot_joint/finetune.yaml"], ["finetune.encoder_warmup_steps=10", "optim.schedule=multistep"])
+
+
 def test_init_decoder_copies_everything(pretrained, synthetic_root, tmp_path):
     config = to_dict(load_config(["sumo/autobot_joint/finetune.yaml"], tiny(
         synthetic_root, tmp_path / "ft", f"finetune.pretrained={pretrained['best']}", "finetune.init_decoder=true")))

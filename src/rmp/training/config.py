@@ -92,6 +92,11 @@ DEFAULTS: dict[str, Any] = {
         "pretrained": None,  # a pretraining checkpoint
         "init_decoder": False,  # True: start the task decoder from the pretraining decoder
         "freeze_encoder": False,
+        # the fine-tuning recipe of a pretrained start: the encoder's (and map encoder's) learning rate
+        # is optim.lr x encoder_lr_scale, and 0 for the first encoder_warmup_steps steps (the fresh
+        # decoder warms up on a fixed encoder, then both train)
+        "encoder_lr_scale": 1.0,
+        "encoder_warmup_steps": 0,
     },
 }
 
@@ -193,6 +198,14 @@ def _check(config: DictConfig) -> None:
         raise ValueError("a pretraining run needs mask.task=pretrain")
     if config.stage != "pretrain" and config.mask.task == "pretrain":
         raise ValueError(f"a {config.stage} run needs a task mask (mask.task=motion|conditional|occlusion)")
+    tune = config.finetune
+    scale, hold = tune.get("encoder_lr_scale", 1.0), tune.get("encoder_warmup_steps", 0)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+        raise ValueError(f"finetune.encoder_lr_scale must be a number > 0 (1: the task's learning rate), got {scale!r}")
+    if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
+        raise ValueError(f"finetune.encoder_warmup_steps must be a whole number >= 0, got {hold!r}")
+    if hold and config.optim.get("schedule", "cosine") == "multistep":
+        raise ValueError("finetune.encoder_warmup_steps counts steps; optim.schedule=multistep steps per epoch: use cosine or constant")
     rows = config.pretrain.decode_rows
     if rows is not None:
         if isinstance(rows, bool) or not isinstance(rows, int) or rows < 1:

@@ -136,15 +136,27 @@ class _Stage(L.LightningModule):
 
     def configure_optimizers(self):
         optim = self.config["optim"]
-        decay, no_decay = [], []
-        for name, param in self.named_parameters():
-            if not param.requires_grad:
-                continue
-            (no_decay if param.ndim <= 1 or "norm" in name or "embedding" in name else decay).append(param)
-        groups = [{"params": decay, "weight_decay": optim["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}]
-        params = decay + no_decay
+        scale, hold, prefixes = self._encoder_recipe()
+        groups = []
+        for encoder in (False, True) if prefixes else (False,):
+            decay, no_decay = [], []
+            for name, param in self.named_parameters():
+                in_encoder = bool(prefixes) and name.removeprefix("network.").startswith(prefixes)
+                if not param.requires_grad or in_encoder != encoder:
+                    continue
+                (no_decay if param.ndim <= 1 or "norm" in name or "embedding" in name else decay).append(param)
+            lr = optim["lr"] * (scale if encoder else 1.0)
+            groups += [{"params": decay, "weight_decay": optim["weight_decay"], "lr": lr, "encoder": encoder},
+                       {"params": no_decay, "weight_decay": 0.0, "lr": lr, "encoder": encoder}]  # fmt: skip
+        groups = [group for group in groups if group["params"]]
+        params = [param for group in groups for param in group["params"]]
         optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"], **adamw_kernel(params, self._precision()))
         schedule = optim.get("schedule", "cosine")
+        if hold and schedule in ("cosine", "constant"):  # the encoder waits ``hold`` steps, then follows the schedule
+            base = self._cosine_factor if schedule == "cosine" else (lambda step: 1.0)
+            factors = [(lambda step, base=base: 0.0 if step < hold else base(step)) if group["encoder"] else base for group in groups]
+            scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factors)
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
         if schedule == "multistep":
             milestones = list(optim["milestones"] or [])
             if not milestones:
@@ -157,6 +169,18 @@ class _Stage(L.LightningModule):
             raise ValueError(f"optim.schedule must be cosine, multistep or constant, got {schedule!r}")
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._cosine_factor)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _encoder_recipe(self) -> tuple[float, int, tuple[str, ...]]:
+        """(learning-rate scale, warm-up steps, parameter prefixes) of the pretrained encoder in a
+        fine-tuning run (``finetune.encoder_lr_scale``, ``encoder_warmup_steps``); no prefixes (one set
+        of groups for every parameter) where the recipe changes nothing or the stage is not fine-tuning."""
+        tune = self.config.get("finetune") or {}
+        if self.config.get("stage") != "finetune":
+            return 1.0, 0, ()
+        scale, hold = float(tune.get("encoder_lr_scale", 1.0)), int(tune.get("encoder_warmup_steps", 0))
+        if scale == 1.0 and hold == 0:
+            return scale, hold, ()
+        return scale, hold, tuple(self.network.encoder_prefixes)
 
     def budget_progress(self) -> float:
         """How far training is through its budget, in [0, 1]: the larger of the share of steps done
