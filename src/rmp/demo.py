@@ -1,13 +1,17 @@
-"""``rmp demo``: the whole study on a machine with no dataset, in about 11 minutes on 2 CPU cores.
+"""``rmp demo``: the whole study on a machine with no dataset, in about 12 minutes on 2 CPU cores.
 
 1. simulate a small SUMO benchmark (train / val / test from different simulation runs) into a folder
    of its preset's (``DATA_FOLDERS``), or reuse the one there when its manifests match the preset;
 2. pretrain AutoBot-Ego (or ``--model autobot_joint``) with 75 % pointwise random masks over history
    and future;
 3. fine-tune the pretrained encoder for motion prediction;
-4. train the same model on the same task from scratch, for the time of pretraining + fine-tuning
-   together (equal compute);
-5. evaluate both on the test split, print the comparison and write a report folder.
+4. train the same model on the same task from scratch, for the steps of pretraining + fine-tuning
+   together (equal steps x batch);
+5. evaluate both and constant velocity on the test split, print the comparison and its verdict and
+   write a report folder.
+
+Budgets are steps, not minutes, so a loaded machine takes longer but trains the same runs and
+reaches the same verdict as an idle one.
 """
 
 from __future__ import annotations
@@ -36,18 +40,13 @@ DEMO_COMMON = [
 ]
 DEMO_MODELS = ("autobot_ego", "autobot_joint")
 PRESETS = {
-    # name: (train, val, test windows, pretrain minutes, fine-tune minutes, SUMO networks); the
-    # scratch baseline trains for pretrain + fine-tune minutes: the same compute as RMP
-    "default": (6000, 600, 1000, 3.0, 2.0, None),  # None: every network of rmp.data.sumo.NETWORKS
-    "tiny": (60, 20, 20, 0.1, 0.1, ("grid",)),
+    # name: (train, val, test windows, pretrain steps, fine-tune steps, SUMO networks); the scratch
+    # baseline trains for pretrain + fine-tune steps of the same batch: RMP's total budget
+    "default": (6000, 600, 1000, 300, 500, None),  # None: every network of rmp.data.sumo.NETWORKS
+    "tiny": (60, 20, 20, 4, 4, ("grid",)),
 }
 # a benchmark folder per preset: the tiny demo's 60 windows never stand in for the full demo's 6,000
 DATA_FOLDERS = {"default": Path("data/sumo-demo"), "tiny": Path("data/sumo-demo-tiny")}
-
-
-def _minutes(value: float) -> str:
-    seconds = max(int(round(value * 60)), 1)
-    return f"00:00:{seconds // 60:02d}:{seconds % 60:02d}"
 
 
 def reused_benchmark(data: Path, windows: dict[str, int], seed: int, networks: list[str], preset: str) -> bool:
@@ -81,19 +80,22 @@ def run_demo(
     seed: int = 0,
     workers: int = 2,
     train_windows: int | None = None,
-    pretrain_minutes: float | None = None,
-    finetune_minutes: float | None = None,
+    pretrain_steps: int | None = None,
+    finetune_steps: int | None = None,
     extra_overrides: list[str] | None = None,
     model: str = "autobot_ego",
 ) -> dict[str, Any]:
     from rmp.data.cache import ScenarioCache
     from rmp.data.sumo import NETWORKS, generate_benchmark
 
-    train_n, val_n, test_n, pre_min, fine_min, names = PRESETS[preset]
+    train_n, val_n, test_n, pre_steps, fine_steps, names = PRESETS[preset]
     networks = [spec for spec in NETWORKS if names is None or spec.name in names]
     train_n = train_windows or train_n
-    pre_min = pretrain_minutes if pretrain_minutes is not None else pre_min
-    fine_min = finetune_minutes if finetune_minutes is not None else fine_min
+    pre_steps = pretrain_steps if pretrain_steps is not None else pre_steps
+    fine_steps = finetune_steps if finetune_steps is not None else fine_steps
+    for flag, steps in (("--pretrain-steps", pre_steps), ("--finetune-steps", fine_steps)):
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"{flag} must be a whole number of steps >= 1, got {steps!r}")
     data = Path(data) if data is not None else DATA_FOLDERS[preset]
     windows = {"train": train_n, "val": val_n, "test": test_n}
     # before the report folder is touched: a refused benchmark leaves the earlier report as it was
@@ -110,7 +112,9 @@ def run_demo(
 
     if model not in DEMO_MODELS:
         raise ValueError(f"--model must be one of {DEMO_MODELS}, got {model!r}")
-    common = DEMO_COMMON + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}"] + (extra_overrides or [])
+    # step budgets: no time limit, enough epochs for the steps (a small --train-windows has few batches an epoch)
+    common = DEMO_COMMON + [f"data.root={data}", f"seed={seed}", f"data.workers={min(workers, 2)}", "trainer.max_time=null",
+                            "trainer.max_epochs=100000"] + (extra_overrides or [])
     if preset == "tiny":
         # one batch an epoch: log every step, or Lightning warns that the epoch is shorter than its interval
         common += ["trainer.enable_progress_bar=false", "data.workers=0", "trainer.log_every_n_steps=1"]
@@ -120,36 +124,40 @@ def run_demo(
         common += ["trainer.val_check_interval=null", "trainer.check_val_every_n_epoch=1"]
     base = f"sumo/{model}"
     preset_file = "presets/cpu.yaml"
-    pre = fit(load_config([f"{base}/pretrain.yaml", preset_file], common + [f"run_dir={out}/pretrain", f"trainer.max_time={_minutes(pre_min)}"]))
+    pre = fit(load_config([f"{base}/pretrain.yaml", preset_file], common + [f"run_dir={out}/pretrain", f"trainer.max_steps={pre_steps}"]))
     timings["pretrain_s"] = pre["train_seconds"]
     tuned_config = load_config([f"{base}/finetune.yaml", preset_file], common + [
-        f"run_dir={out}/finetune", f"trainer.max_time={_minutes(fine_min)}", f"finetune.pretrained={pre['best']}",
+        f"run_dir={out}/finetune", f"trainer.max_steps={fine_steps}", f"finetune.pretrained={pre['best']}",
         "trainer.enable_model_summary=false",  # one summary per demo: the pretraining run's
         # the pretrained encoder and map encoder, a fresh decoder (the configs' default): transferring the
         # pretraining decoder too was worse in the seeded motion study (docs/results/motion.md)
     ])
     tuned = fit(tuned_config)
     timings["finetune_s"] = tuned["train_seconds"]
-    # equal compute: the scratch baseline gets the pretraining time too
+    # RMP's total budget: the scratch baseline gets the pretraining steps too (steps x batch)
     scratch = fit(load_config([f"{base}/scratch.yaml", preset_file],
-                              common + [f"run_dir={out}/scratch", f"trainer.max_time={_minutes(pre_min + fine_min)}",
+                              common + [f"run_dir={out}/scratch", f"trainer.max_steps={pre_steps + fine_steps}",
                                         "trainer.enable_model_summary=false"]))
     timings["scratch_s"] = scratch["train_seconds"]
 
     results = {}
     for name, run in (("finetuned (RMP)", tuned), ("scratch", scratch)):
-        # the last state: a time-budgeted cosine schedule ends at its lowest learning rate
+        # the last state: the cosine schedule ends at its lowest learning rate with the budget
         results[name] = evaluate_checkpoint(run["last"], data, "test")
     table_rows = {name: {**r["metrics"]} for name, r in results.items()}
-    table_rows["constant velocity (K=1)"] = _constant_velocity_row(to_dict(tuned_config), data)
+    constant = _constant_velocity_row(to_dict(tuned_config), data)
+    table_rows["constant velocity (K=1)"] = constant
     keys = ["min_ade", "min_fde", "mr", "brier_min_fde", "joint_min_ade", "joint_min_fde", "joint_mr", "joint_brier_min_fde",
             "num_agents"]
     keys = [k for k in keys if any(k in row for row in table_rows.values())]
     table = format_table(table_rows, keys)
+    verdict = demo_verdict(results["finetuned (RMP)"]["metrics"], results["scratch"]["metrics"], constant)
     report = {
         "preset": preset, "seed": seed, "data": str(data), "timings": timings,
+        "budget": {"unit": "steps", "batch_size": BATCH_SIZE, "pretrain": pre_steps, "finetune": fine_steps,
+                   "scratch": pre_steps + fine_steps},
         "runs": {"pretrain": pre, "finetune": tuned, "scratch": scratch},
-        "test": results,
+        "test": results, "constant_velocity": constant, "verdict": verdict,
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "comparison.txt").write_text(table + "\n")
@@ -157,9 +165,34 @@ def run_demo(
     print(f"\nTest split of {data} ({results['scratch']['scenarios']} scenarios), "
           f"{results['scratch']['convention']} convention, K={results['scratch'].get('k', 6)}:")
     print(table)
+    print("\n" + verdict["text"])
     print("\ntimes: " + ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()))
     print(f"report: {out}")
     return report
+
+
+# what the seeded studies found, said beside every demo's own numbers (docs/results.md has the tables)
+STUDIES_FOUND = (
+    "The seeded studies (docs/results.md) found random-mask pretraining tying or trailing scratch for motion "
+    "prediction on this benchmark, at matched steps and to each one's plateau; it came out ahead only where "
+    "histories are really missing and the model is AutoBot's published head, which reads positions directly "
+    "(docs/results/occlusion_hard.md)."
+)
+
+
+def demo_verdict(tuned: dict[str, float], scratch: dict[str, float], constant: dict[str, float]) -> dict[str, Any]:
+    """The demo's verdict from its test metrics: RMP + fine-tuning against scratch (relative minADE_K,
+    negative: RMP better), each against constant velocity, in numbers and in one paragraph."""
+    change = 100.0 * (tuned["min_ade"] / scratch["min_ade"] - 1.0)
+    better = "RMP + fine-tuning" if change < 0 else "scratch"
+    ahead = {name: metrics["min_ade"] < constant["min_ade"] for name, metrics in (("finetuned (RMP)", tuned), ("scratch", scratch))}
+    behind = [name for name, is_ahead in ahead.items() if not is_ahead]
+    cv = (f"both are ahead of constant velocity ({constant['min_ade']:.3f})" if not behind
+          else f"{' and '.join(behind)} {'is' if len(behind) == 1 else 'are'} behind constant velocity ({constant['min_ade']:.3f})")
+    text = (f"Verdict of this run: RMP + fine-tuning minADE {tuned['min_ade']:.3f} against scratch {scratch['min_ade']:.3f} at the "
+            f"same steps ({change:+.1f} %, {better} better); {cv}. One seed: the studies' seed spread is a few per cent. "
+            + STUDIES_FOUND)
+    return {"rmp_vs_scratch_min_ade_percent": change, "better": better, "ahead_of_constant_velocity": ahead, "text": text}
 
 
 def _constant_velocity_row(config: dict[str, Any], data: Path) -> dict[str, float]:
@@ -221,16 +254,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulations run in parallel, and data loader workers (at most 2) for training (default %(default)s)")
     parser.add_argument("--train-windows", type=int, default=None,
                         help="training windows to simulate instead of the preset's (needs a new --data folder)")
-    parser.add_argument("--pretrain-minutes", type=float, default=None, help="pretraining time budget (default: the preset's)")
-    parser.add_argument("--finetune-minutes", type=float, default=None,
-                        help="fine-tuning time budget (default: the preset's); the scratch baseline trains for pretrain + "
-                             "fine-tune minutes (equal compute)")
+    parser.add_argument("--pretrain-steps", type=int, default=None,
+                        help="pretraining steps of 32 windows (default: the preset's, " +
+                             " / ".join(f"{p[3]:,} {name}" for name, p in PRESETS.items()) + ")")
+    parser.add_argument("--finetune-steps", type=int, default=None,
+                        help="fine-tuning steps (default: the preset's, " + " / ".join(f"{p[4]:,} {name}" for name, p in PRESETS.items())
+                             + "); the scratch baseline trains for pretrain + fine-tune steps (RMP's total budget)")
     parser.add_argument("--model", choices=DEMO_MODELS, default="autobot_ego",
                         help="AutoBot-Ego (focal agent) or AutoBot-Joint (every agent), CPU-scale preset")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides for all three runs")
 
 
 def run(args: argparse.Namespace) -> int:
-    run_demo(args.out, args.data, args.preset, args.seed, args.workers, args.train_windows, args.pretrain_minutes,
-             args.finetune_minutes, list(args.overrides), args.model)
+    run_demo(args.out, args.data, args.preset, args.seed, args.workers, args.train_windows, args.pretrain_steps,
+             args.finetune_steps, list(args.overrides), args.model)
     return 0
