@@ -161,3 +161,14 @@ def test_rmp_data_sumo_benchmark_v2_writes_its_own_cache_and_never_resumes_a_v1_
     with pytest.raises(CacheError, match="different plan"):  # a v1 call into the v2 folder is refused
         sumo.generate_benchmark(out, train_windows=12, val_windows=0, test_windows=0, workers=1, progress=False,
                                 networks=(RILSA,))  # fmt: skip
+
+
+def test_future_seconds_replaces_the_versions_horizon():
+    from rmp.data.sumo.windows import chosen_version
+
+    assert chosen_version("v2") is sumo.V2
+    shorter = chosen_version("v2", 3.0)
+    assert (shorter.future_steps, shorter.history_steps, shorter.drivers) == (30, 20, sumo.V2.drivers)
+    assert shorter != sumo.V2 and shorter != sumo.V1  # a cache of it names its version and has its own horizon
+    with pytest.raises(ValueError, match="positive multiple of 0.1 s, got 0.25"):
+        chosen_version("v1", 0.25)

@@ -805,6 +805,7 @@ DATA_COMMANDS = (
     (r"data/sumo", "rmp data sumo data/sumo"),
     (r"data/sumo-interacting", "rmp data sumo data/sumo-interacting --ego interacting"),
     (r"data/sumo_v2", "rmp data sumo data/sumo_v2 --benchmark v2"),
+    (r"data/sumo_v2_3s", "rmp data sumo data/sumo_v2_3s --benchmark v2 --future-seconds 3"),
     (r"data/sumo-pool", "rmp data sumo data/sumo-pool --train-windows 100000 --val-windows 3000 --test-windows 100 --seed 7"),
     (r"data/sumo-transfer/without-(?P<network>\w+)", "rmp data sumo data/sumo-transfer/without-{network} --networks {others} "
                                                      "--train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13"),

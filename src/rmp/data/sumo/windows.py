@@ -15,6 +15,7 @@ same data.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import os
@@ -402,7 +403,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--benchmark", choices=tuple(VERSIONS), default=V1.name,
                         help="benchmark version: v1 (the default: 2 s + 3 s, SUMO's default drivers) or v2 (2 s + 6 s, a "
                              "driver of its own per vehicle, twice the bicycles and pedestrians; docs/data.md)")
+    parser.add_argument("--future-seconds", type=float, default=None,
+                        help="the future of a window in seconds, in place of the version's (e.g. v2's drivers at v1's 3 s: "
+                             "--benchmark v2 --future-seconds 3)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def chosen_version(name: str, future_seconds: float | None = None) -> BenchmarkVersion:
+    """The version ``name``, with its future replaced by ``future_seconds`` (whole steps of ``TIME_STEP``) where given."""
+    version = benchmark_version(name)
+    if future_seconds is None:
+        return version
+    steps = future_seconds / TIME_STEP
+    if not steps >= 1 or abs(steps - round(steps)) > 1e-6:
+        raise ValueError(f"--future-seconds must be a positive multiple of {TIME_STEP:g} s, got {future_seconds:g}")
+    return dataclasses.replace(version, future_steps=int(round(steps)))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -426,7 +441,7 @@ def run(args: argparse.Namespace) -> int:
         config=CacheConfig(max_agents=args.max_agents, max_polylines=args.max_polylines),
         networks=networks,
         ego=getattr(args, "ego", "random"),
-        version=getattr(args, "benchmark", V1.name),
+        version=chosen_version(getattr(args, "benchmark", V1.name), getattr(args, "future_seconds", None)),
     )
     elapsed = time.perf_counter() - began
     total = sum(summary.count for summary in summaries.values())
