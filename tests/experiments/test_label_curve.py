@@ -15,7 +15,7 @@ WINDOWS = (200, 1000, 5000, 20000)
 
 def test_label_curve_expands_both_benchmarks_at_every_window_count():
     study = load_study("label_curve")
-    assert len(study.runs) == 2 * len(WINDOWS) * 3
+    assert len(study.runs) == (2 * len(WINDOWS) + 2) * 3
     assert {run.init for run in study.runs} == {"scratch_plateau"} and study.budget.plateau is not None
     by_name = {run.name: run for run in study.runs}
     for benchmark in ("sumo", "sumo_v2"):
@@ -24,6 +24,9 @@ def test_label_curve_expands_both_benchmarks_at_every_window_count():
             assert run.benchmark == benchmark and run.windows == windows
             assert study.data_root(run) == Path(f"data/{benchmark}")
     assert runner.data_command(Path("data/sumo_v2")) == "rmp data sumo data/sumo_v2 --benchmark v2"
+    # v2's drivers at v1's horizon, the ends of the curve: which change matters
+    assert {run.windows for run in study.runs if run.benchmark == "sumo_v2_3s"} == {200, 20000}
+    assert runner.data_command(Path("data/sumo_v2_3s")) == "rmp data sumo data/sumo_v2_3s --benchmark v2 --future-seconds 3"
     # a pretraining of a benchmark reads that benchmark's data: its key names it
     rmp = make_run({"model": "autobot_ego", "init": "rmp", "task": "motion", "seed": 1, "profile": "pointwise", "ratio": 0.75,
                     "target_policy": "all", "init_decoder": False, "freeze_encoder": False, "benchmark": "sumo_v2"})

@@ -4,6 +4,7 @@
 # Data (once each):
 #   rmp data sumo data/sumo
 #   rmp data sumo data/sumo_v2 --benchmark v2
+#   rmp data sumo data/sumo_v2_3s --benchmark v2 --future-seconds 3
 #   rmp experiment label_curve [--report | --quick]
 study: label_curve
 title: "Does scratch need labels? AutoBot-Ego from scratch to its plateau on 200-20,000 windows, SUMO v1 and v2"
@@ -16,7 +17,8 @@ description: >
   `sumo` is the benchmark as it always was (v1: 2 s history + 3 s future, SUMO's default driver of
   each vehicle type); `sumo_v2` is harder in the ways real data is (a driver of its own per motor
   vehicle and bicycle, with car-following and lane-changing parameters drawn per driver; twice the
-  bicycles and pedestrians; the 6 s horizon of nuScenes and Argoverse 2). The references read every
+  bicycles and pedestrians; the 6 s horizon of nuScenes and Argoverse 2); `sumo_v2_3s` is v2 at v1's
+  3 s horizon, at the ends of the curve, to tell the drivers from the horizon. The references read every
   point against the 20,000-window point of the same benchmark: the label-limited regime the
   label-scarce study needs is a gap of at least 15 % at 200 windows.
 data: data/{benchmark}
@@ -33,6 +35,10 @@ runs:
   - benchmark: [sumo, sumo_v2]
     windows: [200, 1000, 5000, 20000]
     init: scratch_plateau
+  # which change of v2 matters: its drivers and demand at v1's 3 s horizon, the ends of the curve
+  - benchmark: sumo_v2_3s
+    windows: [200, 20000]
+    init: scratch_plateau
 evaluate:
   split: test
   scored: model
@@ -44,8 +50,8 @@ report:
   references:
     - {label: "vs 20,000 windows (same benchmark)", set: {windows: 20000}}
 estimate: >
-  Data first: `rmp data sumo data/sumo_v2 --benchmark v2` (26,000 windows of 8 s: about 5 min on 2
-  workers). 24 runs of at most 2,000 steps; on 2 cores a v1 step takes about 0.19 s and a v2 step
+  Data first: `rmp data sumo data/sumo_v2 --benchmark v2` and `rmp data sumo data/sumo_v2_3s --benchmark
+  v2 --future-seconds 3` (26,000 windows each: about 8 min on one worker). 30 runs of at most 2,000 steps; on 2 cores a v1 step takes about 0.19 s and a v2 step
   about 0.3 s (the decoder decodes twice the steps), so a run at the cap takes 6-10 min and the
   small sets stop on their plateau well before it: about 2-3 h for the study, twice that on one
   core beside another job.
