@@ -10,7 +10,7 @@ from rmp.experiments import runner
 from rmp.experiments.report import build_rows, line_series, render_markdown
 from rmp.experiments.spec import load_study, make_run
 
-WINDOWS = (200, 1000, 5000, 20000)
+WINDOWS = (50, 200, 1000, 5000, 20000)
 
 
 def test_label_curve_expands_both_benchmarks_at_every_window_count():

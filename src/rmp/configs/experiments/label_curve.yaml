@@ -1,5 +1,5 @@
 # Does scratch need labels? The data-scaling curve that decides whether pretraining has anything to
-# supply: AutoBot-Ego from scratch, each point trained to its own plateau, on 200 / 1,000 / 5,000 /
+# supply: AutoBot-Ego from scratch, each point trained to its own plateau, on 50 / 200 / 1,000 / 5,000 /
 # 20,000 training windows of the benchmark as it always was (v1) and of the harder version (v2).
 # Data (once each):
 #   rmp data sumo data/sumo
@@ -7,12 +7,12 @@
 #   rmp data sumo data/sumo_v2_3s --benchmark v2 --future-seconds 3
 #   rmp experiment label_curve [--report | --quick]
 study: label_curve
-title: "Does scratch need labels? AutoBot-Ego from scratch to its plateau on 200-20,000 windows, SUMO v1 and v2"
+title: "Does scratch need labels? AutoBot-Ego from scratch to its plateau on 50-20,000 windows, SUMO v1 and v2"
 description: >
   Pretraining can only supply what labels would: if scratch on 200 windows scores as well as on
   20,000, a label-scarce study has nothing to show. Each point trains AutoBot-Ego (CPU preset) from
   scratch to its own plateau (5 validations of 50 steps without improvement, at most 2,000 steps)
-  on the first 200, 1,000, 5,000 or 20,000 training windows (`data.limit_order=spread`: one fixed
+  on the first 50, 200, 1,000, 5,000 or 20,000 training windows (`data.limit_order=spread`: one fixed
   permutation, spread over all six networks) and is tested on the benchmark's 3,000 test windows.
   `sumo` is the benchmark as it always was (v1: 2 s history + 3 s future, SUMO's default driver of
   each vehicle type); `sumo_v2` is harder in the ways real data is (a driver of its own per motor
@@ -20,7 +20,8 @@ description: >
   bicycles and pedestrians; the 6 s horizon of nuScenes and Argoverse 2); `sumo_v2_3s` is v2 at v1's
   3 s horizon, at the ends of the curve, to tell the drivers from the horizon. The references read every
   point against the 20,000-window point of the same benchmark: the label-limited regime the
-  label-scarce study needs is a gap of at least 15 % at 200 windows.
+  label-scarce study needs is a gap of at least 15 % at 200 windows (50 windows: a batch and a half,
+  the set shrunk further where 200 are not label-limited).
 data: data/{benchmark}
 seeds: [0, 1, 2]
 budget:
@@ -33,7 +34,7 @@ defaults:
   model: autobot_ego
 runs:
   - benchmark: [sumo, sumo_v2]
-    windows: [200, 1000, 5000, 20000]
+    windows: [50, 200, 1000, 5000, 20000]
     init: scratch_plateau
   # which change of v2 matters: its drivers and demand at v1's 3 s horizon, the ends of the curve
   - benchmark: sumo_v2_3s
@@ -51,7 +52,7 @@ report:
     - {label: "vs 20,000 windows (same benchmark)", set: {windows: 20000}}
 estimate: >
   Data first: `rmp data sumo data/sumo_v2 --benchmark v2` and `rmp data sumo data/sumo_v2_3s --benchmark
-  v2 --future-seconds 3` (26,000 windows each: about 8 min on one worker). 30 runs of at most 2,000 steps; on 2 cores a v1 step takes about 0.19 s and a v2 step
+  v2 --future-seconds 3` (26,000 windows each: about 8 min on one worker). 36 runs of at most 2,000 steps; on 2 cores a v1 step takes about 0.19 s and a v2 step
   about 0.3 s (the decoder decodes twice the steps), so a run at the cap takes 6-10 min and the
   small sets stop on their plateau well before it: about 2-3 h for the study, twice that on one
   core beside another job.
