@@ -62,6 +62,13 @@ def test_each_point_is_read_against_the_largest_set_of_its_own_benchmark():
     v2 = next(line for label, line in rows.items() if "benchmark sumo_v2)" in label)
     assert "+2.5 % (worse)" in v1 and "benchmark sumo)" in v1.split("|")[2]  # 0.805 against 0.785, its own benchmark's
     assert "+49.8 %" in v2 and "benchmark sumo_v2)" in v2.split("|")[2]  # 1.505 against 1.005
+    # constant velocity differs between the benchmarks: a row for each, named by its data root
+    for result in results:
+        if result["fields"]["benchmark"] == "sumo_v2":
+            result["constant_velocity"] = {"agents": "focal", "nuscenes": {"min_ade": 3.0}}
+    text = render_markdown(study, results, "label_curve.png")
+    cv = [line for line in text.split("## Results")[1].split("\n## ")[0].splitlines() if line.startswith("| constant velocity")]
+    assert len(cv) == 2 and "`data/sumo`" in cv[0] and "2.000" in cv[0] and "`data/sumo_v2`" in cv[1] and "3.000" in cv[1]
 
 
 def test_quick_label_curve_records_the_benchmark_of_each_point(synthetic_root, tmp_path):

@@ -167,7 +167,10 @@ CV_LABELS = {
 
 
 def _cv_rows(results: list[dict[str, Any]], metrics: list[str]) -> list[tuple[str, dict[str, float]]]:
+    """One constant-velocity row per agent set (and per data root, where the results read several: e.g.
+    two versions of a benchmark)."""
     rows: dict[str, tuple[str, dict[str, float]]] = {}
+    roots = {r.get("data", {}).get("root") for r in results}
     for result, key in [(r, k) for r in results for k in ("constant_velocity", "constant_velocity_stored")]:
         cv = result.get(key) or {}
         if not cv:
@@ -180,6 +183,8 @@ def _cv_rows(results: list[dict[str, Any]], metrics: list[str]) -> list[tuple[st
                 values[key] = float(value)
         agents = cv.get("agents", "?")
         label = CV_LABELS.get(agents, f"constant velocity (K = 1), {agents} agents")
+        if len(roots) > 1:
+            label += f", `{result['data']['root']}`"
         signature = label + json.dumps(values, sort_keys=True)
         rows.setdefault(signature, (label, values))
     return list(rows.values())
