@@ -17,7 +17,9 @@ description: >
   windows of `data/sumo` (`data.limit_train` with `data.limit_order=spread`: the first N of one fixed
   permutation, so each set is spread over all six networks, the smaller sets lie inside the larger
   and every init and seed sees the same windows) and is tested on its 3,000 test windows. Every stage
-  trains to its plateau (5 validations of 50 steps without improvement, at most 2,000 steps);
+  trains to its plateau (10 validations of 100 steps on 1,600 validation windows without improvement,
+  at most 6,000 steps: the impatient rule of 5 x 50 steps on 640 windows stopped a 20,000-window
+  scratch run long before its plateau, see `label_curve_long`);
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
   overtrain. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
@@ -26,11 +28,11 @@ data: data/sumo
 pretrain_data: data/sumo-pool
 seeds: [0, 1, 2]
 budget:                          # steps of 32 scenarios, every stage to its plateau
-  plateau: {patience: 5, max_steps: 2000, min_delta: 0.0}
-  validate_every: 50             # 200 windows are 6 batches: a validation every 10 epochs of 5 batches
+  plateau: {patience: 10, max_steps: 6000, min_delta: 0.0}
+  validate_every: 100            # 200 windows are 6 batches: a validation every 20 epochs of 5 batches
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
-overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=25, trainer.log_every_n_steps=10]
 defaults:
   model: autobot_ego
   init_decoder: false            # a fresh decoder: the better recipe of the motion study
@@ -57,10 +59,10 @@ estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows: about 13 min on one worker
   at 130 windows/s, about 6 GB). 42 runs, 9 pretrainings (3 masks x 3 seeds). At the caps a seed takes
-  about 2 h 45 min: 3 pretrainings of at most 2,000 steps (0.45 s a step: 15 min each), 6 fine-tunings
-  and 4 scratch_plateau runs of at most 2,000 task steps (0.19 s a step: 6 min each), 4 scratch runs of
-  at most 4,000 steps (13 min each), evaluation about 0.3 min a run; stages on few windows stop on
-  their plateau well before the cap, so expect about 5-6 h for the study on 2 otherwise idle cores (up
+  about 8 h: 3 pretrainings of at most 6,000 steps (0.45 s a step: 45 min each), 6 fine-tunings
+  and 4 scratch_plateau runs of at most 6,000 task steps (0.19 s a step: 19 min each), 4 scratch runs of
+  at most 12,000 steps (38 min each), evaluation about 0.3 min a run; stages on few windows stop on
+  their plateau well before the cap, so expect about 12-15 h for the study on 2 otherwise idle cores (up
   to twice that under other jobs). The seconds a step are those measured in the motion and
   data_efficiency studies (batch 32, CPU preset).
 quick:

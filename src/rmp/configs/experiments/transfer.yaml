@@ -16,17 +16,19 @@ description: >
   its own plateau) reads the first 500 or 2,000 training windows of `data/sumo-transfer/NETWORK`
   (that network only: half of one simulation run, or two runs) and is tested on its 3,000 test
   windows, so no run sees the test network except through its own task windows. Every stage trains
-  to its plateau (5 validations of 50 steps without improvement, at most 2,000 steps); `scratch`
+  to its plateau (10 validations of 100 steps on 1,600 validation windows without improvement,
+  at most 6,000 steps: the impatient rule of 5 x 50 steps on 640 windows stopped a 20,000-window
+  scratch run long before its plateau, see `label_curve_long`); `scratch`
   trains for the steps x batch of the same-seed RMP run, `scratch (own plateau)` to its plateau.
 data: data/sumo-transfer/{network}
 pretrain_data: data/sumo-transfer/without-{network}
 seeds: [0, 1, 2]
 budget:                          # steps of 32 scenarios, every stage to its plateau
-  plateau: {patience: 5, max_steps: 2000, min_delta: 0.0}
-  validate_every: 50
+  plateau: {patience: 10, max_steps: 6000, min_delta: 0.0}
+  validate_every: 100
 models:
   autobot_ego: {configs: [presets/cpu.yaml]}
-overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=10, trainer.log_every_n_steps=10]
+overrides: [data.batch_size=32, data.limit_order=spread, trainer.limit_val_batches=25, trainer.log_every_n_steps=10]
 defaults:
   model: autobot_ego
   init_decoder: false            # a fresh decoder: the better recipe of the motion study
@@ -53,10 +55,10 @@ estimate: >
   --train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13` and `rmp data sumo
   data/sumo-transfer/without-rilsa --networks grid,spider,rand,braunschweig,a10 --train-windows 20000
   --val-windows 3000 --test-windows 100 --seed 13`. 36 runs, 6 pretrainings (2 networks x 3 seeds).
-  At the caps a network and seed take about 1 h 10 min: a pretraining of at most 2,000 steps (0.45 s a
-  step: 15 min), 2 fine-tunings and 2 scratch_plateau runs of at most 2,000 task steps (0.19 s a step:
-  6 min each), 2 scratch runs of at most 4,000 steps (13 min each), evaluation about 0.3 min a run;
-  about 7 h for the study at the caps, expect about 4 h on 2 otherwise idle cores (up to twice that
+  At the caps a network and seed take about 3 h 20 min: a pretraining of at most 6,000 steps (0.45 s a
+  step: 45 min), 2 fine-tunings and 2 scratch_plateau runs of at most 6,000 task steps (0.19 s a step:
+  19 min each), 2 scratch runs of at most 12,000 steps (38 min each), evaluation about 0.3 min a run;
+  about 20 h for the study at the caps, expect about 12 h on 2 otherwise idle cores (up to twice that
   under other jobs).
 quick:
   seeds: [0]
