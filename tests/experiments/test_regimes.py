@@ -22,7 +22,8 @@ WINDOWS = (200, 1000, 5000, 20000)
 
 def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
-    assert len(study.runs) == 4 * 3 * 3 + 2 * 3  # the grid, and the mask ablation beside its pointwise row
+    # the grid, the mask ablation beside its pointwise row, and three fine-tuning recipes beside the default one
+    assert len(study.runs) == 4 * 3 * 3 + 2 * 3 + 3
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:
@@ -42,6 +43,42 @@ def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     assert "autobot_ego-motion-rmp-suffix50-decoder_fresh-w1000-seed0" in ablation
     assert {run.windows for run in study.runs if run.profile in ("suffix", "long_patch")} == {1000}
     assert study.budget.plateau is not None and study.report.figure_x == "windows"
+
+
+def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning(tmp_path):
+    """``encoder_lr`` / ``encoder_warmup`` set ``finetune.encoder_lr_scale`` / ``encoder_warmup_steps`` of the
+    fine-tuning stage; the pretraining is shared, and a default run's config is the one saved before."""
+    study = load_study("label_scarce")
+    recipes = {(r.encoder_lr, r.encoder_warmup): r for r in study.runs if r.pretrained and r.windows == 200 and r.seed == 0}
+    assert set(recipes) == {(1.0, 0), (0.1, 0), (1.0, 300), (0.1, 300)}
+    assert recipes[0.1, 300].name == "autobot_ego-motion-rmp-decoder_fresh-elr0.1-ewarm300-w200-seed0"
+    assert recipes[1.0, 0].name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0"
+    assert len({r.pretrain_key for r in recipes.values()}) == 1
+    assert "encoder at 0.1 x the learning rate, encoder held for 300 steps" in group_label_of(recipes[0.1, 300])
+
+    def tune(run, stage="finetune"):
+        cfg = runner.stage_config(study, run, stage, Path("data/sumo"), tmp_path / run.name / stage, pretrained="x.ckpt",
+                                  train_windows=20000)
+        return cfg.finetune.encoder_lr_scale, cfg.finetune.encoder_warmup_steps
+
+    assert tune(recipes[0.1, 300]) == (0.1, 300)
+    assert tune(recipes[1.0, 300]) == (1.0, 300)
+    assert tune(recipes[1.0, 0]) == (1.0, 0)
+    assert tune(recipes[0.1, 300], "pretrain") == (1.0, 0)  # the recipe is the fine-tuning's, not the pretraining's
+    scratch = make_run({"model": "autobot_ego", "init": "scratch", "task": "motion", "seed": 0, "profile": None, "ratio": None,
+                        "target_policy": None, "init_decoder": None, "freeze_encoder": None, "encoder_lr": 0.1})
+    assert scratch.encoder_lr is None and "elr" not in scratch.name
+    for bad, match in ((0, "encoder_lr must be a number > 0"), (True, "encoder_lr must be"), ("slow", "encoder_lr must be")):
+        with pytest.raises(ValueError, match=match):
+            make_run({**recipes[1.0, 0].fields(), "encoder_lr": bad})
+    with pytest.raises(ValueError, match="encoder_warmup must be a whole number"):
+        make_run({**recipes[1.0, 0].fields(), "encoder_warmup": 2.5})
+
+
+def group_label_of(run) -> str:
+    from rmp.experiments.spec import group_label
+
+    return group_label(run.fields())
 
 
 def test_transfer_puts_the_network_into_both_roots_and_the_pretraining_key():

@@ -183,6 +183,14 @@ def test_another_studys_finished_training_of_the_same_config_is_used(quick_motio
     amount = results[scratch.name]["compute"]["stages"]["scratch"]["budget"]
     found = runner.shared_stage(config(other / scratch.name / "scratch", stage="scratch", of=scratch, amount=amount, limit_train=None), studies)
     assert found is not None and Path(found["run_dir"]).resolve() == (studies / "motion" / scratch.name / "scratch").resolve()
+    # the same training under another run name or pretraining key (a study that spells its data root out)
+    renamed = runner.shared_stage(config(other / f"{scratch.name}-bench_x" / "scratch", stage="scratch", of=scratch, amount=amount,
+                                         limit_train=None), studies)
+    assert renamed is not None and Path(renamed["run_dir"]).resolve() == (studies / "motion" / scratch.name / "scratch").resolve()
+    key = runner.shared_stage(config(other / "pretrain" / f"{run.pretrain_key}-bench_x"), studies)
+    assert key is not None and Path(key["shared_from"]).resolve() == motion_pre.resolve()
+    assert runner.shared_stage(config(other / f"{scratch.name}-bench_x" / "scratch", "seed=7", stage="scratch", of=scratch,
+                                      amount=amount, limit_train=None), studies) is None
     # another seed's, mask's or budget's training is not the same training
     assert runner.shared_stage(config(other / "pretrain" / run.pretrain_key, "mask.ratio=0.5"), studies) is None
     assert runner.shared_stage(config(other / "pretrain" / run.pretrain_key, "seed=7"), studies) is None

@@ -174,6 +174,11 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
             raise ValueError(f"{run.name}: fine-tuning needs a pretraining checkpoint")
         overrides += [f"finetune.pretrained={pretrained}", f"finetune.init_decoder={str(run.init_decoder).lower()}",
                       f"finetune.freeze_encoder={str(run.freeze_encoder).lower()}"]
+        # only off the defaults, so a default run's config is the one earlier studies saved
+        if run.encoder_lr != 1.0:
+            overrides.append(f"finetune.encoder_lr_scale={run.encoder_lr}")
+        if run.encoder_warmup:
+            overrides.append(f"finetune.encoder_warmup_steps={run.encoder_warmup}")
     batch_size = int(load_config(files, overrides).data.batch_size)
     windows = train_windows if train_windows is not None else _train_windows(Path(data_root))
     if limit_train is not None and stage != "pretrain":
@@ -287,7 +292,8 @@ def shared_stage(config, studies_root: Path) -> dict[str, Any] | None:
     ``config``: a stage config whose ``run_dir`` is ``STUDIES_ROOT/STUDY/A/B`` (``pretrain/KEY``, or
     ``RUN/STAGE`` for fine-tuning and scratch). Returns that training's summary (``reused``, with
     ``shared_from`` its folder) when the run's own folder holds no training yet and a folder
-    ``STUDIES_ROOT/*/A/B`` holds a finished one (``train_summary.json`` and ``checkpoints/last.ckpt``)
+    ``STUDIES_ROOT/*/A/B`` (or, failing that, any ``*/pretrain/*`` or ``*/*/B``) holds a finished one
+    (``train_summary.json`` and ``checkpoints/last.ckpt``)
     whose config differs in nothing but ``run_dir`` and the presentation keys: same data, seed,
     budget, schedule, model, mask and, for fine-tuning, the same pretrained checkpoint. The first
     match in name order wins. So the motion, conditional and occlusion studies pretrain each seed
@@ -300,8 +306,14 @@ def shared_stage(config, studies_root: Path) -> dict[str, Any] | None:
     own = Path(config.run_dir)
     if (own / "config.yaml").exists() or (own / "checkpoints" / "last.ckpt").exists():
         return None  # the run's own folder decides (reuse, resume or refuse: ``train_stage``)
-    # the run's own folder is never a candidate: it holds no config.yaml (checked above)
-    for folder in sorted(Path(studies_root).glob(f"*/{own.parent.name}/{own.name}")):
+    # the run's own folder is never a candidate: it holds no config.yaml (checked above). Folders of the
+    # same name first, then any stage of the same kind (another study may name the same training
+    # otherwise: ``-bench_sumo`` where the data root is spelled out)
+    root = Path(studies_root)
+    same_name = sorted(root.glob(f"*/{own.parent.name}/{own.name}"))
+    kind = "pretrain/*" if own.parent.name == "pretrain" else f"*/{own.name}"
+    others = [f for f in sorted(root.glob(f"*/{kind}")) if f not in same_name]
+    for folder in same_name + others:
         saved, summary_file, last = folder / "config.yaml", folder / "train_summary.json", folder / "checkpoints" / "last.ckpt"
         if not (saved.exists() and summary_file.exists() and last.exists()):
             continue
@@ -663,7 +675,8 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_ro
     budget = study.budget
     # batch sizes of the stages RMP would use, for a budget matched in scenarios seen
     probe = run if run.pretrained else Run(**{**run.fields(), "init": "rmp", "profile": "pointwise", "ratio": 0.75,
-                                            "target_policy": "all", "init_decoder": True, "freeze_encoder": False})
+                                            "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
+                                            "encoder_lr": 1.0, "encoder_warmup": 0})
     batch_sizes = {stage: int(stage_config(study, probe, stage, data_root, run_root / stage, pretrained="-",
                                            train_windows=train_windows).data.batch_size)
                    for stage in ("pretrain", "finetune", "scratch")}

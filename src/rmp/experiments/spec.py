@@ -19,6 +19,10 @@ profile, ratio  the pretraining mask (pointwise | patchwise | time, share hidden
 target_policy   the pretraining loss: on ``all`` cells or the ``hidden`` ones only
 init_decoder    fine-tuning starts from the pretrained decoder too (else a fresh task decoder)
 freeze_encoder  fine-tuning keeps the pretrained encoder fixed
+encoder_lr      fine-tuning trains the pretrained encoder (and map encoder) at the task's learning rate x
+                this (``finetune.encoder_lr_scale``; default 1)
+encoder_warmup  fine-tuning holds the pretrained encoder's learning rate at 0 for this many steps while the
+                fresh decoder warms up (``finetune.encoder_warmup_steps``; default 0)
 fraction        share of the training windows the task stage (fine-tuning or scratch) sees
 windows         the number of training windows the task stage sees (200, 1000, ...; in place of ``fraction``:
                 a run sets one or the other); the first N of the task data's training split
@@ -33,7 +37,7 @@ anchor          AutoBot's output head: offsets from each cell's anchor (``true``
                 every stage of the run, the pretraining included
 ==============  =====================================================================================
 
-The pretraining axes (``profile`` ... ``freeze_encoder``) mean nothing for a scratch run and are
+The pretraining axes (``profile`` ... ``encoder_warmup``: the pretraining and the recipe that fine-tunes it) mean nothing for a scratch run and are
 ``None`` there. Runs that need the same pretraining (model, profile, ratio, target policy, seed and
 network and benchmark: the pretraining data) share one checkpoint (``Run.pretrain_key``).
 
@@ -58,7 +62,7 @@ STUDY_DIR = CONFIG_DIR / "experiments"
 INITS = ("rmp", "scratch", "scratch_time", "scratch_ft", "scratch_plateau")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
-PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder")
+PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder", "encoder_lr", "encoder_warmup")
 AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark")
 NETWORK_NAME = re.compile(r"[A-Za-z0-9_]+")
 # the axes a data root template may name, ``{network}`` and ``{benchmark}``
@@ -97,6 +101,8 @@ class Run:
     windows: int | None = None
     network: str | None = None
     benchmark: str | None = None
+    encoder_lr: float | None = None  # the fine-tuning recipe of an RMP run (1.0 and 0 there); None for scratch
+    encoder_warmup: int | None = None
 
     @property
     def pretrained(self) -> bool:
@@ -129,6 +135,7 @@ class Run:
 
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
+                   "encoder_lr": 1.0, "encoder_warmup": 0,
                    "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None}
 
 
@@ -144,6 +151,11 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
             parts.append("decoder_transferred" if fields["init_decoder"] else "decoder_fresh")
         if fields["freeze_encoder"] != defaults["freeze_encoder"]:
             parts.append("encoder_frozen" if fields["freeze_encoder"] else "encoder_tuned")
+        # results written before these axes existed have none: the defaults
+        if fields.get("encoder_lr", 1.0) != defaults["encoder_lr"]:
+            parts.append(f"elr{float(fields['encoder_lr']):g}")
+        if fields.get("encoder_warmup", 0) != defaults["encoder_warmup"]:
+            parts.append(f"ewarm{int(fields['encoder_warmup'])}")
     # a result's ``fields.windows`` is set for every run (the windows it saw); the run set the windows
     # axis when its fraction is None
     if fields["fraction"] is None:
@@ -171,6 +183,10 @@ def group_label(fields: dict[str, Any]) -> str:
         details.append("transferred decoder" if fields["init_decoder"] else "fresh decoder")
         if fields["freeze_encoder"]:
             details.append("frozen encoder")
+        if fields.get("encoder_lr", 1.0) != 1.0:
+            details.append(f"encoder at {float(fields['encoder_lr']):g} x the learning rate")
+        if fields.get("encoder_warmup", 0):
+            details.append(f"encoder held for {int(fields['encoder_warmup'])} steps")
     if fields["fraction"] is None:
         details.append(f"{int(fields['windows']):,} training windows")
     elif float(fields["fraction"]) != 1.0:
@@ -561,6 +577,13 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
             raise ValueError(f"{where}: target_policy must be all or hidden, got {values['target_policy']!r}")
         values["init_decoder"] = bool(values["init_decoder"])
         values["freeze_encoder"] = bool(values["freeze_encoder"])
+        encoder_lr = values.get("encoder_lr", 1.0)
+        if isinstance(encoder_lr, bool) or not isinstance(encoder_lr, (int, float)) or not encoder_lr > 0:
+            raise ValueError(f"{where}: encoder_lr must be a number > 0 (1: the task's learning rate), got {encoder_lr!r}")
+        warmup = values.get("encoder_warmup", 0)
+        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+            raise ValueError(f"{where}: encoder_warmup must be a whole number of steps >= 0, got {warmup!r}")
+        values["encoder_lr"], values["encoder_warmup"] = float(encoder_lr), warmup
     else:
         for axis in PRETRAIN_AXES:
             values[axis] = None

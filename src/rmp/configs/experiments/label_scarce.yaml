@@ -22,7 +22,8 @@ description: >
   scratch run long before its plateau, see `label_curve_long`);
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
-  overtrain. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
+  overtrain. The fine-tuning recipe (the pretrained encoder at 0.1 x the learning
+  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
   default pointwise 75 % and fine-tunes each on 1,000 windows.
 data: data/sumo
 pretrain_data: data/sumo-pool
@@ -44,6 +45,13 @@ runs:
     init: rmp
     profile: [suffix, long_patch]
     ratio: 0.5
+  # the fine-tuning recipe of a pretrained start, compared on validation at 200 windows (seed 0): the
+  # encoder at a tenth of the learning rate, held at 0 for 300 steps while the fresh decoder warms up, both
+  - windows: 200
+    init: rmp
+    seed: 0
+    encoder_lr: [1.0, 0.1]
+    encoder_warmup: [0, 300]
 evaluate:
   split: test
   scored: model
@@ -58,7 +66,7 @@ report:
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows: about 13 min on one worker
-  at 130 windows/s, about 6 GB). 42 runs, 9 pretrainings (3 masks x 3 seeds). At the caps a seed takes
+  at 130 windows/s, about 6 GB). 45 runs, 9 pretrainings (3 masks x 3 seeds). At the caps a seed takes
   about 8 h: 3 pretrainings of at most 6,000 steps (0.45 s a step: 45 min each), 6 fine-tunings
   and 4 scratch_plateau runs of at most 6,000 task steps (0.19 s a step: 19 min each), 4 scratch runs of
   at most 12,000 steps (38 min each), evaluation about 0.3 min a run; stages on few windows stop on
