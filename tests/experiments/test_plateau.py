@@ -78,6 +78,8 @@ def test_scratch_plateau_is_labelled_and_read_on_its_best_checkpoint(frozen):
     report = (out / "report" / "frozen.md").read_text()
     assert "AutoBot-Ego, motion, scratch (own plateau)" in report and "vs scratch (own plateau)" in report
     assert "best validated state" in report and "stopped on it" in report
+    # the validation a recipe is chosen on: the stage's best value and step
+    assert f"best validation {compute['best_value']:.3f} at step 2)" in report
 
 
 def test_a_rerun_skips_the_finished_runs(frozen, synthetic_root, monkeypatch, capsys):

@@ -118,8 +118,14 @@ class Row:
         unit = first["unit"]
         if any(first["stages"][s].get("cap") for s in stages):  # trained to a plateau: the steps differ by seed
             steps = " + ".join(f"{np.mean([r['compute']['stages'][s]['steps'] for r in self.results]):.0f}" for s in stages)
-            stops = [r["compute"]["stages"][stages[-1]].get("stopped") for r in self.results]
-            return f"{steps} steps × {batch} (mean; to a plateau: {stops.count('plateau')}/{len(stops)} stopped on it)", wall
+            last = [r["compute"]["stages"][stages[-1]] for r in self.results]
+            stops = [stage.get("stopped") for stage in last]
+            text = f"{steps} steps × {batch} (mean; to a plateau: {stops.count('plateau')}/{len(stops)} stopped on it"
+            best = [(stage["best_value"], stage["best_step"]) for stage in last if stage.get("best_value") is not None]
+            if best:  # what a recipe is chosen on: the last stage's best validation (never the test split)
+                text += (f"; best validation {np.mean([v for v, _ in best]):.3f} at step "
+                         f"{np.mean([s for _, s in best]):.0f}")
+            return text + ")", wall
         if unit == "steps":
             return f"{steps} steps × {batch} = {samples:,} scenarios{matched}", wall
         budget = " + ".join(f"{np.mean([r['compute']['stages'][s]['budget'] for r in self.results]):.1f}" for s in stages)
