@@ -78,6 +78,18 @@ def test_report_rebuilds_the_table_from_json(tmp_path, capsys):
     assert "constant velocity (K = 1), focal agents" in text and "| 1.340 | 1.340 |" in text
     assert "autobot_ego-motion-rmp-seed2" in text.split("## Missing runs")[1]
     assert (tmp_path / "report" / "toy.png").stat().st_size > 5000
+    # the budget paragraph names the baselines the study has, and only those
+    assert "`scratch (equal total budget)` trains for RMP's pretraining + fine-tuning budget" in text
+    assert "equal wall-clock" not in text and "own plateau" not in text
+
+
+def test_the_budget_paragraph_of_a_scratch_only_study_matches_nothing():
+    from rmp.experiments.report import _matching_text
+
+    assert _matching_text({"scratch_plateau"}).startswith("No RMP run: every row trains from scratch, so no compute is matched; "
+                                                          "each trains to its own plateau.")
+    both = _matching_text({"rmp", "scratch_time", "scratch_plateau"})
+    assert "equal wall-clock" in both and "own plateau" in both and "equal total budget" not in both
 
 
 def test_report_refuses_quick_results_and_an_empty_folder(tmp_path):

@@ -220,11 +220,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         f"`{evaluation['split']}` split ({evaluation['scenarios']:,} scenarios) under the `{evaluation['task']}` mask; "
         f"scored agents: {_scored_text(evaluation)}.",
         f"- **Budget**: {study.budget.describe()}; seeds {', '.join(map(str, study.seeds))}. "
-        "Compute is matched: the scratch baseline trains for RMP's pretraining + fine-tuning budget together "
-        "(steps × batch: the same number of training scenarios seen); a `scratch (equal wall-clock)` row, where present, trains "
-        "for the measured pretraining + fine-tuning time of the RMP run of the same seed (a pretraining step costs more than a "
-        "task step), and a `scratch (fine-tuning budget only)` row for the fine-tuning budget alone. Wall-clock is each stage's "
-        "mean over seeds on the machine that ran it.",
+        f"{_matching_text({run.init for run in study.runs})}Wall-clock is each stage's mean over seeds on the machine that ran it.",
         _evaluated_state(results),
         f"- **Metrics**: K = {k}; minADE (AV) is the ADE of the mode with the best endpoint (Argoverse), minADE (nuSc) the minimum "
         "ADE over modes (nuScenes, the convention of the RMP paper); minFDE, MR (endpoint error > 2 m) and brier-minFDE in the "
@@ -244,6 +240,27 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
     if study.notes:
         lines += ["## Notes", "", study.notes, ""]
     return "\n".join(lines)
+
+
+def _matching_text(inits: set[str]) -> str:
+    """How the study's baselines are matched to RMP, naming only the inits it plans."""
+    if "rmp" not in inits:
+        return ("No RMP run: every row trains from scratch, so no compute is matched; "
+                + ("each trains to its own plateau. " if inits == {"scratch_plateau"} else "each its own budget. "))
+    parts = []
+    if "scratch" in inits:
+        parts.append("`scratch (equal total budget)` trains for RMP's pretraining + fine-tuning budget together (steps × batch: "
+                     "the same number of training scenarios seen)")
+    if "scratch_time" in inits:
+        parts.append("`scratch (equal wall-clock)` for the measured pretraining + fine-tuning time of the RMP run of the same seed "
+                     "(a pretraining step costs more than a task step)")
+    if "scratch_ft" in inits:
+        parts.append("`scratch (fine-tuning budget only)` for the fine-tuning budget alone")
+    if "scratch_plateau" in inits:
+        parts.append("`scratch (own plateau)` to its own plateau, whatever compute that takes")
+    if not parts:
+        return "No scratch baseline in this study. "
+    return "Compute: " + "; ".join(parts) + ". "
 
 
 def _data_text(results: list[dict[str, Any]]) -> str:
