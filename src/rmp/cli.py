@@ -29,7 +29,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("predict",), "rmp.evaluation.predict", "predictions of a checkpoint, in the source frame"),
     (("slim",), "rmp.training.checkpoints:slim", "a checkpoint without optimiser state, to ship (loads, predicts; cannot resume)"),
     (("export",), "rmp.export", "a motion-prediction checkpoint as a checked torch.export program (.pt2)"),
-    (("demo",), "rmp.demo", "the whole study on a small SUMO benchmark (about 11 minutes on 2 CPU cores; --preset tiny under 1)"),
+    (("demo",), "rmp.demo", "the whole study on a small SUMO benchmark (about 13 minutes on 2 idle CPU cores; --preset tiny under 1)"),
     (("experiment",), "rmp.experiments.runner", "a seeded study of configs/experiments (results/NAME/*.json; --report, --quick)"),
     (("plot", "scene"), "rmp.plots.scene", "a scenario: map, history, future, boxes, ego"),
     (("plot", "masks"), "rmp.plots.masks", "pretraining profiles or task masks on a scenario"),

@@ -1,4 +1,4 @@
-"""``rmp demo``: the whole study on a machine with no dataset, in about 12 minutes on 2 CPU cores.
+"""``rmp demo``: the whole study on a machine with no dataset, in about 13 minutes on 2 idle CPU cores.
 
 1. simulate a small SUMO benchmark (train / val / test from different simulation runs) into a folder
    of its preset's (``DATA_FOLDERS``), or reuse the one there when its manifests match the preset;

@@ -65,14 +65,15 @@ report:
     - {label: "vs scratch (own plateau)", set: {init: scratch_plateau}}
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
-  100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows: about 13 min on one worker
-  at 130 windows/s, about 6 GB). 45 runs, 9 pretrainings (3 masks x 3 seeds). At the caps a seed takes
-  about 8 h: 3 pretrainings of at most 6,000 steps (0.45 s a step: 45 min each), 6 fine-tunings
-  and 4 scratch_plateau runs of at most 6,000 task steps (0.19 s a step: 19 min each), 4 scratch runs of
-  at most 12,000 steps (38 min each), evaluation about 0.3 min a run; stages on few windows stop on
-  their plateau well before the cap, so expect about 12-15 h for the study on 2 otherwise idle cores (up
-  to twice that under other jobs). The seconds a step are those measured in the motion and
-  data_efficiency studies (batch 32, CPU preset).
+  100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one
+  worker beside a training, 59 windows/s). 45 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
+  AMD EPYC (fp32, batch 32, CPU preset): a pretraining step takes 1.5 s on one thread beside another
+  training (1.3 s on both threads alone: two one-thread runs side by side are the better use of 2
+  cores), a task step 0.36 s on one thread, a validation of 1,600 windows about 20 s. At the caps a
+  pretraining is about 2.5 h, a fine-tuning or scratch_plateau run at most 40 min (on 200-1,000
+  windows they stop on their plateau after 1,700-4,500 steps: 10-30 min), a scratch run (RMP's
+  pretraining + fine-tuning steps) up to 1.2 h; in all about 40 CPU-hours, about 20 h on 2 cores. Every
+  finished stage is committed (results/label_scarce/stages), so the study runs over several sessions.
 quick:
   seeds: [0]
   budget: {plateau: {patience: 1, max_steps: 4}, validate_every: 2}
