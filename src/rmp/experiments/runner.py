@@ -46,7 +46,8 @@ from typing import Any, NamedTuple
 
 from omegaconf import OmegaConf
 
-from rmp.experiments.spec import DEFAULT_CAP_FACTOR, DEFAULT_PATIENCE, INIT_LABELS, Plateau, Run, Study, list_studies, load_study
+from rmp.experiments.spec import (DEFAULT_CAP_FACTOR, DEFAULT_PATIENCE, DEFAULT_RECIPE, INIT_LABELS, Plateau, Run, Study, list_studies,
+                                 load_study)
 
 log = logging.getLogger(__name__)
 
@@ -310,10 +311,9 @@ def shared_stage(config, studies_root: Path) -> dict[str, Any] | None:
     # same name first, then any stage of the same kind (another study may name the same training
     # otherwise: ``-bench_sumo`` where the data root is spelled out)
     root = Path(studies_root)
-    same_name = sorted(root.glob(f"*/{own.parent.name}/{own.name}"))
     kind = "pretrain/*" if own.parent.name == "pretrain" else f"*/{own.name}"
-    others = [f for f in sorted(root.glob(f"*/{kind}")) if f not in same_name]
-    for folder in same_name + others:
+    candidates = dict.fromkeys([*sorted(root.glob(f"*/{own.parent.name}/{own.name}")), *sorted(root.glob(f"*/{kind}"))])
+    for folder in candidates:
         saved, summary_file, last = folder / "config.yaml", folder / "train_summary.json", folder / "checkpoints" / "last.ckpt"
         if not (saved.exists() and summary_file.exists() and last.exists()):
             continue
@@ -674,9 +674,7 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_ro
     configs: dict[str, dict[str, Any]] = {}
     budget = study.budget
     # batch sizes of the stages RMP would use, for a budget matched in scenarios seen
-    probe = run if run.pretrained else Run(**{**run.fields(), "init": "rmp", "profile": "pointwise", "ratio": 0.75,
-                                            "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
-                                            "encoder_lr": 1.0, "encoder_warmup": 0})
+    probe = run if run.pretrained else Run(**{**run.fields(), "init": "rmp", **DEFAULT_RECIPE})
     batch_sizes = {stage: int(stage_config(study, probe, stage, data_root, run_root / stage, pretrained="-",
                                            train_windows=train_windows).data.batch_size)
                    for stage in ("pretrain", "finetune", "scratch")}

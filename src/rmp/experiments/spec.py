@@ -139,6 +139,10 @@ _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all"
                    "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None}
 
 
+# the default pretraining and fine-tuning recipe of an RMP run (the values its name leaves out)
+DEFAULT_RECIPE = {axis: _DEFAULT_FIELDS[axis] for axis in PRETRAIN_AXES}
+
+
 def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELDS) -> str:
     """``MODEL-TASK-INIT[-ablation...]`` from a run's fields (also read back from result JSONs)."""
     parts = [fields["model"], fields["task"], fields["init"]]
