@@ -92,6 +92,23 @@ def test_the_budget_paragraph_of_a_scratch_only_study_matches_nothing():
     assert "equal wall-clock" in both and "own plateau" in both and "equal total budget" not in both
 
 
+def test_the_budget_line_names_only_the_stages_a_study_plans():
+    from rmp.experiments.spec import Budget, Plateau
+
+    plateau = Budget("steps", None, None, 100, Plateau(patience=10, max_steps=6000, min_delta=0.0))
+    scratch_only = plateau.describe({"scratch_plateau"})
+    assert scratch_only == ("every stage (scratch_plateau) until validation has not improved for 10 validations (at most 6000 "
+                            "steps); validating every 100 steps")
+    full = plateau.describe({"rmp", "scratch", "scratch_plateau"})
+    assert full.startswith("every stage (pretraining, fine-tuning, scratch_plateau)") and "scratch: the steps x batch" in full
+    assert "scratch_ft" not in full and "wall-clock" not in full
+    steps = Budget("steps", 400, 400, 50)
+    assert steps.describe({"rmp", "scratch"}) == "RMP: 400 steps pretraining + 400 steps fine-tuning; scratch: 800 steps (the same total)"
+    assert steps.describe({"scratch"}) == "scratch: 800 steps"
+    assert "at most 4 x 800 steps" in steps.describe({"scratch_plateau"}) and "RMP" not in steps.describe({"scratch_plateau"})
+    assert all(name in steps.describe() for name in ("RMP", "scratch:", "scratch_ft", "scratch_time", "scratch_plateau"))
+
+
 def test_report_refuses_quick_results_and_an_empty_folder(tmp_path):
     spec = tmp_path / "toy.yaml"
     spec.write_text(SPEC)

@@ -219,7 +219,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         f"- **Data**: {_data_text(results)}, evaluated on the "
         f"`{evaluation['split']}` split ({evaluation['scenarios']:,} scenarios) under the `{evaluation['task']}` mask; "
         f"scored agents: {_scored_text(evaluation)}.",
-        f"- **Budget**: {study.budget.describe()}; seeds {', '.join(map(str, study.seeds))}. "
+        f"- **Budget**: {study.budget.describe({run.init for run in study.runs})}; seeds {', '.join(map(str, study.seeds))}. "
         f"{_matching_text({run.init for run in study.runs})}Wall-clock is each stage's mean over seeds on the machine that ran it.",
         _evaluated_state(results),
         f"- **Metrics**: K = {k}; minADE (AV) is the ADE of the mode with the best endpoint (Argoverse), minADE (nuSc) the minimum "

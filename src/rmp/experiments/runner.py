@@ -1012,7 +1012,7 @@ def run(args: argparse.Namespace) -> int:
             done = (layout.results / f"{item.name}.json").exists()
             print(f"{'done' if done else 'todo'}  {item.name}  (pretraining {item.pretrain_key or '-'})")
         print(f"{sum((layout.results / f'{r.name}.json').exists() for r in runs)}/{len(runs)} done in {layout.results}; "
-              f"{study.budget.describe()}")
+              f"{study.budget.describe({run.init for run in study.runs})}")
         return 0
     if not args.report:
         outcome = run_study(study, args.data, layout, args.only, args.pretrain_data)

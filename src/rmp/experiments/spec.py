@@ -241,13 +241,27 @@ class Budget:
     def scratch_total(self) -> float:
         return self.pretrain + self.finetune
 
-    def describe(self) -> str:
-        if self.plateau is not None:
-            return (f"every stage (pretraining, fine-tuning, scratch_plateau) {self.plateau.describe()}, validating every "
-                    f"{self.validate_every} steps; scratch: the steps x batch of the same-seed RMP run")
+    def describe(self, inits: set[str] | frozenset[str] | None = None) -> str:
+        """The budget in words, naming only the stages of ``inits`` (the inits a study plans; None:
+        every init)."""
+        plans = (lambda init: True) if inits is None else inits.__contains__
         unit = "steps" if self.unit == "steps" else "min"
-        return (f"RMP: {self.pretrain:g} {unit} pretraining + {self.finetune:g} {unit} fine-tuning; scratch: "
-                f"{self.scratch_total:g} {unit} (the same total)")
+        if self.plateau is not None:
+            stages = [name for name, init in (("pretraining", "rmp"), ("fine-tuning", "rmp"), ("scratch_plateau", "scratch_plateau"))
+                      if plans(init)]
+            parts = [f"every stage ({', '.join(stages)}) {self.plateau.describe()}" if stages else "",
+                     "scratch: the steps x batch of the same-seed RMP run" if plans("scratch") else "",
+                     "scratch_ft: the fine-tuning steps x batch of the same-seed RMP run" if plans("scratch_ft") else ""]
+        else:
+            parts = [f"RMP: {self.pretrain:g} {unit} pretraining + {self.finetune:g} {unit} fine-tuning" if plans("rmp") else "",
+                     f"scratch: {self.scratch_total:g} {unit}" + (" (the same total)" if plans("rmp") else "") if plans("scratch") else "",
+                     f"scratch_ft: {self.finetune:g} {unit} (the fine-tuning budget)" if plans("scratch_ft") else "",
+                     f"scratch_plateau: until validation has not improved for {DEFAULT_PATIENCE} validations (at most "
+                     f"{DEFAULT_CAP_FACTOR:g} x {self.scratch_total:g} {unit})" if plans("scratch_plateau") else ""]
+        parts.append("scratch_time: the measured wall-clock of the same-seed RMP run" if plans("scratch_time") else "")
+        if self.plateau is not None:
+            parts.append(f"validating every {self.validate_every} steps")
+        return "; ".join(part for part in parts if part)
 
 
 @dataclass(frozen=True)
