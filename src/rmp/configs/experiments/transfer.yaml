@@ -55,11 +55,14 @@ estimate: >
   --train-windows 20000 --val-windows 3000 --test-windows 100 --seed 13` and `rmp data sumo
   data/sumo-transfer/without-rilsa --networks grid,spider,rand,braunschweig,a10 --train-windows 20000
   --val-windows 3000 --test-windows 100 --seed 13`. 36 runs, 6 pretrainings (2 networks x 3 seeds).
-  At the caps a network and seed take about 3 h 20 min: a pretraining of at most 6,000 steps (0.45 s a
-  step: 45 min), 2 fine-tunings and 2 scratch_plateau runs of at most 6,000 task steps (0.19 s a step:
-  19 min each), 2 scratch runs of at most 12,000 steps (38 min each), evaluation about 0.3 min a run;
-  about 20 h for the study at the caps, expect about 12 h on 2 otherwise idle cores (up to twice that
-  under other jobs).
+  Measured in label_scarce (the same model, batch and validation; AMD EPYC, fp32, one thread a run
+  beside another training, the better use of 2 cores): a pretraining step costs 1.7 s with its share
+  of validation (every row of 1,600 windows decoded every 100 steps), a task step 0.39 s. A pretraining
+  to its plateau took 2,700 steps there (75 min; at the 6,000-step cap 2.8 h), a task stage on
+  200-1,000 windows 1,700-4,500 steps (11-30 min; 39 min at the cap); a scratch run takes RMP's
+  pretraining + fine-tuning steps (up to 12,000: 78 min). A network and seed (1 pretraining, 2
+  fine-tunings, 2 scratch_plateau and 2 scratch runs) is about 4-8 h on one thread; the study
+  (6 of them) about 12-24 h on 2 otherwise idle cores.
 quick:
   seeds: [0]
   budget: {plateau: {patience: 1, max_steps: 4}, validate_every: 2}
