@@ -17,13 +17,13 @@ from rmp.experiments.spec import load_study, make_run
 
 from .checks import assert_quick_result
 
-WINDOWS = (200, 1000, 5000, 20000)
+WINDOWS = (50, 200, 1000, 5000, 20000)
 
 
 def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
     # the grid, the mask ablation beside its pointwise row, and three fine-tuning recipes beside the default one
-    assert len(study.runs) == 4 * 3 * 3 + 2 * 3 + 3
+    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:

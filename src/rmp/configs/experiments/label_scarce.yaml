@@ -1,5 +1,5 @@
 # Label-scarce regime: pretrain once per seed on a large pool of windows that the task stage never
-# sees, then fine-tune on the first 200 / 1,000 / 5,000 / 20,000 training windows of data/sumo;
+# sees, then fine-tune on the first 50 / 200 / 1,000 / 5,000 / 20,000 training windows of data/sumo;
 # scratch on the same windows, for RMP's total budget and to its own plateau. Plus a mask ablation
 # at 1,000 windows.
 # Data (once each; the pool has another seed than data/sumo, so no window is shared):
@@ -7,13 +7,13 @@
 #   rmp data sumo data/sumo-pool --train-windows 100000 --val-windows 3000 --test-windows 100 --seed 7
 #   rmp experiment label_scarce [--report | --quick]
 study: label_scarce
-title: "Label-scarce SUMO (AutoBot-Ego): pretraining on a 100,000-window pool, the task stage on 200-20,000 windows"
+title: "Label-scarce SUMO (AutoBot-Ego): pretraining on a 100,000-window pool, the task stage on 50-20,000 windows"
 description: >
   Where pretraining may pay: the task stage has few windows, the pretraining many more. RMP
   pretrains on `data/sumo-pool` (100,000 training windows simulated with another seed than
   `data/sumo`, read as unlabelled data: the pretraining reconstructs masked cells, no task mask),
   once per seed, and that pretraining serves every window count. The task stage (fine-tuning with a
-  fresh decoder, scratch, scratch to its own plateau) reads 200, 1,000, 5,000 or 20,000 training
+  fresh decoder, scratch, scratch to its own plateau) reads 50, 200, 1,000, 5,000 or 20,000 training
   windows of `data/sumo` (`data.limit_train` with `data.limit_order=spread`: the first N of one fixed
   permutation, so each set is spread over all six networks, the smaller sets lie inside the larger
   and every init and seed sees the same windows) and is tested on its 3,000 test windows. Every stage
@@ -38,7 +38,7 @@ defaults:
   model: autobot_ego
   init_decoder: false            # a fresh decoder: the better recipe of the motion study
 runs:
-  - windows: [200, 1000, 5000, 20000]
+  - windows: [50, 200, 1000, 5000, 20000]   # 50: below the issue's smallest set, where labels are scarcest
     init: [scratch, scratch_plateau, rmp]
   # the mask ablation at 1,000 windows (pointwise 75 %, the default, is the grid above's RMP row)
   - windows: 1000
@@ -66,13 +66,14 @@ report:
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one
-  worker beside a training, 59 windows/s). 45 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
-  AMD EPYC (fp32, batch 32, CPU preset): a pretraining step takes 1.5 s on one thread beside another
-  training (1.3 s on both threads alone: two one-thread runs side by side are the better use of 2
-  cores), a task step 0.36 s on one thread, a validation of 1,600 windows about 20 s. At the caps a
-  pretraining is about 2.5 h, a fine-tuning or scratch_plateau run at most 40 min (on 200-1,000
+  worker beside a training, 59 windows/s). 54 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
+  AMD EPYC (fp32, batch 32, CPU preset, one thread a run beside another training: two one-thread runs
+  side by side are the better use of 2 cores): a pretraining step costs 1.7 s with its share of
+  validation (every row of 1,600 windows decoded every 100 steps; seed 0 reached its plateau at 2,700
+  steps in 75 min), a task step 0.39 s with its validation (about 20 s for 1,600 windows). At the caps
+  a pretraining is about 2.8 h, a fine-tuning or scratch_plateau run at most 40 min (on 200-1,000
   windows they stop on their plateau after 1,700-4,500 steps: 10-30 min), a scratch run (RMP's
-  pretraining + fine-tuning steps) up to 1.2 h; in all about 40 CPU-hours, about 20 h on 2 cores. Every
+  pretraining + fine-tuning steps) up to 1.3 h; in all about 45 CPU-hours, about 22 h on 2 cores. Every
   finished stage is committed (results/label_scarce/stages), so the study runs over several sessions.
 quick:
   seeds: [0]
