@@ -22,8 +22,9 @@ WINDOWS = (50, 200, 1000, 5000, 20000)
 
 def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
-    # the grid, the mask ablation beside its pointwise row, and three fine-tuning recipes beside the default one
-    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3
+    # the grid, the mask ablation beside its pointwise row, three fine-tuning recipes beside the default one and the
+    # transferred decoder at 50 and 200 windows
+    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:
@@ -49,11 +50,15 @@ def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning
     """``encoder_lr`` / ``encoder_warmup`` set ``finetune.encoder_lr_scale`` / ``encoder_warmup_steps`` of the
     fine-tuning stage; the pretraining is shared, and a default run's config is the one saved before."""
     study = load_study("label_scarce")
-    recipes = {(r.encoder_lr, r.encoder_warmup): r for r in study.runs if r.pretrained and r.windows == 200 and r.seed == 0}
+    recipes = {(r.encoder_lr, r.encoder_warmup): r for r in study.runs if r.pretrained and r.windows == 200 and r.seed == 0
+               and not r.init_decoder}
     assert set(recipes) == {(1.0, 0), (0.1, 0), (1.0, 300), (0.1, 300)}
     assert recipes[0.1, 300].name == "autobot_ego-motion-rmp-decoder_fresh-elr0.1-ewarm300-w200-seed0"
     assert recipes[1.0, 0].name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0"
     assert len({r.pretrain_key for r in recipes.values()}) == 1
+    transferred = [r for r in study.runs if r.pretrained and r.init_decoder]
+    assert sorted(r.windows for r in transferred) == [50, 200] and {r.seed for r in transferred} == {0}
+    assert {r.pretrain_key for r in transferred} == {recipes[1.0, 0].pretrain_key}
     assert "encoder at 0.1 x the learning rate, encoder held for 300 steps" in group_label_of(recipes[0.1, 300])
 
     def tune(run, stage="finetune"):

@@ -23,7 +23,7 @@ description: >
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
   overtrain. The fine-tuning recipe (the pretrained encoder at 0.1 x the learning
-  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
+  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
   default pointwise 75 % and fine-tunes each on 1,000 windows.
 data: data/sumo
 pretrain_data: data/sumo-pool
@@ -52,6 +52,12 @@ runs:
     seed: 0
     encoder_lr: [1.0, 0.1]
     encoder_warmup: [0, 300]
+  # and the pretrained decoder transferred with the encoders (the pretraining decoded every cell,
+  # the future ones too) instead of a fresh one, where labels are fewest
+  - windows: [50, 200]
+    init: rmp
+    seed: 0
+    init_decoder: true
 evaluate:
   split: test
   scored: model
@@ -66,7 +72,7 @@ report:
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one
-  worker beside a training, 59 windows/s). 54 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
+  worker beside a training, 59 windows/s). 56 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
   AMD EPYC (fp32, batch 32, CPU preset, one thread a run beside another training: two one-thread runs
   side by side are the better use of 2 cores): a pretraining step costs 1.7 s with its share of
   validation (every row of 1,600 windows decoded every 100 steps; seed 0 reached its plateau at 2,700
