@@ -459,6 +459,42 @@ def test_ego_decodes_chosen_rows_as_decoding_all() -> None:
         create_model("autobot_joint", **TINY)(batch, agents=rows)
 
 
+@pytest.mark.parametrize("options", [{}, {"score_head": True}, {"agent_frame_outputs": True}])
+def test_ego_decodes_every_real_row_packed_as_the_padded_rows(options: dict) -> None:
+    """``agents="all"`` on a batch with padding rows decodes the real rows only (packed, one agent a
+    scene): their outputs are those of decoding every row, padding included, and the padding rows
+    are finite fillers (loc 0, scale 1); gradients reach the model through the packed rows."""
+    torch.manual_seed(0)
+    model = create_model("autobot_ego", **TINY, **options).eval()
+    batch = make_batch(batch_size=3, num_agents=4)
+    padded = {}
+    for key, value in batch.items():  # a padding row at the end of every scene, as the loader pads
+        if value.ndim >= 2 and value.shape[1] == 4 and key.startswith(("agent", "input", "shown")):
+            value = torch.cat([value, torch.full_like(value[:, :1], -1 if key == "agent_type" else 0)], dim=1)
+        padded[key] = value
+    for key in ("agent_valid", "shown", "input_states"):  # and row 2 of scene 1 empty: a gap inside a scene
+        padded[key][1, 2] = 0
+    padded["agent_mask"] = padded["agent_valid"].any(-1)
+    padded["agent_type"][1, 2] = -1
+    real = padded["agent_mask"]
+    assert not bool(real.all()) and int(real.sum()) == int(batch["agent_mask"].sum()) - 1
+    with torch.no_grad():
+        packed = model(padded, agents="all")
+        dense = model(padded, agents=torch.arange(5).expand(3, 5))  # every row gathered: no packing
+    assert set(packed) == set(dense)
+    for key in ("loc", "scale", "rho"):
+        assert packed[key].shape == dense[key].shape
+        torch.testing.assert_close(packed[key].movedim(2, 1)[real], dense[key].movedim(2, 1)[real], atol=1e-5, rtol=1e-5)
+    for key in [k for k in ("mode_logits", "prior_logits") if k in packed]:
+        assert packed[key].shape == (3, 5, model.num_modes)
+        torch.testing.assert_close(packed[key][real], dense[key][real], atol=1e-5, rtol=1e-5)
+    assert (packed["loc"].movedim(2, 1)[~real] == 0).all() and (packed["scale"].movedim(2, 1)[~real] == 1).all()
+    model.train()
+    model(padded, agents="all")["loc"].sum().backward()
+    grads = [param.grad for param in model.decoder.parameters() if param.grad is not None]
+    assert grads and sum(float(grad.abs().sum()) for grad in grads) > 0
+
+
 @pytest.mark.parametrize("name", ["autobot_joint", "autobot_ego"])
 def test_probability_queries_from_the_decoder(name: str) -> None:
     """probability_queries='decoder': the mode logits change with the decoded trajectories (the

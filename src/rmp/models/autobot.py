@@ -525,7 +525,8 @@ class AutoBot(nn.Module):
 
     ``forward(batch, steps, agents)``: ``steps`` [T'] are the step indices to decode (e.g. the future
     steps for motion prediction); None decodes all T. ``agents="all"`` decodes every row (pretraining
-    reconstructs every agent); AutoBot-Ego then decodes each row as its own ego, with per-agent modes.
+    reconstructs every agent); AutoBot-Ego then decodes each row as its own ego, with per-agent modes
+    (the real rows only, packed, when some are padding: ``_decode_real_rows``).
     AutoBot-Ego also takes ``agents`` = a [B, R] int64 tensor of rows: those rows only, each as its own
     ego (N' = R; pretraining with ``pretrain.decode_rows``), with the outputs of decoding every row.
     ``agents=None``: the backbone's own set (joint: every row; ego: the focal row 0, N' = 1).
@@ -674,6 +675,12 @@ class AutoBot(nn.Module):
             plan = None if plan is None else gather_rows(plan, rows)
             decoded = slice(None)
             scene, scene_mask = context.reshape(-1, context_steps, dim), shown.reshape(-1, context_steps)  # [B * R, T_c, D]
+        elif agents == "all" and bool(agent_mask.any()) and not bool(agent_mask.all()):  # every real row as its own ego; padding rows not decoded
+            output = self._decode_real_rows(
+                context, shown, agent_type, agent_mask, map_features, map_mask, steps, anchor, ahead, heading, plan
+            )  # fmt: skip
+            output["steps"] = steps
+            return output
         elif agents == "all":  # every row decoded as its own ego, each with its own modes
             decoded, per_agent = slice(None), True
             scene, scene_mask = context.reshape(-1, context_steps, dim), shown.reshape(-1, context_steps)  # [B * N, T_c, D]
@@ -686,6 +693,38 @@ class AutoBot(nn.Module):
             None if heading is None else heading[:, decoded], None if plan is None else plan[:, decoded],
         )  # fmt: skip
         output["steps"] = steps
+        return output
+
+    def _decode_real_rows(
+        self, context: torch.Tensor, shown: torch.Tensor, agent_type: torch.Tensor, agent_mask: torch.Tensor,
+        map_features: torch.Tensor, map_mask: torch.Tensor, steps: torch.Tensor, anchor: torch.Tensor, ahead: torch.Tensor,
+        heading: torch.Tensor | None, plan: torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
+        """AutoBot-Ego's every-row decoding (``agents="all"``) of the real rows only, packed: each real
+        row [B, N] -> one of M scenes of one agent (its scene's map beside it), so padding rows cost
+        nothing; the outputs are those of decoding every row (an ego row reads only its own track,
+        its own map and no other row), scattered back to [B, ..., N, ...]. Padding rows get loc 0,
+        scale 1, rho 0 and logits 0: finite, and read by nobody (they have no cell to score)."""
+        scene_of, row_of = agent_mask.nonzero(as_tuple=True)  # [M]
+
+        def pack(value: torch.Tensor) -> torch.Tensor:  # [B, N, ...] -> [M, 1, ...]
+            return value[scene_of, row_of][:, None]
+
+        packed = self.decoder(
+            pack(context), pack(shown), pack(agent_type), pack(agent_mask), map_features[scene_of], map_mask[scene_of],
+            context[scene_of, row_of], shown[scene_of, row_of], steps, pack(anchor), pack(ahead), True,
+            None if heading is None else pack(heading), None if plan is None else pack(plan),
+        )  # fmt: skip
+        batch, agents = agent_mask.shape
+        output = {}
+        for key, value in packed.items():
+            # the agent axis: 2 of loc / scale / rho [M, K, 1, T', ...], 1 of the per-agent logits [M, 1, K]
+            axis = 1 if key in ("mode_logits", "prior_logits") else 2
+            moved = value.movedim(axis, 1)[:, 0]  # [M, ...] without the agent axis
+            fill = 1.0 if key == "scale" else 0.0
+            full = moved.new_full((batch, agents, *moved.shape[1:]), fill)
+            full = full.index_put((scene_of, row_of), moved)  # [B, N, ...]
+            output[key] = full.movedim(1, axis)  # the agent axis back where it was: [B, K, N, ...] or [B, N, K]
         return output
 
     def plan_features(self, batch: Mapping[str, torch.Tensor], positions: torch.Tensor, shown: torch.Tensor, steps: torch.Tensor,

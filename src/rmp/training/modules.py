@@ -226,7 +226,7 @@ class PretrainModule(_Stage):
     With ``pretrain.decode_rows = R`` (AutoBot-Ego) a training step decodes R random rows per scene,
     drawn among the agents with a loss-target cell, instead of all of them (every row is its own ego,
     so the cost grows with the rows decoded); every agent is still reconstructed, on average R / N of
-    the steps. Validation decodes every row.
+    the steps. Validation decodes every real row (packed: padding rows cost nothing).
     """
 
     decode_agents = "all"
