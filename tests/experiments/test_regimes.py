@@ -23,8 +23,8 @@ WINDOWS = (50, 200, 1000, 5000, 20000)
 def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
     # the grid, the mask ablation beside its pointwise row, three fine-tuning recipes beside the default one and the
-    # transferred decoder at 50 and 200 windows
-    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2
+    # transferred decoder at 50 and 200 windows, the plateau schedule at 200 and 20,000
+    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 4
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:
@@ -51,7 +51,7 @@ def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning
     fine-tuning stage; the pretraining is shared, and a default run's config is the one saved before."""
     study = load_study("label_scarce")
     recipes = {(r.encoder_lr, r.encoder_warmup): r for r in study.runs if r.pretrained and r.windows == 200 and r.seed == 0
-               and not r.init_decoder}
+               and not r.init_decoder and r.schedule == "cosine"}
     assert set(recipes) == {(1.0, 0), (0.1, 0), (1.0, 300), (0.1, 300)}
     assert recipes[0.1, 300].name == "autobot_ego-motion-rmp-decoder_fresh-elr0.1-ewarm300-w200-seed0"
     assert recipes[1.0, 0].name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0"
@@ -78,6 +78,29 @@ def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning
             make_run({**recipes[1.0, 0].fields(), "encoder_lr": bad})
     with pytest.raises(ValueError, match="encoder_warmup must be a whole number"):
         make_run({**recipes[1.0, 0].fields(), "encoder_warmup": 2.5})
+
+
+def test_the_plateau_schedule_axis_names_the_run_and_reaches_only_the_task_stage(tmp_path):
+    study = load_study("label_scarce")
+    annealed = {(r.init, r.windows): r for r in study.runs if r.schedule == "plateau"}
+    assert set(annealed) == {(init, w) for init in ("scratch_plateau", "rmp") for w in (200, 20000)}
+    rmp = annealed["rmp", 200]
+    assert rmp.name == "autobot_ego-motion-rmp-decoder_fresh-w200-lrplateau-seed0"
+    assert "learning rate halved on plateaus" in group_label_of(rmp)
+    default = next(r for r in study.runs if r.name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0")
+    assert rmp.pretrain_key == default.pretrain_key  # the pretraining is shared: the schedule is the task stage's
+
+    def schedule(run, stage):
+        return runner.stage_config(study, run, stage, Path("data/sumo"), tmp_path / run.name / stage, pretrained="x.ckpt",
+                                   amount=100 if run.init == "scratch" else None, train_windows=20000).optim.schedule
+
+    assert schedule(rmp, "finetune") == "plateau" and schedule(rmp, "pretrain") == "cosine"
+    assert schedule(annealed["scratch_plateau", 20000], "scratch") == "plateau"
+    assert schedule(default, "finetune") == "cosine"
+    # a default run's config has no optim.schedule override: the stages saved before the axis still match
+    assert not any("optim.schedule" in item for item in study.overrides)
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        make_run({**default.fields(), "schedule": "step"})
 
 
 def group_label_of(run) -> str:

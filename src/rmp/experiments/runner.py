@@ -170,6 +170,8 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
         overrides += [f"mask.profile={run.profile}", f"mask.ratio={run.ratio}", f"mask.target_policy={run.target_policy}"]
     else:
         overrides += [f"mask.task={run.task}", f"data.limit_train={limit_train if limit_train is not None else 'null'}"]
+        if run.schedule != "cosine":  # only off the default, so a default stage's config is the one saved before
+            overrides.append(f"optim.schedule={run.schedule}")
     if stage == "finetune":
         if pretrained is None:
             raise ValueError(f"{run.name}: fine-tuning needs a pretraining checkpoint")

@@ -35,6 +35,10 @@ benchmark       a name put in for ``{benchmark}`` in the data roots: the benchma
 anchor          AutoBot's output head: offsets from each cell's anchor (``true``, the default) or the
                 published AutoBots head, scene-frame positions directly (``false``: ``model.anchor``);
                 every stage of the run, the pretraining included
+schedule        the task stage's learning-rate schedule (fine-tuning or scratch; the pretraining keeps its
+                own): ``cosine`` (the default: decay over the budget, or over the plateau's cap) or
+                ``plateau`` (``optim.schedule=plateau``: halved after every 3 validations without
+                improvement, so a run stopped on its plateau has annealed first)
 ==============  =====================================================================================
 
 The pretraining axes (``profile`` ... ``encoder_warmup``: the pretraining and the recipe that fine-tunes it) mean nothing for a scratch run and are
@@ -63,7 +67,8 @@ INITS = ("rmp", "scratch", "scratch_time", "scratch_ft", "scratch_plateau")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder", "encoder_lr", "encoder_warmup")
-AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark")
+AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark", "schedule")
+SCHEDULES = ("cosine", "plateau")
 NETWORK_NAME = re.compile(r"[A-Za-z0-9_]+")
 # the axes a data root template may name, ``{network}`` and ``{benchmark}``
 PLACEHOLDERS = ("network", "benchmark")
@@ -103,6 +108,7 @@ class Run:
     benchmark: str | None = None
     encoder_lr: float | None = None  # the fine-tuning recipe of an RMP run (1.0 and 0 there); None for scratch
     encoder_warmup: int | None = None
+    schedule: str = "cosine"  # the task stage's learning-rate schedule
 
     @property
     def pretrained(self) -> bool:
@@ -136,7 +142,7 @@ class Run:
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
                    "encoder_lr": 1.0, "encoder_warmup": 0,
-                   "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None}
+                   "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None, "schedule": "cosine"}
 
 
 # the default pretraining and fine-tuning recipe of an RMP run (the values its name leaves out)
@@ -172,6 +178,8 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
         parts.append(f"bench_{fields['benchmark']}")
     if not fields.get("anchor", True):  # results written before the axis existed are anchored
         parts.append("unanchored")
+    if fields.get("schedule", "cosine") != defaults["schedule"]:  # results written before the axis: cosine
+        parts.append(f"lr{fields['schedule']}")
     return "-".join(parts)
 
 
@@ -199,6 +207,8 @@ def group_label(fields: dict[str, Any]) -> str:
         details.append(f"network {fields['network']}")
     if fields.get("benchmark") is not None:
         details.append(f"benchmark {fields['benchmark']}")
+    if fields.get("schedule", "cosine") == "plateau":
+        details.append("learning rate halved on plateaus")
     return label + (f" ({', '.join(details)})" if details else "")
 
 
@@ -583,8 +593,11 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
     anchor = fields.get("anchor", True)
     if not isinstance(anchor, bool):
         raise ValueError(f"{where}: anchor must be true or false, got {anchor!r}")
+    schedule = fields.get("schedule", "cosine")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"{where}: schedule must be one of {SCHEDULES}, got {schedule!r}")
     values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor, windows=windows, network=network,
-                  benchmark=benchmark)
+                  benchmark=benchmark, schedule=schedule)
     if fields["init"] == "rmp":
         if values["profile"] not in PROFILES:
             raise ValueError(f"{where}: profile must be one of {PROFILES}, got {values['profile']!r}")

@@ -61,7 +61,7 @@ from rmp.training.config import (
     resolve_precision,
     to_dict,
 )
-from rmp.training.modules import STAGES
+from rmp.training.modules import STAGES, plateau_schedule
 
 
 log = logging.getLogger(__name__)
@@ -261,6 +261,8 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     last = FiniteCheckpoint(dirpath=folder, filename="last", monitor=None, save_top_k=1,
                             save_on_train_epoch_end=False, enable_version_counter=False)
     guards = [StopOnNonFinite(), CheckpointOnSigterm(folder / "last.ckpt")]
+    schedule = plateau_schedule(config, monitor, mode)  # optim.schedule=plateau: the rate follows the same metric
+    stoppers += [] if schedule is None else [schedule]
     loggers = experiment_loggers(config["trainer"].get("logger", "tensorboard"), run_dir)
     tcfg.pop("logger", None)
     # trainer.max_time, and the training time of the run: Lightning's Timer keeps it in the checkpoint,

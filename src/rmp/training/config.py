@@ -55,9 +55,15 @@ DEFAULTS: dict[str, Any] = {
         "adam_eps": 1e-4,
         "weight_decay": 0.0,
         "grad_clip": 5.0,
-        "schedule": "cosine",  # cosine (warm-up, then decay over the step or time budget) | multistep | constant
+        # cosine (warm-up, then decay over the step or time budget) | multistep | constant | plateau
+        # (warm-up, then constant until validation stops improving: see plateau_patience)
+        "schedule": "cosine",
         "warmup_steps": 100,
-        "min_lr_ratio": 0.01,  # the cosine ends at lr * min_lr_ratio
+        "min_lr_ratio": 0.01,  # the cosine ends at lr * min_lr_ratio; the plateau schedule goes no lower
+        # plateau schedule: the learning rate is multiplied by plateau_factor (null: 0.5) after each
+        # plateau_patience (null: 3) validations without improvement of the best-checkpoint metric
+        "plateau_factor": None,
+        "plateau_patience": None,
         "milestones": [5, 10, 15, 20],  # multistep: epochs at which the learning rate halves (AutoBots' schedule)
         "gamma": 0.5,
     },
@@ -206,6 +212,7 @@ def _check(config: DictConfig) -> None:
         raise ValueError(f"finetune.encoder_warmup_steps must be a whole number >= 0, got {hold!r}")
     if hold and config.optim.get("schedule", "cosine") == "multistep":
         raise ValueError("finetune.encoder_warmup_steps counts steps; optim.schedule=multistep steps per epoch: use cosine or constant")
+    _check_schedule(config.optim)
     rows = config.pretrain.decode_rows
     if rows is not None:
         if isinstance(rows, bool) or not isinstance(rows, int) or rows < 1:
@@ -217,6 +224,22 @@ def _check(config: DictConfig) -> None:
 
 
 EARLY_STOPPING_KEYS = ("monitor", "patience", "min_delta")
+
+
+SCHEDULES = ("cosine", "multistep", "constant", "plateau")
+
+
+def _check_schedule(optim) -> None:
+    schedule = optim.get("schedule", "cosine")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"optim.schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+    factor, patience = optim.get("plateau_factor"), optim.get("plateau_patience")
+    if factor is not None and (isinstance(factor, bool) or not isinstance(factor, (int, float)) or not 0 < factor < 1):
+        raise ValueError(f"optim.plateau_factor must be a number in (0, 1) or null (0.5), got {factor!r}")
+    if patience is not None and (isinstance(patience, bool) or not isinstance(patience, int) or patience < 1):
+        raise ValueError(f"optim.plateau_patience must be a whole number >= 1 or null (3), got {patience!r}")
+    if schedule != "plateau" and (factor is not None or patience is not None):
+        raise ValueError(f"optim.plateau_factor / plateau_patience are for optim.schedule=plateau, not {schedule!r}")
 
 
 def _check_early_stopping(early: Any) -> None:

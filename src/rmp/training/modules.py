@@ -12,7 +12,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Timer
+from lightning.pytorch.callbacks import Callback, Timer
 from torch import nn
 
 
@@ -152,8 +152,11 @@ class _Stage(L.LightningModule):
         params = [param for group in groups for param in group["params"]]
         optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"], **adamw_kernel(params, self._precision()))
         schedule = optim.get("schedule", "cosine")
-        if hold and schedule in ("cosine", "constant"):  # the encoder waits ``hold`` steps, then follows the schedule
-            base = self._cosine_factor if schedule == "cosine" else (lambda step: 1.0)
+        if schedule == "plateau" and not hold:
+            scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._plateau_factor)
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+        if hold and schedule in ("cosine", "constant", "plateau"):  # the encoder waits ``hold`` steps, then follows the schedule
+            base = {"cosine": self._cosine_factor, "plateau": self._plateau_factor}.get(schedule, lambda step: 1.0)
             factors = [(lambda step, base=base: 0.0 if step < hold else base(step)) if group["encoder"] else base for group in groups]
             scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factors)
             return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
@@ -166,7 +169,7 @@ class _Stage(L.LightningModule):
         if schedule == "constant":
             return optimizer
         if schedule != "cosine":
-            raise ValueError(f"optim.schedule must be cosine, multistep or constant, got {schedule!r}")
+            raise ValueError(f"optim.schedule must be cosine, multistep, constant or plateau, got {schedule!r}")
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._cosine_factor)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
@@ -213,11 +216,66 @@ class _Stage(L.LightningModule):
         floor = float(optim.get("min_lr_ratio", 0.01))
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * self.budget_progress()))
 
+    def _plateau_factor(self, step: int) -> float:
+        """``optim.schedule=plateau``: the linear warm-up over ``optim.warmup_steps``, then the scale the
+        ``LearningRateOnPlateau`` callback of the trainer holds (1 until validation stops improving)."""
+        warmup = int(self.config["optim"].get("warmup_steps", 0) or 0)
+        if step < warmup:
+            return (step + 1) / warmup
+        trainer = self._trainer
+        for callback in [] if trainer is None else trainer.callbacks:
+            if isinstance(callback, LearningRateOnPlateau):
+                return callback.scale
+        return 1.0
+
     def on_train_start(self) -> None:
         total = float(self.trainer.estimated_stepping_batches)  # recomputed by Lightning on each access
         limit = self.config["trainer"].get("max_time")
         self._budget = (max(total, 1.0) if math.isfinite(total) else None, max(_seconds(limit), 1.0) if limit else None)
         self._fit_start = time.monotonic()
+
+
+class LearningRateOnPlateau(Callback):
+    """The ``plateau`` schedule's state: after every ``patience`` validations in a row without an
+    improvement of ``monitor`` (the best checkpoint's metric), ``scale`` (the learning rate's factor)
+    is multiplied by ``factor``, down to ``floor`` (``optim.min_lr_ratio``). Under early stopping with a
+    larger patience a run so anneals before it stops: patience 10 and 3 here halve the rate three
+    times. Kept in checkpoints, so a resumed run goes on at the scale it had."""
+
+    def __init__(self, monitor: str, mode: str = "min", patience: int = 3, factor: float = 0.5, floor: float = 0.01):
+        if mode not in ("min", "max"):
+            raise ValueError(f"mode must be min or max, got {mode!r}")
+        self.monitor, self.mode, self.patience, self.factor, self.floor = monitor, mode, patience, factor, floor
+        self.scale, self.best, self.wait = 1.0, None, 0
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking or self.monitor not in trainer.callback_metrics:
+            return
+        value = float(trainer.callback_metrics[self.monitor])
+        if not math.isfinite(value):
+            return
+        if self.best is None or (value < self.best if self.mode == "min" else value > self.best):
+            self.best, self.wait = value, 0
+            return
+        self.wait += 1
+        if self.wait >= self.patience:
+            self.scale, self.wait = max(self.scale * self.factor, self.floor), 0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"scale": self.scale, "best": self.best, "wait": self.wait}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.scale, self.best, self.wait = float(state_dict["scale"]), state_dict["best"], int(state_dict["wait"])
+
+
+def plateau_schedule(config: dict[str, Any], monitor: str, mode: str) -> LearningRateOnPlateau | None:
+    """The ``LearningRateOnPlateau`` callback of a config with ``optim.schedule=plateau``, else None."""
+    optim = config["optim"]
+    if optim.get("schedule") != "plateau":
+        return None
+    factor, patience = optim.get("plateau_factor"), optim.get("plateau_patience")
+    return LearningRateOnPlateau(monitor, mode, 3 if patience is None else int(patience), 0.5 if factor is None else float(factor),
+                                 float(optim.get("min_lr_ratio", 0.01)))
 
 
 class PretrainModule(_Stage):

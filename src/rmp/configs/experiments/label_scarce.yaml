@@ -23,7 +23,7 @@ description: >
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
   overtrain. The fine-tuning recipe (the pretrained encoder at 0.1 x the learning
-  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
+  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200; and scratch_plateau and RMP with a task stage that halves its learning rate on plateaus (`-lrplateau`) at 200 and 20,000. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
   default pointwise 75 % and fine-tunes each on 1,000 windows.
 data: data/sumo
 pretrain_data: data/sumo-pool
@@ -58,6 +58,13 @@ runs:
     init: rmp
     seed: 0
     init_decoder: true
+  # a plateau that anneals: the cosine of the other rows spans the 6,000-step cap, so a stage stopped
+  # on its plateau at 2,000-3,000 steps stopped at over half the peak rate; here the task stage halves
+  # its rate after every 3 validations without improvement (the stop comes after 10, at 1/8 of it)
+  - windows: [200, 20000]
+    init: [scratch_plateau, rmp]
+    seed: 0
+    schedule: plateau
 evaluate:
   split: test
   scored: model
@@ -72,7 +79,7 @@ report:
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one
-  worker beside a training, 59 windows/s). 56 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
+  worker beside a training, 59 windows/s). 60 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
   AMD EPYC (fp32, batch 32, CPU preset, one thread a run beside another training: two one-thread runs
   side by side are the better use of 2 cores): a pretraining step costs 1.7 s with its share of
   validation (every row of 1,600 windows decoded every 100 steps; seed 0 reached its plateau at 2,700
