@@ -174,9 +174,10 @@ def run_demo(
 # what the seeded studies found, said beside every demo's own numbers (docs/results.md has the tables)
 STUDIES_FOUND = (
     "The seeded studies (docs/results.md) found random-mask pretraining tying or trailing scratch for motion "
-    "prediction on this benchmark, at matched steps and to each one's plateau; it came out ahead only where "
-    "histories are really missing and the model is AutoBot's published head, which reads positions directly "
-    "(docs/results/occlusion_hard.md)."
+    "prediction on this benchmark, at matched steps and to each one's plateau; with only 200 labelled windows and "
+    "a 100,000-window pool to pretrain on, it is 2.6 % ahead of scratch on minADE (three seeds, within noise) and "
+    "behind on miss rate (docs/results/label_scarce.md). It came out clearly ahead only where histories are really "
+    "missing and the model is AutoBot's published head, which reads positions directly (docs/results/occlusion_hard.md)."
 )
 
 
