@@ -256,22 +256,31 @@ class Budget:
         every init)."""
         plans = (lambda init: True) if inits is None else inits.__contains__
         unit = "steps" if self.unit == "steps" else "min"
+        parts = []
         if self.plateau is not None:
             stages = [name for name, init in (("pretraining", "rmp"), ("fine-tuning", "rmp"), ("scratch_plateau", "scratch_plateau"))
                       if plans(init)]
-            parts = [f"every stage ({', '.join(stages)}) {self.plateau.describe()}" if stages else "",
-                     "scratch: the steps x batch of the same-seed RMP run" if plans("scratch") else "",
-                     "scratch_ft: the fine-tuning steps x batch of the same-seed RMP run" if plans("scratch_ft") else ""]
+            if stages:
+                parts.append(f"every stage ({', '.join(stages)}) {self.plateau.describe()}")
+            if plans("scratch"):
+                parts.append("scratch: the steps x batch of the same-seed RMP run")
+            if plans("scratch_ft"):
+                parts.append("scratch_ft: the fine-tuning steps x batch of the same-seed RMP run")
         else:
-            parts = [f"RMP: {self.pretrain:g} {unit} pretraining + {self.finetune:g} {unit} fine-tuning" if plans("rmp") else "",
-                     f"scratch: {self.scratch_total:g} {unit}" + (" (the same total)" if plans("rmp") else "") if plans("scratch") else "",
-                     f"scratch_ft: {self.finetune:g} {unit} (the fine-tuning budget)" if plans("scratch_ft") else "",
-                     f"scratch_plateau: until validation has not improved for {DEFAULT_PATIENCE} validations (at most "
-                     f"{DEFAULT_CAP_FACTOR:g} x {self.scratch_total:g} {unit})" if plans("scratch_plateau") else ""]
-        parts.append("scratch_time: the measured wall-clock of the same-seed RMP run" if plans("scratch_time") else "")
+            if plans("rmp"):
+                parts.append(f"RMP: {self.pretrain:g} {unit} pretraining + {self.finetune:g} {unit} fine-tuning")
+            if plans("scratch"):
+                parts.append(f"scratch: {self.scratch_total:g} {unit}" + (" (the same total)" if plans("rmp") else ""))
+            if plans("scratch_ft"):
+                parts.append(f"scratch_ft: {self.finetune:g} {unit} (the fine-tuning budget)")
+            if plans("scratch_plateau"):
+                parts.append(f"scratch_plateau: until validation has not improved for {DEFAULT_PATIENCE} validations (at most "
+                             f"{DEFAULT_CAP_FACTOR:g} x {self.scratch_total:g} {unit})")
+        if plans("scratch_time"):
+            parts.append("scratch_time: the measured wall-clock of the same-seed RMP run")
         if self.plateau is not None:
             parts.append(f"validating every {self.validate_every} steps")
-        return "; ".join(part for part in parts if part)
+        return "; ".join(parts)
 
 
 @dataclass(frozen=True)

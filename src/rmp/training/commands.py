@@ -262,7 +262,7 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
                             save_on_train_epoch_end=False, enable_version_counter=False)
     guards = [StopOnNonFinite(), CheckpointOnSigterm(folder / "last.ckpt")]
     schedule = plateau_schedule(config, monitor, mode)  # optim.schedule=plateau: the rate follows the same metric
-    stoppers += [] if schedule is None else [schedule]
+    schedules = [] if schedule is None else [schedule]
     loggers = experiment_loggers(config["trainer"].get("logger", "tensorboard"), run_dir)
     tcfg.pop("logger", None)
     # trainer.max_time, and the training time of the run: Lightning's Timer keeps it in the checkpoint,
@@ -273,7 +273,7 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     options = {"gradient_clip_val": config["optim"]["grad_clip"], "deterministic": False, "num_sanity_val_steps": 0, **tcfg}
     return L.Trainer(
         default_root_dir=run_dir,
-        callbacks=[best, last, timer, ValidateAtMaxSteps(), LearningRateMonitor(logging_interval="epoch")] + stoppers + guards
+        callbacks=[best, last, timer, ValidateAtMaxSteps(), LearningRateMonitor(logging_interval="epoch")] + stoppers + schedules + guards
         + (extra_callbacks or []),
         plugins=[SafeCheckpointIO()],
         logger=loggers,

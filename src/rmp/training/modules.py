@@ -152,25 +152,22 @@ class _Stage(L.LightningModule):
         params = [param for group in groups for param in group["params"]]
         optimizer = torch.optim.AdamW(groups, lr=optim["lr"], eps=optim["adam_eps"], **adamw_kernel(params, self._precision()))
         schedule = optim.get("schedule", "cosine")
-        if schedule == "plateau" and not hold:
-            scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._plateau_factor)
-            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
-        if hold and schedule in ("cosine", "constant", "plateau"):  # the encoder waits ``hold`` steps, then follows the schedule
-            base = {"cosine": self._cosine_factor, "plateau": self._plateau_factor}.get(schedule, lambda step: 1.0)
-            factors = [(lambda step, base=base: 0.0 if step < hold else base(step)) if group["encoder"] else base for group in groups]
-            scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factors)
-            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+        # the schedules that set the rate at every step, as factors of optim.lr
+        stepwise = {"cosine": self._cosine_factor, "plateau": self._plateau_factor, "constant": lambda step: 1.0}
         if schedule == "multistep":
             milestones = list(optim["milestones"] or [])
             if not milestones:
                 return optimizer
             scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=optim["gamma"])
             return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
-        if schedule == "constant":
-            return optimizer
-        if schedule != "cosine":
+        if schedule not in stepwise:
             raise ValueError(f"optim.schedule must be cosine, multistep, constant or plateau, got {schedule!r}")
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._cosine_factor)
+        base = stepwise[schedule]
+        if not hold and schedule == "constant":
+            return optimizer
+        # with ``hold`` the encoder's groups wait ``hold`` steps at 0, then follow the schedule
+        factors = [(lambda step: 0.0 if step < hold else base(step)) if group["encoder"] else base for group in groups] if hold else base
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factors)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
     def _encoder_recipe(self) -> tuple[float, int, tuple[str, ...]]:
@@ -273,9 +270,8 @@ def plateau_schedule(config: dict[str, Any], monitor: str, mode: str) -> Learnin
     optim = config["optim"]
     if optim.get("schedule") != "plateau":
         return None
-    factor, patience = optim.get("plateau_factor"), optim.get("plateau_patience")
-    return LearningRateOnPlateau(monitor, mode, 3 if patience is None else int(patience), 0.5 if factor is None else float(factor),
-                                 float(optim.get("min_lr_ratio", 0.01)))
+    given = {key: optim[f"plateau_{key}"] for key in ("patience", "factor") if optim.get(f"plateau_{key}") is not None}
+    return LearningRateOnPlateau(monitor, mode, floor=float(optim.get("min_lr_ratio", 0.01)), **given)  # the rest: its defaults
 
 
 class PretrainModule(_Stage):
