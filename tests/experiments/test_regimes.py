@@ -23,8 +23,9 @@ WINDOWS = (50, 200, 1000, 5000, 20000)
 def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
     # the grid, the mask ablation beside its pointwise row, three fine-tuning recipes beside the default one and the
-    # transferred decoder at 50 and 200 windows, the plateau schedule at 200 and 20,000
-    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 4
+    # transferred decoder at 50 and 200 windows, the plateau schedule at 200 and 20,000, the two masks at 50 and 200 and
+    # the annealed pretraining at 50, 200 and 1,000
+    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 4 + 4 + 3
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:
@@ -36,13 +37,15 @@ def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
         if run.pretrained:
             assert study.pretrain_root(run) == Path("data/sumo-pool")
     keys = {run.pretrain_key for run in study.runs if run.pretrained}
-    # every windows value shares its seed's pretraining; the two ablation masks add one each
-    assert len(keys) == 3 * len(study.seeds)
-    default = {run.pretrain_key for run in study.runs if run.pretrained and run.profile == "pointwise" and run.seed == 0}
+    # every windows value shares its seed's pretraining; the two ablation masks add one each, the annealed one (seed 0) one
+    assert len(keys) == 3 * len(study.seeds) + 1
+    default = {run.pretrain_key for run in study.runs
+               if run.pretrained and run.profile == "pointwise" and run.seed == 0 and run.pretrain_schedule == "cosine"}
     assert default == {"autobot_ego-pointwise-r75-all-seed0"}
     ablation = {run.name for run in study.runs if run.pretrained and run.profile != "pointwise"}
     assert "autobot_ego-motion-rmp-suffix50-decoder_fresh-w1000-seed0" in ablation
-    assert {run.windows for run in study.runs if run.profile in ("suffix", "long_patch")} == {1000}
+    assert {(run.windows, run.seed) for run in study.runs if run.profile in ("suffix", "long_patch")} == {
+        (1000, 0), (1000, 1), (1000, 2), (50, 0), (200, 0)}
     assert study.budget.plateau is not None and study.report.figure_x == "windows"
 
 
@@ -51,7 +54,7 @@ def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning
     fine-tuning stage; the pretraining is shared, and a default run's config is the one saved before."""
     study = load_study("label_scarce")
     recipes = {(r.encoder_lr, r.encoder_warmup): r for r in study.runs if r.pretrained and r.windows == 200 and r.seed == 0
-               and not r.init_decoder and r.schedule == "cosine"}
+               and not r.init_decoder and r.schedule == "cosine" and r.profile == "pointwise" and r.pretrain_schedule == "cosine"}
     assert set(recipes) == {(1.0, 0), (0.1, 0), (1.0, 300), (0.1, 300)}
     assert recipes[0.1, 300].name == "autobot_ego-motion-rmp-decoder_fresh-elr0.1-ewarm300-w200-seed0"
     assert recipes[1.0, 0].name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0"
@@ -101,6 +104,34 @@ def test_the_plateau_schedule_axis_names_the_run_and_reaches_only_the_task_stage
     assert not any("optim.schedule" in item for item in study.overrides)
     with pytest.raises(ValueError, match="schedule must be one of"):
         make_run({**default.fields(), "schedule": "step"})
+
+
+def test_the_pretraining_schedule_axis_has_its_own_pretraining_and_reaches_only_that_stage(tmp_path):
+    study = load_study("label_scarce")
+    annealed = {r.windows: r for r in study.runs if r.pretrain_schedule == "plateau"}
+    assert set(annealed) == {50, 200, 1000}
+    run = annealed[200]
+    default = next(r for r in study.runs if r.name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0")
+    assert run.name == "autobot_ego-motion-rmp-decoder_fresh-prelrplateau-w200-seed0"
+    assert "pretraining's learning rate halved on plateaus" in group_label_of(run)
+    # a pretraining of its own, shared by the three window counts; the default pretraining keeps its folder
+    assert run.pretrain_key == "autobot_ego-pointwise-r75-all-lrplateau-seed0"
+    assert default.pretrain_key == "autobot_ego-pointwise-r75-all-seed0"
+    assert {r.pretrain_key for r in annealed.values()} == {run.pretrain_key}
+
+    def schedule(item, stage):
+        return runner.stage_config(study, item, stage, Path("data/sumo"), tmp_path / item.name / stage, pretrained="x.ckpt",
+                                   train_windows=20000).optim.schedule
+
+    assert schedule(run, "pretrain") == "plateau" and schedule(run, "finetune") == "cosine"
+    assert schedule(default, "pretrain") == "cosine"
+    # scratch has no pretraining: the axis is None there, and results written before the axis read as cosine
+    assert all(r.pretrain_schedule is None for r in study.runs if r.init != "rmp")
+    assert all(r.pretrain_schedule == "cosine" for r in study.runs if r.pretrained and r not in annealed.values())
+    old = {key: value for key, value in default.fields().items() if key != "pretrain_schedule"}
+    assert make_run(old) == default
+    with pytest.raises(ValueError, match="pretrain_schedule must be one of"):
+        make_run({**default.fields(), "pretrain_schedule": "step"})
 
 
 def group_label_of(run) -> str:

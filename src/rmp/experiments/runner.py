@@ -168,6 +168,8 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
         overrides.append("model.anchor=false")
     if stage == "pretrain":
         overrides += [f"mask.profile={run.profile}", f"mask.ratio={run.ratio}", f"mask.target_policy={run.target_policy}"]
+        if run.pretrain_schedule not in (None, "cosine"):  # only off the default, as ``schedule`` below
+            overrides.append(f"optim.schedule={run.pretrain_schedule}")
     else:
         overrides += [f"mask.task={run.task}", f"data.limit_train={limit_train if limit_train is not None else 'null'}"]
         if run.schedule != "cosine":  # only off the default, so a default stage's config is the one saved before

@@ -23,6 +23,11 @@ encoder_lr      fine-tuning trains the pretrained encoder (and map encoder) at t
                 this (``finetune.encoder_lr_scale``; default 1)
 encoder_warmup  fine-tuning holds the pretrained encoder's learning rate at 0 for this many steps while the
                 fresh decoder warms up (``finetune.encoder_warmup_steps``; default 0)
+pretrain_schedule
+                the pretraining's learning-rate schedule, as ``schedule`` is the task stage's: ``cosine`` (the
+                default) or ``plateau`` (halved after every 3 validations without improvement, so a
+                pretraining stopped on its plateau has annealed first); its own pretraining (``-lrplateau``
+                in the pretraining's folder name)
 fraction        share of the training windows the task stage (fine-tuning or scratch) sees
 windows         the number of training windows the task stage sees (200, 1000, ...; in place of ``fraction``:
                 a run sets one or the other); the first N of the task data's training split
@@ -41,9 +46,9 @@ schedule        the task stage's learning-rate schedule (fine-tuning or scratch;
                 improvement, so a run stopped on its plateau has annealed first)
 ==============  =====================================================================================
 
-The pretraining axes (``profile`` ... ``encoder_warmup``: the pretraining and the recipe that fine-tunes it) mean nothing for a scratch run and are
+The pretraining axes (``profile`` ... ``pretrain_schedule``: the pretraining and the recipe that fine-tunes it) mean nothing for a scratch run and are
 ``None`` there. Runs that need the same pretraining (model, profile, ratio, target policy, seed and
-network and benchmark: the pretraining data) share one checkpoint (``Run.pretrain_key``).
+network and benchmark: the pretraining data; the pretraining's schedule) share one checkpoint (``Run.pretrain_key``).
 
 The pretraining reads the study's ``pretrain_data`` (train and val caches; default: its ``data``),
 fine-tuning, scratch and the evaluation read ``data``.
@@ -66,7 +71,8 @@ STUDY_DIR = CONFIG_DIR / "experiments"
 INITS = ("rmp", "scratch", "scratch_time", "scratch_ft", "scratch_plateau")
 TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
-PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder", "encoder_lr", "encoder_warmup")
+PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder", "encoder_lr", "encoder_warmup",
+                 "pretrain_schedule")
 AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark", "schedule")
 SCHEDULES = ("cosine", "plateau")
 NETWORK_NAME = re.compile(r"[A-Za-z0-9_]+")
@@ -109,6 +115,7 @@ class Run:
     encoder_lr: float | None = None  # the fine-tuning recipe of an RMP run (1.0 and 0 there); None for scratch
     encoder_warmup: int | None = None
     schedule: str = "cosine"  # the task stage's learning-rate schedule
+    pretrain_schedule: str | None = None  # the pretraining's ("cosine" for an RMP run); None for scratch
 
     @property
     def pretrained(self) -> bool:
@@ -132,8 +139,10 @@ class Run:
         # the network picks the pretraining data (``{network}`` in ``pretrain_data``): one pretraining per network
         network = f"-net_{self.network}" if self.network is not None else ""
         network += f"-bench_{self.benchmark}" if self.benchmark is not None else ""
+        # only off the default, so the pretrainings saved before the axis keep their folders
+        schedule = f"-lr{self.pretrain_schedule}" if self.pretrain_schedule not in (None, "cosine") else ""
         return (f"{self.model}-{self.profile}-r{round(100 * float(self.ratio))}-{self.target_policy}{unanchored}{network}"
-                f"-seed{self.seed}")
+                f"{schedule}-seed{self.seed}")
 
     def fields(self) -> dict[str, Any]:
         return asdict(self)
@@ -141,7 +150,7 @@ class Run:
 
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
-                   "encoder_lr": 1.0, "encoder_warmup": 0,
+                   "encoder_lr": 1.0, "encoder_warmup": 0, "pretrain_schedule": "cosine",
                    "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None, "schedule": "cosine"}
 
 
@@ -166,6 +175,8 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
             parts.append(f"elr{float(fields['encoder_lr']):g}")
         if fields.get("encoder_warmup", 0) != defaults["encoder_warmup"]:
             parts.append(f"ewarm{int(fields['encoder_warmup'])}")
+        if (fields.get("pretrain_schedule") or "cosine") != defaults["pretrain_schedule"]:
+            parts.append(f"prelr{fields['pretrain_schedule']}")
     # a result's ``fields.windows`` is set for every run (the windows it saw); the run set the windows
     # axis when its fraction is None
     if fields["fraction"] is None:
@@ -199,6 +210,8 @@ def group_label(fields: dict[str, Any]) -> str:
             details.append(f"encoder at {float(fields['encoder_lr']):g} x the learning rate")
         if fields.get("encoder_warmup", 0):
             details.append(f"encoder held for {int(fields['encoder_warmup'])} steps")
+        if (fields.get("pretrain_schedule") or "cosine") == "plateau":
+            details.append("pretraining's learning rate halved on plateaus")
     if fields["fraction"] is None:
         details.append(f"{int(fields['windows']):,} training windows")
     elif float(fields["fraction"]) != 1.0:
@@ -624,6 +637,10 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
         if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
             raise ValueError(f"{where}: encoder_warmup must be a whole number of steps >= 0, got {warmup!r}")
         values["encoder_lr"], values["encoder_warmup"] = float(encoder_lr), warmup
+        pretrain_schedule = values.get("pretrain_schedule") or "cosine"
+        if pretrain_schedule not in SCHEDULES:
+            raise ValueError(f"{where}: pretrain_schedule must be one of {SCHEDULES}, got {pretrain_schedule!r}")
+        values["pretrain_schedule"] = pretrain_schedule
     else:
         for axis in PRETRAIN_AXES:
             values[axis] = None

@@ -23,8 +23,8 @@ description: >
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
   overtrain. The fine-tuning recipe (the pretrained encoder at 0.1 x the learning
-  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200; and scratch_plateau and RMP with a task stage that halves its learning rate on plateaus (`-lrplateau`) at 200 and 20,000. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
-  default pointwise 75 % and fine-tunes each on 1,000 windows.
+  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200; and scratch_plateau and RMP with a task stage that halves its learning rate on plateaus (`-lrplateau`) at 200 and 20,000, and RMP from a pretraining that does so (`-prelrplateau`) at 50, 200 and 1,000. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
+  default pointwise 75 % and fine-tunes each on 1,000 windows (and, seed 0, on 50 and 200).
 data: data/sumo
 pretrain_data: data/sumo-pool
 seeds: [0, 1, 2]
@@ -43,6 +43,12 @@ runs:
   # the mask ablation at 1,000 windows (pointwise 75 %, the default, is the grid above's RMP row)
   - windows: 1000
     init: rmp
+    profile: [suffix, long_patch]
+    ratio: 0.5
+  # and where labels are fewest (seed 0): the same pretrainings serve these
+  - windows: [50, 200]
+    init: rmp
+    seed: 0
     profile: [suffix, long_patch]
     ratio: 0.5
   # the fine-tuning recipe of a pretrained start, compared on validation at 200 windows (seed 0): the
@@ -65,6 +71,13 @@ runs:
     init: [scratch_plateau, rmp]
     seed: 0
     schedule: plateau
+  # a pretraining that anneals too: the default pretrainings stopped on their plateau at high learning
+  # rate (best validation at steps 1,700 / 500 / 200 for seeds 0 / 1 / 2), so their "plateau" may be the
+  # noise of a large step; this one halves its rate after every 3 validations without improvement
+  - windows: [50, 200, 1000]
+    init: rmp
+    seed: 0
+    pretrain_schedule: plateau
 evaluate:
   split: test
   scored: model
@@ -79,14 +92,14 @@ report:
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one
-  worker beside a training, 59 windows/s). 60 runs, 9 pretrainings (3 masks x 3 seeds). Measured on an
+  worker beside a training, 59 windows/s). 67 runs, 10 pretrainings (3 masks x 3 seeds, and the annealed one). Measured on an
   AMD EPYC (fp32, batch 32, CPU preset, one thread a run beside another training: two one-thread runs
   side by side are the better use of 2 cores): a pretraining step costs 1.7 s with its share of
   validation (every row of 1,600 windows decoded every 100 steps; seed 0 reached its plateau at 2,700
   steps in 75 min), a task step 0.39 s with its validation (about 20 s for 1,600 windows). At the caps
   a pretraining is about 2.8 h, a fine-tuning or scratch_plateau run at most 40 min (on 200-1,000
   windows they stop on their plateau after 1,700-4,500 steps: 10-30 min), a scratch run (RMP's
-  pretraining + fine-tuning steps) up to 1.3 h; in all about 45 CPU-hours, about 22 h on 2 cores. Every
+  pretraining + fine-tuning steps) up to 1.3 h; in all about 48 CPU-hours, about 24 h on 2 cores. Every
   finished stage is committed (results/label_scarce/stages), so the study runs over several sessions.
 quick:
   seeds: [0]
