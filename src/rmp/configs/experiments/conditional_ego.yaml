@@ -52,8 +52,12 @@ notes: >
   ego's deviation from constant velocity 0.5 s later. With `--ego interacting` the rule cuts ADE on
   the 1,039 followers by 15.9 % (1.795 to 1.509 m), on the 2,722 influenced agents by 6.7 % and on
   the whole conditional set (7,431 agents) by 3.1 %; with random egos no follower is stored and the
-  rule changes nothing (constant velocity ADE 0.684 on 8,564 agents). So the plan is worth something
-  to the influenced agents here, and little to the set as a whole.
+  rule changes nothing (constant velocity ADE 0.684 on 8,564 agents). On the study's own test split
+  (`python benchmarks/conditional_rule.py data/sumo-interacting --split test`, 3,000 windows,
+  2026-12-25) the rule cuts ADE by 14.0 % on the 3,486 followers (1.604 to 1.380 m), by 8.2 % on the
+  7,893 agents whose path passes near the ego's, by 5.5 % on the 8,929 influenced agents (1.590 to
+  1.502 m) and by 2.4 % on all 26,585. So the plan is worth something to the influenced agents here,
+  and little to the set as a whole.
 estimate: >
   4 runs and 1 pretraining a seed (12 runs, 3 pretrainings): AutoBot-Joint on the CPU preset takes
   about 0.8 s a task step and 1.3 s a pretraining step with the cores idle (11 min a scratch run,
