@@ -36,7 +36,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint, Timer
+from lightning.pytorch.callbacks import Callback, EarlyStopping, EMAWeightAveraging, LearningRateMonitor, ModelCheckpoint, Timer
 from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
@@ -263,6 +263,10 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     guards = [StopOnNonFinite(), CheckpointOnSigterm(folder / "last.ckpt")]
     schedule = plateau_schedule(config, monitor, mode)  # optim.schedule=plateau: the rate follows the same metric
     schedules = [] if schedule is None else [schedule]
+    # optim.ema_decay: validation and checkpoints see the weights' moving average (the live ones are
+    # kept in the checkpoint as current_model_state for --resume)
+    decay = config["optim"].get("ema_decay")
+    averaging = [] if decay is None else [EMAWeightAveraging(decay=float(decay))]
     loggers = experiment_loggers(config["trainer"].get("logger", "tensorboard"), run_dir)
     tcfg.pop("logger", None)
     # trainer.max_time, and the training time of the run: Lightning's Timer keeps it in the checkpoint,
@@ -273,7 +277,7 @@ def build_trainer(config: dict[str, Any], run_dir: Path, extra_callbacks: list |
     options = {"gradient_clip_val": config["optim"]["grad_clip"], "deterministic": False, "num_sanity_val_steps": 0, **tcfg}
     return L.Trainer(
         default_root_dir=run_dir,
-        callbacks=[best, last, timer, ValidateAtMaxSteps(), LearningRateMonitor(logging_interval="epoch")] + stoppers + schedules + guards
+        callbacks=[best, last, timer, ValidateAtMaxSteps(), LearningRateMonitor(logging_interval="epoch")] + stoppers + schedules + averaging + guards
         + (extra_callbacks or []),
         plugins=[SafeCheckpointIO()],
         logger=loggers,

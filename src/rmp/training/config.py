@@ -64,6 +64,10 @@ DEFAULTS: dict[str, Any] = {
         # plateau_patience (null: 3) validations without improvement of the best-checkpoint metric
         "plateau_factor": None,
         "plateau_patience": None,
+        # an exponential moving average of the weights (Lightning's EMAWeightAveraging), e.g. 0.999:
+        # validation, the best-checkpoint metric and early stopping read the average, and every
+        # checkpoint's state_dict holds it (the live weights ride along for --resume); null: off
+        "ema_decay": None,
         "milestones": [5, 10, 15, 20],  # multistep: epochs at which the learning rate halves (AutoBots' schedule)
         "gamma": 0.5,
     },
@@ -240,6 +244,9 @@ def _check_schedule(optim) -> None:
         raise ValueError(f"optim.plateau_patience must be a whole number >= 1 or null (3), got {patience!r}")
     if schedule != "plateau" and (factor is not None or patience is not None):
         raise ValueError(f"optim.plateau_factor / plateau_patience are for optim.schedule=plateau, not {schedule!r}")
+    decay = optim.get("ema_decay")
+    if decay is not None and (isinstance(decay, bool) or not isinstance(decay, (int, float)) or not 0 < decay < 1):
+        raise ValueError(f"optim.ema_decay must be a number in (0, 1) (e.g. 0.999) or null (no averaging), got {decay!r}")
 
 
 def _check_early_stopping(early: Any) -> None:
