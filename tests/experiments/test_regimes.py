@@ -24,8 +24,8 @@ def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
     # the grid, the mask ablation beside its pointwise row, three fine-tuning recipes beside the default one and the
     # transferred decoder at 50 and 200 windows, the plateau schedule at 200 and 20,000, the two masks at 50 and 200 and
-    # the annealed pretraining at 50, 200 and 1,000
-    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 4 + 4 + 3
+    # the annealed pretraining at 50, 200 and 1,000, the weight average at 50 and 200
+    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 4 + 4 + 3 + 4
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:
@@ -54,7 +54,8 @@ def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning
     fine-tuning stage; the pretraining is shared, and a default run's config is the one saved before."""
     study = load_study("label_scarce")
     recipes = {(r.encoder_lr, r.encoder_warmup): r for r in study.runs if r.pretrained and r.windows == 200 and r.seed == 0
-               and not r.init_decoder and r.schedule == "cosine" and r.profile == "pointwise" and r.pretrain_schedule == "cosine"}
+               and not r.init_decoder and r.schedule == "cosine" and r.profile == "pointwise" and r.pretrain_schedule == "cosine"
+               and r.ema is None}
     assert set(recipes) == {(1.0, 0), (0.1, 0), (1.0, 300), (0.1, 300)}
     assert recipes[0.1, 300].name == "autobot_ego-motion-rmp-decoder_fresh-elr0.1-ewarm300-w200-seed0"
     assert recipes[1.0, 0].name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0"
@@ -299,3 +300,26 @@ def test_the_windows_figure_reads_old_results_and_the_tables_pair_equal_windows(
     # RMP at 200 windows (1.4, 1.41) against scratch_plateau at 200 (1.6, 1.61): -12.5 %, not against the 1,000
     line = next(line for line in table.splitlines() if line.startswith("| AutoBot-Ego, motion, RMP") and "200 training" in line)
     assert "scratch (own plateau) (200 training windows)" in line and "-12.5 % (better)" in line
+
+
+def test_the_weight_average_axis_names_the_run_and_reaches_only_the_task_stage(tmp_path):
+    study = load_study("label_scarce")
+    averaged = {(r.init, r.windows): r for r in study.runs if r.ema is not None}
+    assert set(averaged) == {(init, w) for init in ("scratch_plateau", "rmp") for w in (50, 200)}
+    rmp = averaged["rmp", 200]
+    default = next(r for r in study.runs if r.name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0")
+    assert rmp.name == "autobot_ego-motion-rmp-decoder_fresh-w200-ema0.995-seed0"
+    assert "weights averaged (EMA 0.995)" in group_label_of(rmp)
+    assert rmp.pretrain_key == default.pretrain_key  # the pretraining is shared
+
+    def decay(run, stage):
+        return runner.stage_config(study, run, stage, Path("data/sumo"), tmp_path / run.name / stage, pretrained="x.ckpt",
+                                   train_windows=20000).optim.ema_decay
+
+    assert decay(rmp, "finetune") == 0.995 and decay(rmp, "pretrain") is None
+    assert decay(averaged["scratch_plateau", 50], "scratch") == 0.995 and decay(default, "finetune") is None
+    old = {key: value for key, value in default.fields().items() if key != "ema"}  # a result written before the axis
+    assert make_run(old) == default
+    for bad in (1.0, 0, True, "0.9"):
+        with pytest.raises(ValueError, match="ema must be a decay"):
+            make_run({**default.fields(), "ema": bad})

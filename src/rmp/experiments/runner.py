@@ -174,6 +174,8 @@ def stage_config(study: Study, run: Run, stage: str, data_root: Path, run_dir: P
         overrides += [f"mask.task={run.task}", f"data.limit_train={limit_train if limit_train is not None else 'null'}"]
         if run.schedule != "cosine":  # only off the default, so a default stage's config is the one saved before
             overrides.append(f"optim.schedule={run.schedule}")
+        if run.ema is not None:
+            overrides.append(f"optim.ema_decay={run.ema}")
     if stage == "finetune":
         if pretrained is None:
             raise ValueError(f"{run.name}: fine-tuning needs a pretraining checkpoint")

@@ -44,6 +44,8 @@ schedule        the task stage's learning-rate schedule (fine-tuning or scratch;
                 own): ``cosine`` (the default: decay over the budget, or over the plateau's cap) or
                 ``plateau`` (``optim.schedule=plateau``: halved after every 3 validations without
                 improvement, so a run stopped on its plateau has annealed first)
+ema             the task stage's moving average of the weights (``optim.ema_decay``, e.g. 0.995: validation,
+                early stopping and the checkpoints read the average); null (the default): none
 ==============  =====================================================================================
 
 The pretraining axes (``profile`` ... ``pretrain_schedule``: the pretraining and the recipe that fine-tunes it) mean nothing for a scratch run and are
@@ -73,7 +75,8 @@ TASKS = ("motion", "conditional", "occlusion")
 PROFILES = ("pointwise", "patchwise", "time", "suffix", "long_patch")
 PRETRAIN_AXES = ("profile", "ratio", "target_policy", "init_decoder", "freeze_encoder", "encoder_lr", "encoder_warmup",
                  "pretrain_schedule")
-AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark", "schedule")
+AXES = ("model", "init", "task", "seed") + PRETRAIN_AXES + ("fraction", "anchor", "windows", "network", "benchmark", "schedule",
+                                                             "ema")
 SCHEDULES = ("cosine", "plateau")
 NETWORK_NAME = re.compile(r"[A-Za-z0-9_]+")
 # the axes a data root template may name, ``{network}`` and ``{benchmark}``
@@ -116,6 +119,7 @@ class Run:
     encoder_warmup: int | None = None
     schedule: str = "cosine"  # the task stage's learning-rate schedule
     pretrain_schedule: str | None = None  # the pretraining's ("cosine" for an RMP run); None for scratch
+    ema: float | None = None  # the task stage's weight average (optim.ema_decay); None: none
 
     @property
     def pretrained(self) -> bool:
@@ -151,7 +155,8 @@ class Run:
 # the values a run name leaves out (everything else is spelled out in the name)
 _DEFAULT_FIELDS = {"profile": "pointwise", "ratio": 0.75, "target_policy": "all", "init_decoder": True, "freeze_encoder": False,
                    "encoder_lr": 1.0, "encoder_warmup": 0, "pretrain_schedule": "cosine",
-                   "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None, "schedule": "cosine"}
+                   "fraction": 1.0, "anchor": True, "windows": None, "network": None, "benchmark": None, "schedule": "cosine",
+                   "ema": None}
 
 
 # the default pretraining and fine-tuning recipe of an RMP run (the values its name leaves out)
@@ -191,6 +196,8 @@ def group_name(fields: dict[str, Any], defaults: dict[str, Any] = _DEFAULT_FIELD
         parts.append("unanchored")
     if fields.get("schedule", "cosine") != defaults["schedule"]:  # results written before the axis: cosine
         parts.append(f"lr{fields['schedule']}")
+    if fields.get("ema") is not None:
+        parts.append(f"ema{float(fields['ema']):g}")
     return "-".join(parts)
 
 
@@ -222,6 +229,8 @@ def group_label(fields: dict[str, Any]) -> str:
         details.append(f"benchmark {fields['benchmark']}")
     if fields.get("schedule", "cosine") == "plateau":
         details.append("learning rate halved on plateaus")
+    if fields.get("ema") is not None:
+        details.append(f"weights averaged (EMA {float(fields['ema']):g})")
     return label + (f" ({', '.join(details)})" if details else "")
 
 
@@ -618,8 +627,11 @@ def make_run(fields: dict[str, Any], where: str = "run") -> Run:
     schedule = fields.get("schedule", "cosine")
     if schedule not in SCHEDULES:
         raise ValueError(f"{where}: schedule must be one of {SCHEDULES}, got {schedule!r}")
+    ema = fields.get("ema")
+    if ema is not None and (isinstance(ema, bool) or not isinstance(ema, (int, float)) or not 0 < ema < 1):
+        raise ValueError(f"{where}: ema must be a decay in (0, 1) (e.g. 0.995) or null, got {ema!r}")
     values = dict(fields, seed=int(fields["seed"]), fraction=fraction, anchor=anchor, windows=windows, network=network,
-                  benchmark=benchmark, schedule=schedule)
+                  benchmark=benchmark, schedule=schedule, ema=None if ema is None else float(ema))
     if fields["init"] == "rmp":
         if values["profile"] not in PROFILES:
             raise ValueError(f"{where}: profile must be one of {PROFILES}, got {values['profile']!r}")

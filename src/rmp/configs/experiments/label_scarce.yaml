@@ -23,7 +23,7 @@ description: >
   `scratch` trains for the steps x batch of the same-seed RMP run (pretraining + fine-tuning: many
   epochs on 200 windows), `scratch (own plateau)` to its plateau, the reference that does not
   overtrain. The fine-tuning recipe (the pretrained encoder at 0.1 x the learning
-  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200; and scratch_plateau and RMP with a task stage that halves its learning rate on plateaus (`-lrplateau`) at 200 and 20,000, and RMP from a pretraining that does so (`-prelrplateau`) at 50, 200 and 1,000. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
+  rate, held for the decoder's first 300 steps, both) is compared at 200 windows on seed 0, the pretrained decoder transferred instead of a fresh one at 50 and 200; and scratch_plateau and RMP with a task stage that halves its learning rate on plateaus (`-lrplateau`) at 200 and 20,000, and RMP from a pretraining that does so (`-prelrplateau`) at 50, 200 and 1,000; scratch_plateau and RMP with a moving average of the task stage's weights (`-ema0.995`) at 50 and 200. The mask ablation pretrains with a suffix (50 %) and long-patch (50 %) mask beside the
   default pointwise 75 % and fine-tunes each on 1,000 windows (and, seed 0, on 50 and 200).
 data: data/sumo
 pretrain_data: data/sumo-pool
@@ -78,6 +78,13 @@ runs:
     init: rmp
     seed: 0
     pretrain_schedule: plateau
+  # a moving average of the task stage's weights (EMA 0.995: about the last 200 steps), which the
+  # validation, the stopping rule and the evaluated checkpoint read: the cure for the 0.05-0.1 m swings
+  # of validation minADE from one check to the next at a high learning rate
+  - windows: [50, 200]
+    init: [scratch_plateau, rmp]
+    seed: 0
+    ema: 0.995
 evaluate:
   split: test
   scored: model
@@ -92,7 +99,7 @@ report:
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one
-  worker beside a training, 59 windows/s). 67 runs, 10 pretrainings (3 masks x 3 seeds, and the annealed one). Measured on an
+  worker beside a training, 59 windows/s). 71 runs, 10 pretrainings (3 masks x 3 seeds, and the annealed one). Measured on an
   AMD EPYC (fp32, batch 32, CPU preset, one thread a run beside another training: two one-thread runs
   side by side are the better use of 2 cores): a pretraining step costs 1.7 s with its share of
   validation (every row of 1,600 windows decoded every 100 steps; seed 0 reached its plateau at 2,700
