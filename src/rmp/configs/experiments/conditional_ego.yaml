@@ -56,7 +56,9 @@ notes: >
   (`python benchmarks/conditional_rule.py data/sumo-interacting --split test`, 3,000 windows,
   2026-12-25) the rule cuts ADE by 14.0 % on the 3,486 followers (1.604 to 1.380 m), by 8.2 % on the
   7,893 agents whose path passes near the ego's, by 5.5 % on the 8,929 influenced agents (1.590 to
-  1.502 m) and by 2.4 % on all 26,585. So the plan is worth something to the influenced agents here,
+  1.502 m) and by 2.4 % on all 26,585; on the 8 agents a window that the CPU preset keeps
+  (`--max-agents 8`: the 16,643 agents the models are scored on) by 14.2 % on the 3,329 followers,
+  6.1 % on the 7,844 influenced agents and 3.4 % on all. So the plan is worth something to the influenced agents here,
   and little to the set as a whole.
 estimate: >
   4 runs and 1 pretraining a seed (12 runs, 3 pretrainings): AutoBot-Joint on the CPU preset takes
