@@ -10,7 +10,8 @@ from omegaconf import OmegaConf
 from rmp.cli import main
 from rmp.experiments import runner
 from rmp.experiments.runner import Layout, write_json
-from rmp.experiments.spec import load_study
+from rmp.experiments.spec import load_study, make_run
+from rmp.training.checkpoints import read_checkpoint, write_checkpoint
 
 from .checks import assert_quick_result
 
@@ -82,7 +83,32 @@ def test_a_rerun_skips_runs_whose_json_exists(quick_motion, synthetic_root, monk
     assert f"ran 0, skipped {len(RUNS)}" in capsys.readouterr().out
     assert {path.name: path.stat().st_mtime_ns for path in folder.glob("*.json")} == before
     assert main(["experiment", "motion", "--quick", "--out", str(out), "--list", *ONLY]) == 0
-    assert capsys.readouterr().out.count("done  autobot_ego") == len(RUNS)
+    listed = capsys.readouterr().out
+    assert listed.count("done  autobot_ego") == len(RUNS)
+    assert "autobot_ego-motion-rmp-seed0  (pretraining autobot_ego-pointwise-r75-all-seed0: done)" in listed
+
+
+def test_the_list_says_how_far_an_unfinished_stage_got(quick_motion, tmp_path):
+    """A stage with a last.ckpt and no train_summary.json is listed at its step (what a rerun resumes);
+    an unreadable one is named, not fatal."""
+    out, _ = quick_motion
+    study = load_study("motion", quick=True)
+    layout = Layout(tmp_path / "results", tmp_path / "runs", tmp_path / "report")
+    done = next(r for r in study.runs if r.name == "autobot_ego-motion-rmp-seed0")
+    fresh = make_run({**done.fields(), "seed": 5})
+    assert runner.list_stages(layout, fresh, False) == "pretraining autobot_ego-pointwise-r75-all-seed5: not started"
+    source = Layout.for_study(study, out).runs / "pretrain" / done.pretrain_key / "checkpoints" / "last.ckpt"
+    payload = read_checkpoint(source)
+    payload["global_step"] = 7
+    write_checkpoint(payload, layout.runs / "pretrain" / fresh.pretrain_key / "checkpoints" / "last.ckpt")
+    (layout.runs / fresh.name / "finetune" / "checkpoints").mkdir(parents=True)
+    (layout.runs / fresh.name / "finetune" / "checkpoints" / "last.ckpt").write_bytes(b"half a file")
+    assert runner.list_stages(layout, fresh, False) == (
+        "pretraining autobot_ego-pointwise-r75-all-seed5: at step 7; finetune: last.ckpt unreadable (CheckpointError)")
+    # a finished stage committed under results/NAME/stages counts as done, and a done run lists no task stage
+    shutil.copytree(source.parent.parent, layout.results / "stages" / "pretrain" / fresh.pretrain_key)
+    (layout.results / "stages" / "pretrain" / fresh.pretrain_key / "train_summary.json").write_text("{}")
+    assert runner.list_stages(layout, fresh, True) == "pretraining autobot_ego-pointwise-r75-all-seed5: done"
 
 
 def test_quick_results_never_go_into_results(tmp_path):

@@ -1007,6 +1007,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--list", action="store_true", help="list the study's runs and which are done")
 
 
+def stage_state(layout: Layout, relative: Path) -> str | None:
+    """Where a stage (``pretrain/KEY`` or ``RUN/STAGE`` under the study's run folders) stands: ``done``
+    (its ``train_summary.json``, here or committed under ``results/NAME/stages``), ``at step N`` (a
+    ``last.ckpt`` to resume from), or None (not started)."""
+    local = layout.runs / relative
+    if any((folder / "train_summary.json").exists() for folder in (local, layout.results / "stages" / relative)):
+        return "done"
+    last = local / "checkpoints" / "last.ckpt"
+    if not last.exists():
+        return None
+    from rmp.training.checkpoints import read_checkpoint
+
+    try:
+        return f"at step {int(read_checkpoint(last)['global_step'])}"
+    except Exception as error:  # a half-written or foreign file: say so, list the rest
+        return f"last.ckpt unreadable ({type(error).__name__})"
+
+
+def list_stages(layout: Layout, run: Run, done: bool) -> str:
+    """The ``--list`` detail of a run: its pretraining and how far it is; for a run not done, a task stage
+    that has started (so a study spread over sessions shows what a rerun resumes)."""
+    parts = [f"pretraining {run.pretrain_key or '-'}"]
+    if run.pretrain_key is not None:
+        parts[0] += f": {stage_state(layout, Path('pretrain') / run.pretrain_key) or 'not started'}"
+    if not done:
+        stage = "finetune" if run.pretrained else "scratch"
+        state = stage_state(layout, Path(run.name) / stage)
+        if state is not None:
+            parts.append(f"{stage}: {state}")
+    return "; ".join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     from rmp.experiments.report import write_report
 
@@ -1016,7 +1048,7 @@ def run(args: argparse.Namespace) -> int:
         runs = study.select(args.only)
         for item in runs:
             done = (layout.results / f"{item.name}.json").exists()
-            print(f"{'done' if done else 'todo'}  {item.name}  (pretraining {item.pretrain_key or '-'})")
+            print(f"{'done' if done else 'todo'}  {item.name}  ({list_stages(layout, item, done)})")
         print(f"{sum((layout.results / f'{r.name}.json').exists() for r in runs)}/{len(runs)} done in {layout.results}; "
               f"{study.budget.describe({run.init for run in study.runs})}")
         return 0
