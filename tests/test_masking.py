@@ -318,6 +318,30 @@ def test_composition_always_show_ego_and_profile_on_task():
     assert torch.equal(both["shown"], plain["shown"] & task_only)
 
 
+def test_always_show_ego_under_occlusion_shows_the_labels_observer():
+    """Under the occlusion task the ego is whoever the labels are seen from (``occlusion_ego``, a
+    view other than the cache's ego), not ``ego_index``; an observer cut off or absent shows no row."""
+    batch = make_batch(seed=4)
+    b, n, t = batch["agent_valid"].shape
+    observer = (batch["ego_index"] + 1) % (n - 1)  # another row than the cache's ego, never padding
+    observer[0], observer[1] = n + 3, -1  # cut off by max_agents / a view without an observer
+    batch["occlusion_ego"] = observer
+    config = MaskConfig(task="occlusion", always_show_ego=True)
+    out = Masker(config)(batch)
+    plain = Masker(MaskConfig(task="occlusion"))(batch)
+    rows = torch.arange(n)[None, :, None]
+    observer_row = (rows == observer[:, None, None]).expand(b, n, t)
+    assert torch.equal(out["shown"] & observer_row, batch["agent_valid"] & observer_row)  # every valid cell, future too
+    assert torch.equal(out["shown"] & ~observer_row, plain["shown"] & ~observer_row)  # the cache's ego is not shown whole
+    assert torch.equal(out["shown"][:2], plain["shown"][:2])
+    # without labels' observer, and for other tasks, the cache's ego as before
+    motion = Masker(MaskConfig(task="motion", always_show_ego=True))(batch)
+    ego_row = (rows == batch["ego_index"][:, None, None]).expand(b, n, t)
+    assert torch.equal(motion["shown"] & ego_row, batch["agent_valid"] & ego_row)
+    del batch["occlusion_ego"]
+    assert torch.equal(Masker(config).shown_ego(batch), batch["ego_index"])
+
+
 def test_config_rejects_bad_values():
     for bad in (0.0, 1.0, -0.2, 1.5):
         with pytest.raises(ValueError):

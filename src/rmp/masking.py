@@ -577,7 +577,8 @@ class MaskConfig:
     ``long_patch_seconds``: the same for ``"long_patch"`` (a dataclass default only: a training-config
     key would make every saved run config differ on ``--resume``). ``target_policy``:
     ``"hidden"`` or ``"all"`` (see ``loss_target``). ``always_show_ego``: show every cell of the
-    ego's row on top of the mask (any task). ``hide_out_of_view``: the occlusion task also hides
+    ego's row on top of the mask (any task; under ``"occlusion"`` the ego is the labels' observer,
+    ``occlusion_ego``). ``hide_out_of_view``: the occlusion task also hides
     ``OUT_OF_VIEW`` history cells. ``profile_on_task``: for a task other than ``"pretrain"``, also
     hide the profile's cells (shown = task AND profile), e.g. random history dropout on top of
     motion prediction.
@@ -696,8 +697,19 @@ class Masker:
             shown = profile if shown is None else shown & profile
         assert shown is not None
         if self.config.always_show_ego:
-            shown = shown | agent_rows(batch["ego_index"], num_agents, num_steps)
+            shown = shown | agent_rows(self.shown_ego(batch), num_agents, num_steps)
         return shown
+
+    def shown_ego(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """[B] int64: the row ``always_show_ego`` shows. Under the occlusion task the ego is the
+        observer whose view the labels take (``occlusion_ego``: another view's observer than the
+        cache's ego); -1 (no row) where that observer was cut off (>= N) or the view has none.
+        Otherwise ``ego_index``."""
+        if self.config.task != "occlusion" or "occlusion_ego" not in batch:
+            return batch["ego_index"]
+        observer = batch["occlusion_ego"].to(torch.int64)
+        num_agents = batch["agent_valid"].shape[1]
+        return torch.where((observer >= 0) & (observer < num_agents), observer, torch.full_like(observer, -1))
 
     def __call__(self, batch: Mapping[str, Any], epoch: int = 0) -> dict[str, Any]:
         shown = self.shown_mask(batch, epoch)
