@@ -23,9 +23,11 @@ WINDOWS = (50, 200, 1000, 5000, 20000)
 def test_label_scarce_expands_one_pretraining_per_seed_and_mask():
     study = load_study("label_scarce")
     # the grid, the mask ablation beside its pointwise row, three fine-tuning recipes beside the default one and the
-    # transferred decoder at 50 and 200 windows, the plateau schedule at 200 and 20,000, the two masks at 50 and 200 and
+    # transferred decoder at 50 and 200 windows (seeds 1 and 2 too at 50), the plateau schedule at 200 and 20,000, the two masks at 50 and 200 and
     # the annealed pretraining at 50, 200 and 1,000, the weight average at 50 and 200
-    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 4 + 4 + 3 + 4
+    assert len(study.runs) == 5 * 3 * 3 + 2 * 3 + 3 + 2 + 2 + 4 + 4 + 3 + 4
+    transferred = {(run.windows, run.seed) for run in study.runs if run.pretrained and run.init_decoder}
+    assert transferred == {(50, 0), (50, 1), (50, 2), (200, 0)}
     by_name = {run.name: run for run in study.runs}
     for seed in study.seeds:
         for windows in WINDOWS:

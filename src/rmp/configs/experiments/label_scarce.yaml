@@ -64,6 +64,12 @@ runs:
     init: rmp
     seed: 0
     init_decoder: true
+  # at 50 windows the transferred decoder was the best pretrained start of seed 0 (0.813 against
+  # scratch's own plateau 0.846 +- 0.024): the other two seeds, so its row reads as mean +- std
+  - windows: 50
+    init: rmp
+    seed: [1, 2]
+    init_decoder: true
   # a plateau that anneals: the cosine of the other rows spans the 6,000-step cap, so a stage stopped
   # on its plateau at 2,000-3,000 steps stopped at over half the peak rate; here the task stage halves
   # its rate after every 3 validations without improvement (the stop comes after 10, at 1/8 of it)
