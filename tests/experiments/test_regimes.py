@@ -325,3 +325,26 @@ def test_the_weight_average_axis_names_the_run_and_reaches_only_the_task_stage(t
     for bad in (1.0, 0, True, "0.9"):
         with pytest.raises(ValueError, match="ema must be a decay"):
             make_run({**default.fields(), "ema": bad})
+
+
+def test_a_kept_pretraining_is_reused_without_its_pool(synthetic_root, tmp_path, monkeypatch):
+    """A fresh clone holds the committed pretraining stages but not the 100,000-window pool: the runs
+    that fine-tune from a kept pretraining need no pool, their JSON records the pool's size from an
+    earlier result; a pretraining still to train does need it."""
+    monkeypatch.chdir(tmp_path)  # data/sumo-pool is not there
+    scarce = load_study("label_scarce")
+    layout = runner.Layout.for_study(scarce, tmp_path / "out")
+    fine = [run for run in scarce.runs if run.name == "autobot_ego-motion-rmp-w50-seed1"]
+    other = [run for run in scarce.runs if run.name == "autobot_ego-motion-rmp-decoder_fresh-w50-seed0"]
+    kept = layout.results / "stages" / "pretrain" / fine[0].pretrain_key
+    kept.mkdir(parents=True)
+    (kept / "train_summary.json").write_text(json.dumps({"steps": 1500, "stopped": "plateau"}))
+    with pytest.raises(ValueError, match=r"data/sumo-pool/train: no cache there for the pretraining and no result .* records its "
+                                         r"window count \(make it with `rmp data sumo data/sumo-pool"):
+        runner.prepare_data(scarce, fine, synthetic_root, layout)
+    runner.write_json(layout.results / "earlier.json", {"data": {"pretrain_root": "data/sumo-pool", "pretrain_train_windows": 100000}})
+    roots = runner.prepare_data(scarce, fine, synthetic_root, layout)
+    assert roots[fine[0].name].pretrain == Path("data/sumo-pool") and roots[fine[0].name].task == synthetic_root
+    assert runner._pretrain_windows(Path("data/sumo-pool"), layout) == 100000
+    with pytest.raises(ValueError, match=r"data/sumo-pool/train: no cache there for the pretraining data"):
+        runner.prepare_data(scarce, fine + other, synthetic_root, layout)  # seed 0's pretraining is not kept here

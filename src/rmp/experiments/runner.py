@@ -21,7 +21,8 @@ motion-task model once.
 
 Data: a study's pretraining reads its ``pretrain_data`` (train and val caches), fine-tuning, scratch and the
 evaluation its ``data`` (both with the run's ``network`` and ``benchmark`` put in for ``{network}`` and
-``{benchmark}``); ``prepare_data`` checks every root before anything trains and names the command that makes a missing one.
+``{benchmark}``); ``prepare_data`` checks every root before anything trains and names the command that makes a missing one; a pretraining kept
+finished in ``results/NAME/stages`` needs no data (a fresh clone fine-tunes from it without the pool).
 
 Layout: ``results/NAME/`` (committed), ``runs/experiments/NAME/`` (checkpoints, logs: not in git),
 ``docs/results/NAME.md`` (``--report``). ``--quick`` runs the study at a tiny size into a temporary
@@ -238,6 +239,27 @@ def _train_windows(data_root: Path) -> int:
     from rmp.data.cache import ScenarioCache
 
     return len(ScenarioCache(data_root / "train"))
+
+
+def _pretrain_windows(root: Path, layout: "Layout") -> int:
+    """The training windows of a pretraining root: its cache's count, or, where the cache is not here
+    (a fresh clone whose pretrainings are all kept in ``results/STUDY/stages``, ``prepare_data``), the
+    count an earlier result of the study recorded for the same root (the stage config's validation
+    schedule depends on it, so the kept stage is matched only with the true count)."""
+    if (root / "train" / "manifest.json").exists():
+        return _train_windows(root)
+    for path in sorted(layout.results.glob("*.json")):
+        data = json.loads(path.read_text()).get("data", {})
+        if data.get("pretrain_root") == str(root) and data.get("pretrain_train_windows"):
+            return int(data["pretrain_train_windows"])
+    command = data_command(root)
+    raise ValueError(f"{root / 'train'}: no cache there for the pretraining and no result of {layout.results} records its window "
+                     f"count{f' (make it with `{command}`)' if command else ''}")
+
+
+def _kept_pretraining(layout: "Layout", run: Run) -> bool:
+    """Whether ``run``'s pretraining is kept finished in the study's committed stages."""
+    return (layout.results / "stages" / "pretrain" / run.pretrain_key / "train_summary.json").exists()
 
 
 def limit_for(run: Run, train_windows: int, batch_size: int) -> int | None:
@@ -685,7 +707,7 @@ def execute(study: Study, run: Run, data_root: Path, layout: Layout, pretrain_ro
                                            train_windows=train_windows).data.batch_size)
                    for stage in ("pretrain", "finetune", "scratch")}
     limit = limit_for(run, train_windows, batch_sizes["scratch" if not run.pretrained else "finetune"])
-    pretrain_windows = _train_windows(pretrain_root) if run.pretrained else None
+    pretrain_windows = _pretrain_windows(pretrain_root, layout) if run.pretrained else None
     if run.pretrained:
         pre_config = stage_config(study, run, "pretrain", pretrain_root, layout.runs / "pretrain" / run.pretrain_key,
                                   train_windows=pretrain_windows)
@@ -916,8 +938,14 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
     if own:
         pretraining = {run.name: fill_root(pretrain_data, run) if pretrain_data is not None else study.pretrain_root(run)
                        for run in runs if run.pretrained}
+        # a root is needed only by a pretraining still to train: a kept one (a fresh clone) is reused without it
+        needed = {root for name, root in pretraining.items()
+                  if not _kept_pretraining(layout, next(run for run in runs if run.name == name))}
         for root in dict.fromkeys(pretraining.values()):
-            _check_root(root, ("train", "val"), f"the pretraining data of study {study.name}", "--pretrain-data")
+            if root in needed or (root / "train" / "manifest.json").exists():
+                _check_root(root, ("train", "val"), f"the pretraining data of study {study.name}", "--pretrain-data")
+            else:
+                _pretrain_windows(root, layout)  # its window count must be on record
     _check_windows(runs, given)
     if not own and study.pretrain_data is not None:  # quick: a copy of the task data, read apart
         pretraining = {run.name: _quick_copy(given[run.name], layout.runs.parent / ("pretrain-data" + (
