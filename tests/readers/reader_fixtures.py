@@ -593,9 +593,41 @@ def _quaternion(yaw: float) -> list[float]:
     return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
 
+def nuscenes_ego_pose(sample: int) -> tuple[float, float, float]:
+    """The recording vehicle's (x, y, yaw) at a sample of the fixture scene: it speeds up and turns left."""
+    return 395.0 + 2.5 * sample + 0.05 * sample**2, 1098.0 + 0.1 * sample, 0.02 * sample
+
+
+def _nuscenes_ego_tables(tables: Path, samples: list[str], timestamps: list[int]) -> None:
+    """``sensor``, ``calibrated_sensor``, ``sample_data`` and ``ego_pose`` as the real tables lay them out:
+    a record per sweep and image, keyframes and sweeps interleaved, a pose per record; only the
+    ``LIDAR_TOP`` keyframes carry the ego pose of a sample (the camera's and the sweeps' are elsewhere)."""
+    sensors = [{"token": _token("sensor", k), "channel": channel, "modality": modality}
+               for k, (channel, modality) in enumerate((("CAM_FRONT", "camera"), ("LIDAR_TOP", "lidar"), ("RADAR_FRONT", "radar")))]
+    calibrated = [{"token": _token("calib", k), "sensor_token": sensor["token"], "translation": [0.9, 0.0, 1.8],
+                   "rotation": [1.0, 0.0, 0.0, 0.0], "camera_intrinsic": []} for k, sensor in enumerate(sensors)]
+    data, poses = [], []
+    for i, (sample, stamp) in enumerate(zip(samples, timestamps)):
+        for k, (sensor, key, offset) in enumerate(((0, True, 0.1), (1, False, -0.05), (1, True, 0.0), (2, True, 0.07))):
+            pose = _token("pose", i, k)
+            x, y, yaw = nuscenes_ego_pose(i)
+            shift = 0.0 if (sensor, key) == (1, True) else 30.0 + k  # another sensor's moment: another place
+            poses.append({"token": pose, "timestamp": stamp + int(offset * 1e6), "rotation": _quaternion(yaw + shift / 100),
+                          "translation": [x + shift, y - shift, 0.0]})
+            channel = sensors[sensor]["channel"]
+            data.append({"token": _token("sd", i, k), "sample_token": sample, "ego_pose_token": pose,
+                         "calibrated_sensor_token": calibrated[sensor]["token"], "timestamp": stamp + int(offset * 1e6),
+                         "fileformat": "pcd" if sensor else "jpg", "is_key_frame": key, "height": 0, "width": 0,
+                         "filename": f"{'samples' if key else 'sweeps'}/{channel}/n008__{channel}__{stamp}.pcd.bin",
+                         "prev": "", "next": ""})
+    for name, rows in (("sensor", sensors), ("calibrated_sensor", calibrated), ("sample_data", data), ("ego_pose", poses)):
+        (tables / f"{name}.json").write_text(json.dumps(rows, indent=0))
+
+
 def write_nuscenes(root: Path, location: str = "singapore-onenorth", with_map: bool = True,
-                   scene_name: str = "scene-0103") -> dict[str, Any]:
-    """``<root>/v1.0-mini/*.json``, ``maps/prediction/prediction_scenes.json``, ``maps/expansion/<location>.json``.
+                   scene_name: str = "scene-0103", with_ego: bool = True) -> dict[str, Any]:
+    """``<root>/v1.0-mini/*.json``, ``maps/prediction/prediction_scenes.json``, ``maps/expansion/<location>.json``;
+    ``with_ego``: the sensor tables with the ego poses too.
 
     Returns the tokens the tests need: ``instances`` (track id -> token), ``samples`` (list).
     """
@@ -636,6 +668,8 @@ def write_nuscenes(root: Path, location: str = "singapore-onenorth", with_map: b
                        ("map", [{"token": _token("map"), "log_tokens": [log["token"]], "category": "semantic_prior",
                                  "filename": "maps/53992ee3023e5494b90c316c183be829.png"}])):
         (tables / f"{name}.json").write_text(json.dumps(rows, indent=0))
+    if with_ego:
+        _nuscenes_ego_tables(tables, samples, [row["timestamp"] for row in sample_rows])
     pred = root / "maps" / "prediction"
     pred.mkdir(parents=True, exist_ok=True)
     pairs = [f"{instance_tokens['a']}_{samples[6]}", f"{instance_tokens['b']}_{samples[8]}", f"{instance_tokens['a']}_{samples[10]}"]

@@ -63,7 +63,7 @@ def test_roles_types_partial(root):
     path, tokens = root
     scenario = nusc.read_pair(path, tokens["pairs"][1])  # instance b (pedestrian, samples 3..15) at sample 8
     ids = list(scenario.track_ids)
-    assert ids[scenario.focal_index] == tokens["instances"]["b"] == ids[scenario.ego_index]
+    assert ids[scenario.focal_index] == tokens["instances"]["b"] and ids[scenario.ego_index] == nusc.EGO_ID
     assert scenario.scored.sum() == 1 and scenario.scored[scenario.focal_index]
     kinds = dict(zip(ids, scenario.agent_type.tolist()))
     assert kinds[tokens["instances"]["a"]] == AgentType.VEHICLE
@@ -138,3 +138,84 @@ def test_missing_map(root, tmp_path):
     assert len(scenario.map_type) == 0
     summary = convert_dataset("nuscenes", path, tmp_path / "out", "mini_val", progress=False)
     assert summary.count == 0 and len(summary.skipped) == 3
+
+
+def test_the_ego_is_the_recording_vehicle_at_its_lidar_keyframe_poses(root):
+    path, tokens = root
+    scenario = nusc.read_pair(path, tokens["pairs"][0]).validate()  # instance a at sample 6: samples 2..18
+    ego = scenario.ego_index
+    assert scenario.track_ids[ego] == "ego" and ego != scenario.focal_index
+    assert scenario.agent_type[ego] == AgentType.VEHICLE and not scenario.scored[ego]
+    assert scenario.valid[ego].all()
+    for step in range(17):
+        x, y, yaw = F.nuscenes_ego_pose(step + 2)  # the LIDAR_TOP keyframe's pose, not the camera's or a sweep's
+        assert scenario.states[ego, step, [X, Y]] == pytest.approx([x, y], abs=1e-3)
+        assert scenario.states[ego, step, HEADING] == pytest.approx(yaw, abs=1e-5)
+    assert np.allclose(scenario.states[ego, :, [LENGTH, WIDTH]].T, nusc.EGO_SIZE)
+    x0, y0, _ = F.nuscenes_ego_pose(6)
+    x1, y1, _ = F.nuscenes_ego_pose(7)
+    assert scenario.states[ego, 5, [VX, VY]] == pytest.approx([(x1 - x0) / 0.5, (y1 - y0) / 0.5], abs=1e-3)  # backward
+    assert np.allclose(scenario.states[ego, 0, [VX, VY]], 0.0)  # its first cell: nothing to difference with
+    assert nusc.plan(path, "mini_val").extra["ego"].startswith("recording vehicle")
+
+
+def test_without_the_sensor_tables_the_focal_agent_is_the_ego(tmp_path):
+    nusc._tables.cache_clear()
+    tokens = F.write_nuscenes(tmp_path, with_ego=False)
+    scenario = nusc.read_pair(tmp_path, tokens["pairs"][0]).validate()
+    assert scenario.ego_index == scenario.focal_index and "ego" not in list(scenario.track_ids)
+    assert nusc.plan(tmp_path, "mini_val").extra["ego"].startswith("focal agent")
+
+
+def test_a_bad_or_missing_ego_pose_costs_its_cell_and_at_the_current_step_the_ego_role(root):
+    path, tokens = root
+    table = path / "v1.0-mini" / "ego_pose.json"
+    poses = json.loads(table.read_text())
+    lidar = {record["ego_pose_token"]: record["sample_token"]
+             for record in json.loads((path / "v1.0-mini" / "sample_data.json").read_text())
+             if record["is_key_frame"] and "LIDAR_TOP" in record["filename"]}
+    by_sample = {lidar[pose["token"]]: pose for pose in poses if pose["token"] in lidar}
+    by_sample[tokens["samples"][9]]["translation"][1] = float("nan")  # step 7 of the pair at sample 6
+    poses.remove(by_sample[tokens["samples"][10]])  # the current step of the pair at sample 10
+    table.write_text(json.dumps(poses))
+    nusc._tables.cache_clear()
+    scenario = nusc.read_pair(path, tokens["pairs"][0]).validate()
+    ego = scenario.ego_index
+    assert scenario.track_ids[ego] == "ego"
+    assert np.flatnonzero(~scenario.valid[ego]).tolist() == [7, 8]  # samples 9 (NaN) and 10 (no pose)
+    notes = scenario.metadata["notes"]
+    assert any("ego pose at step 7" in note and "NaN" in note and "ego_pose.json: record" in note for note in notes)
+    assert any("ego pose at step 8" in note and "not found" in note for note in notes)
+    later = nusc.read_pair(path, tokens["pairs"][2]).validate()  # instance a at sample 10: no pose there
+    assert later.ego_index == later.focal_index and "ego" in list(later.track_ids)
+    assert any("no ego pose at the current sample" in note for note in later.metadata["notes"])
+
+
+def test_tables_are_streamed_across_chunk_boundaries(tmp_path):
+    rows = [{"token": f"t{k}", "values": [k, k / 3], "name": "x" * (k % 7), "nested": {"a": [1, {"b": "]"}]}} for k in range(50)]
+    path = tmp_path / "table.json"
+    for text in (json.dumps(rows), json.dumps(rows, indent=2), "[]", " [ ] "):
+        path.write_text(text)
+        expected = json.loads(text)
+        for chunk in (1, 7, 64, 1 << 20):
+            assert [record for _, record in nusc.iter_records(path, chunk)] == expected
+    path.write_text(json.dumps(rows)[:500])
+    with pytest.raises(ReaderError, match=r"table.json: not valid JSON at record \d"):
+        list(nusc.iter_records(path, 16))
+    path.write_text('[{"a": 1} {"a": 2}]')
+    with pytest.raises(ReaderError, match="after record 0: expected ',' or ']'"):
+        list(nusc.iter_records(path, 4))
+    path.write_text('{"a": 1}')
+    with pytest.raises(ReaderError, match="expected a list of records"):
+        list(nusc.iter_records(path))
+
+
+def test_a_sample_data_record_without_its_fields_is_refused_naming_it(root):
+    path, tokens = root
+    table = path / "v1.0-mini" / "sample_data.json"
+    rows = json.loads(table.read_text())
+    del rows[5]["calibrated_sensor_token"]
+    table.write_text(json.dumps(rows))
+    nusc._tables.cache_clear()
+    with pytest.raises(ReaderError, match=r"sample_data.json: record 5 \(token sd.*\): lacks field 'calibrated_sensor_token'"):
+        nusc.read_pair(path, tokens["pairs"][0])

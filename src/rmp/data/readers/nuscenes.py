@@ -20,8 +20,16 @@ heading = yaw of the ``rotation`` quaternion [w, x, y, z]; length, width = ``siz
 or across up to 1.5 s where keyframes are missing (as the devkit's ``get_velocity_for_agent``,
 which differences with the previous annotation and gives up beyond 1.5 s); a track's first cell in
 the grid has no earlier annotation to difference with: velocity 0 (unknown). Focal = the pair's
-instance, the only scored agent. nuScenes tables hold no ego track per sample (the ego poses hang
-off ``sample_data``, a table of millions of rows), so the focal agent is used as ego.
+instance, the only scored agent.
+
+Ego: the recording vehicle, an agent of its own (track id ``ego``, a VEHICLE of 4.08 m x 1.73 m, the
+fleet's Renault Zoe, as ScenarioNet's converter sizes it), at each step the ``ego_pose`` of that
+sample's keyframe ``LIDAR_TOP`` sweep (``sample_data`` -> ``calibrated_sensor`` -> ``sensor``), the pose
+the devkit and ScenarioNet give a sample: the ego frame's origin, the rear axle's midpoint.
+``sample_data`` and ``ego_pose`` hold a record per sweep and image (GBs for v1.0-trainval): they are
+streamed record by record and only the keyframe lidar poses kept. A version folder without these four
+tables (a prediction-only copy), or a sample without a usable pose at the current step, keeps the
+focal agent as ego, with a note; a bad pose record costs its own cell.
 
 Map (required unless ``require_map=False``): from the map expansion, lane and lane-connector
 centrelines from their ``arcline_path_3`` (sampled every metre), ``lane_divider`` and
@@ -75,6 +83,11 @@ MINI_SPLITS = {
 }
 SPLITS = ("mini_train", "mini_val", "train", "train_val", "val", "all")
 TABLES = ("scene", "sample", "sample_annotation", "instance", "category", "log")
+EGO_TABLES = ("sensor", "calibrated_sensor", "sample_data", "ego_pose")
+EGO_CHANNEL = "LIDAR_TOP"  # a sample's ego pose: its keyframe lidar sweep's (the devkit's, ScenarioNet's)
+EGO_ID = "ego"  # no instance token (32 hex digits) can be this
+EGO_SIZE = (4.08, 1.73)  # length, width m: the Renault Zoe of the nuScenes fleet
+STREAM_CHUNK = 1 << 24  # characters read at a time from a streamed table
 
 
 def agent_type(category: str) -> AgentType | None:
@@ -108,6 +121,123 @@ def _load_json(path: Path) -> Any:
         raise ReaderError(f"{path}: not valid JSON: {error}") from error
 
 
+def iter_records(path: Path, chunk: int = STREAM_CHUNK) -> Iterator[tuple[int, Any]]:
+    """(index, record) of a JSON table (a top-level array) read ``chunk`` characters at a time, so a
+    table of GBs is never held whole; malformed JSON is a ``ReaderError`` naming the file and record."""
+    if not path.is_file():
+        raise ReaderError(f"{path}: nuScenes table not found")
+    decoder = json.JSONDecoder()
+    whitespace = " \t\n\r"
+    with open(path, encoding="utf-8", errors="strict") as stream:
+        try:
+            buffer, position, done = stream.read(chunk), 0, False
+        except UnicodeDecodeError as error:
+            raise ReaderError(f"{path}: not valid JSON: {error}") from error
+
+        def more() -> bool:  # appends the next chunk; False at the end of the file
+            nonlocal buffer, position, done
+            try:
+                piece = stream.read(chunk)
+            except UnicodeDecodeError as error:
+                raise ReaderError(f"{path}: not valid JSON: {error}") from error
+            done = not piece
+            buffer, position = buffer[position:] + piece, 0
+            return not done
+
+        def token() -> str:  # the next character that is not whitespace ("" at the end of the file)
+            nonlocal position
+            while True:
+                while position < len(buffer) and buffer[position] in whitespace:
+                    position += 1
+                if position < len(buffer) or not more():
+                    return buffer[position] if position < len(buffer) else ""
+
+        if token() != "[":
+            raise ReaderError(f"{path}: not valid JSON: expected a list of records")
+        position += 1
+        index = 0
+        if token() == "]":
+            return
+        while True:
+            token()
+            try:
+                record, end = decoder.raw_decode(buffer, position)
+            except json.JSONDecodeError as error:
+                if not done and more():  # the record runs on into the next chunk
+                    continue
+                raise ReaderError(f"{path}: not valid JSON at record {index}: {error.msg}") from error
+            position = end
+            yield index, record
+            index += 1
+            separator = token()
+            position += 1
+            if separator == "]":
+                return
+            if separator != ",":
+                raise ReaderError(f"{path}: not valid JSON after record {index - 1}: expected ',' or ']', found "
+                                  f"{separator or 'the end of the file'!r}")
+
+
+def has_ego_tables(folder: Path) -> bool:
+    """Whether a version folder holds the tables of the ego poses (``EGO_TABLES``)."""
+    return all((folder / f"{name}.json").is_file() for name in EGO_TABLES)
+
+
+def load_ego_poses(folder: Path) -> dict[str, tuple[float, float, float] | str]:
+    """Sample token -> the ego's (x, y, yaw) at that sample (its keyframe ``LIDAR_TOP`` sweep's
+    ``ego_pose``), or why that pose cannot be used (naming the file and record)."""
+    def table(name: str) -> list[Any]:
+        rows = _load_json(folder / f"{name}.json")
+        if not isinstance(rows, list):
+            raise ReaderError(f"{folder / (name + '.json')}: expected a list of records")
+        return rows
+
+    def lacks(name: str, k: int, record: Any, error: Exception) -> ReaderError:
+        token = record.get("token") if isinstance(record, dict) else None
+        return ReaderError(f"{folder / (name + '.json')}: record {k} (token {token}): lacks field {error}")
+
+    lidar, calibrated = set(), set()
+    for name, rows in (("sensor", table("sensor")), ("calibrated_sensor", table("calibrated_sensor"))):
+        for k, record in enumerate(rows):
+            try:
+                if name == "sensor" and record["channel"] == EGO_CHANNEL:
+                    lidar.add(record["token"])
+                elif name == "calibrated_sensor" and record["sensor_token"] in lidar:
+                    calibrated.add(record["token"])
+            except (KeyError, TypeError) as error:
+                raise lacks(name, k, record, error) from error
+    pose_of: dict[str, str] = {}  # sample -> ego_pose token
+    for k, record in iter_records(folder / "sample_data.json"):
+        try:
+            key, sensor, sample, pose = (record[field] for field in ("is_key_frame", "calibrated_sensor_token", "sample_token",
+                                                                     "ego_pose_token"))
+            if key is True and sensor in calibrated:
+                pose_of[sample] = pose
+        except (KeyError, TypeError) as error:
+            raise lacks("sample_data", k, record, error) from error
+    wanted = set(pose_of.values())
+    poses: dict[str, tuple[float, float, float] | str] = {}
+    path = folder / "ego_pose.json"
+    for k, record in iter_records(path):
+        token = record.get("token") if isinstance(record, dict) else None
+        if token not in wanted:
+            continue
+        try:
+            translation = np.asarray(record["translation"], dtype=np.float64)
+            rotation = np.asarray(record["rotation"], dtype=np.float64)
+            if translation.shape != (3,) or rotation.shape != (4,):
+                raise ValueError(f"translation {translation.shape}, rotation {rotation.shape}; expected 3 and 4 numbers")
+            if not (np.isfinite(translation).all() and np.isfinite(rotation).all()):
+                raise ValueError("NaN or infinite")
+            if np.linalg.norm(rotation) < 1e-6:
+                raise ValueError(f"rotation {rotation.tolist()} is no rotation (a zero quaternion)")
+        except (KeyError, TypeError, ValueError) as error:
+            poses[token] = f"{path}: record {k} (token {token}): {'missing ' if isinstance(error, KeyError) else ''}{error}"
+            continue
+        poses[token] = (float(translation[0]), float(translation[1]), float(quaternion_yaw(rotation / np.linalg.norm(rotation))))
+    return {sample: poses.get(pose, f"{path}: ego_pose {pose} of sample {sample} not found") for sample, pose in pose_of.items()}
+
+
 @dataclasses.dataclass
 class Tables:
     """The tables a prediction scenario needs, indexed by token. Annotation arrays: [A, ...]."""
@@ -127,11 +257,14 @@ class Tables:
     instance_category: dict[str, str]
     # annotation -> why it cannot be used (NaN, missing or non-numeric field, zero quaternion), naming the record
     bad_annotations: dict[int, str] = dataclasses.field(default_factory=dict)
+    # sample -> the ego's (x, y, yaw) or why not (``load_ego_poses``); None: the folder holds no ego tables
+    ego_poses: dict[str, tuple[float, float, float] | str] | None = None
 
 
-def load_tables(root: str | os.PathLike, version: str) -> Tables:
+def load_tables(root: str | os.PathLike, version: str, ego: bool = True) -> Tables:
     """Read and index the JSON tables of ``<root>/<version>`` (checked: fields, NaNs; a bad annotation
-    record is kept aside in ``Tables.bad_annotations``, see ``_annotation_numbers``)."""
+    record is kept aside in ``Tables.bad_annotations``, see ``_annotation_numbers``). ``ego``: also the
+    ego poses (``load_ego_poses``) where the folder holds their tables."""
     folder = Path(root) / version
     raw = {name: _load_json(folder / f"{name}.json") for name in TABLES}
     for name, rows in raw.items():
@@ -165,8 +298,9 @@ def load_tables(root: str | os.PathLike, version: str) -> Tables:
     sample_annotations: dict[str, list[int]] = {}
     for k, sample in enumerate(ann_sample):
         sample_annotations.setdefault(sample, []).append(k)
+    ego_poses = load_ego_poses(folder) if ego and has_ego_tables(folder) else None
     return Tables(folder, sample_time, sample_prev, sample_next, sample_scene, scene_location, scene_names,
-                  sample_annotations, ann_instance, translation, size, rotation, instance_category, bad)
+                  sample_annotations, ann_instance, translation, size, rotation, instance_category, bad, ego_poses)
 
 
 def _annotation_numbers(annotations: list[Any], path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, str]]:
@@ -321,6 +455,24 @@ def _chain(tables: Tables, sample: str) -> list[str | None]:
     return steps
 
 
+def _ego_cells(tables: Tables, steps: list[str | None], where: str) -> tuple[dict[int, tuple[float, float, float]] | None, list[str]]:
+    """The ego's (x, y, yaw) at the grid steps that have a usable pose, and a note per step whose sample
+    has none; None when the tables hold no ego poses (the focal agent is the ego)."""
+    if tables.ego_poses is None:
+        return None, []
+    cells: dict[int, tuple[float, float, float]] = {}
+    notes: list[str] = []
+    for k, token in enumerate(steps):
+        if token is None:
+            continue
+        pose = tables.ego_poses.get(token, f"no {EGO_CHANNEL} keyframe of sample {token} in {tables.folder / 'sample_data.json'}")
+        if isinstance(pose, str):
+            notes.append(f"{where}: ego pose at step {k}: {pose}; that cell is left invalid")
+        else:
+            cells[k] = pose
+    return cells, notes
+
+
 def build_scenario(
     tables: Tables,
     instance: str,
@@ -365,7 +517,12 @@ def build_scenario(
         anns.append(ann)
     if instance not in ids or not any(c == PAST_STEPS and r == ids[instance] for r, c in zip(rows, cols)):
         raise ReaderError(f"{where}: no focal agent: the instance has no annotation in the sample")
-    n, total = len(ids), HISTORY_STEPS + FUTURE_STEPS
+    annotated, total = len(ids), HISTORY_STEPS + FUTURE_STEPS
+    ego_cells, ego_notes = _ego_cells(tables, steps, where)
+    if ego_cells is not None:
+        ids[EGO_ID] = annotated
+        kinds.append(int(AgentType.VEHICLE))
+    n = len(ids)
     rows_a, cols_a, anns_a = np.asarray(rows), np.asarray(cols), np.asarray(anns)
     numbers = np.concatenate([tables.translation[anns_a], tables.rotation[anns_a], tables.size[anns_a]], axis=1)
     names = [None] * n
@@ -382,11 +539,20 @@ def build_scenario(
     states[rows_a, cols_a, LENGTH] = tables.size[anns_a, 1]
     states[rows_a, cols_a, WIDTH] = tables.size[anns_a, 0]
     valid[rows_a, cols_a] = True
+    if ego_cells is not None:
+        for k, (x, y, yaw) in ego_cells.items():
+            states[annotated, k, [X, Y, HEADING, LENGTH, WIDTH]] = (x, y, yaw, *EGO_SIZE)
+            valid[annotated, k] = True
     states[..., [VX, VY]] = velocity_from_positions(states[..., [X, Y]], valid, TIME_STEP, max_gap=MAX_VELOCITY_GAP)
     track_ids = np.asarray(list(ids))
-    notes = dropped + check_sizes(states, valid, np.asarray(kinds, dtype=np.int8), track_ids)
+    notes = dropped + ego_notes + check_sizes(states, valid, np.asarray(kinds, dtype=np.int8), track_ids)
     states[~valid] = 0.0
     focal = ids[instance]
+    ego = focal
+    if ego_cells is not None and valid[annotated, PAST_STEPS]:
+        ego = annotated
+    elif ego_cells is not None:
+        notes.append(f"{where}: no ego pose at the current sample; the focal agent stands in as ego")
     scored = np.zeros(n, dtype=bool)
     scored[focal] = True
 
@@ -404,7 +570,7 @@ def build_scenario(
         valid=valid,
         agent_type=np.asarray(kinds, dtype=np.int8),
         track_ids=track_ids,
-        ego_index=focal,
+        ego_index=ego,
         focal_index=focal,
         scored=scored,
         history_steps=HISTORY_STEPS,
@@ -533,7 +699,9 @@ def plan(
     if not items:
         raise ReaderError(f"{in_dir}: no prediction pairs for split {split!r} in version {version}")
     return DatasetPlan(SOURCE, split, take_limit(items, limit), convert_item, TIME_STEP, HISTORY_STEPS, FUTURE_STEPS,
-                       items_per_shard=512, extra={"version": version, "ego": "focal agent (the tables hold no ego track)"})
+                       items_per_shard=512, extra={"version": version, "ego": (
+                           f"recording vehicle ({EGO_CHANNEL} keyframe ego_pose)" if has_ego_tables(Path(in_dir) / version)
+                           else "focal agent (no sensor / calibrated_sensor / sample_data / ego_pose tables)")})
 
 
 def json_names(path: Path) -> list[str]:
