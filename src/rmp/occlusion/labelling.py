@@ -305,7 +305,7 @@ def label_cache(
 
     ``ego``: one agent index for every scenario (0 is the cache's anchor), or ``None``: then
     ``observer`` decides. ``"recording"`` (the default ``"auto"`` where the source has a recording
-    vehicle: Argoverse, ScenarioNet's sdc, SUMO) observes from the cache's ego; ``"random"`` (``"auto"``
+    vehicle: Argoverse, nuScenes, ScenarioNet's sdc, SUMO) observes from the cache's ego; ``"random"`` (``"auto"``
     elsewhere: INTERACTION, nuScenes) from a random vehicle valid over the whole window, drawn from
     ``seed`` and the scenario's index (so the result does not depend on ``workers``). A scenario
     whose recording ego is not valid throughout gets a random vehicle; one with no vehicle valid
@@ -466,7 +466,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ego", type=int, default=None, help="agent index to use as ego in every scenario (overrides --observer)")
     parser.add_argument("--observer", choices=OBSERVERS, default="auto",
                         help="whose view: the recording vehicle (the cache's ego), a random vehicle valid throughout, or auto: "
-                             "recording where the source has one (Argoverse, ScenarioNet, SUMO), else random (default %(default)s)")
+                             "recording where the source has one (Argoverse, nuScenes, ScenarioNet, SUMO), else random (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed for the random ego (default %(default)s)")
     parser.add_argument("--observers", type=count_argument, default=1, metavar="V",
                         help="views per window: view 0 as --observer / --ego says, views 1..V-1 from other vehicles valid "
