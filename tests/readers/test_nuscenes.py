@@ -156,7 +156,9 @@ def test_the_ego_is_the_recording_vehicle_at_its_lidar_keyframe_poses(root):
     x1, y1, _ = F.nuscenes_ego_pose(7)
     assert scenario.states[ego, 5, [VX, VY]] == pytest.approx([(x1 - x0) / 0.5, (y1 - y0) / 0.5], abs=1e-3)  # backward
     assert np.allclose(scenario.states[ego, 0, [VX, VY]], 0.0)  # its first cell: nothing to difference with
-    assert nusc.plan(path, "mini_val").extra["ego"].startswith("recording vehicle")
+    from rmp.occlusion.labelling import recording_observer
+
+    assert recording_observer({"extra": nusc.plan(path, "mini_val").extra})  # label-occlusion observes from it
 
 
 def test_without_the_sensor_tables_the_focal_agent_is_the_ego(tmp_path):
@@ -164,7 +166,9 @@ def test_without_the_sensor_tables_the_focal_agent_is_the_ego(tmp_path):
     tokens = F.write_nuscenes(tmp_path, with_ego=False)
     scenario = nusc.read_pair(tmp_path, tokens["pairs"][0]).validate()
     assert scenario.ego_index == scenario.focal_index and "ego" not in list(scenario.track_ids)
-    assert nusc.plan(tmp_path, "mini_val").extra["ego"].startswith("focal agent")
+    from rmp.occlusion.labelling import recording_observer
+
+    assert not recording_observer({"extra": nusc.plan(tmp_path, "mini_val").extra})  # a random vehicle observes
 
 
 def test_a_bad_or_missing_ego_pose_costs_its_cell_and_at_the_current_step_the_ego_role(root):
