@@ -11,7 +11,9 @@ subset          the scored agents with a future, other than the ego, in samples 
 ==============  ====================================================================================
 all             (all of them)
 followers       follow the ego in its lane within 30 m at the last history step (SUMO ``--ego
-                interacting`` caches store it as ``follows_ego``; empty where the cache has no lanes)
+                interacting`` caches store it as ``follows_ego``, from the simulator's lanes; for any
+                other cache, the real datasets included, ``geometric_followers`` tells them from the
+                agents' boxes alone)
 near_path       have a true future path passing within 10 m of the ego's true future path
 influenced      are followers or near_path
 ==============  ====================================================================================
@@ -23,6 +25,7 @@ future changes nothing there. ``paper`` holds the RMP paper's figures of the sam
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +38,37 @@ from rmp.models.registry import is_joint
 
 SUBSETS = ("all", "followers", "near_path", "influenced")
 NEAR_PATH = 10.0  # metres between the two true future paths (any step of one to any step of the other)
+FOLLOW_DISTANCE = 30.0  # metres from a follower's front to the ego's rear (SUMO's rule: rmp.data.sumo.egos)
+LANE_HALF_WIDTH = 1.75  # metres: half a 3.5 m lane, the most a follower's centre sits off the ego's line
+SAME_HEADING = math.radians(30.0)
+
+
+def geometric_followers(states: torch.Tensor, valid: torch.Tensor, agent_type: torch.Tensor, ego: torch.Tensor,
+                        history_steps: torch.Tensor) -> torch.Tensor:
+    """[B, N] bool: the agents that follow the ego in its lane at the last history step, told from the
+    boxes alone (no lane ids, so any dataset): a vehicle or cyclist heading within 30 degrees of the
+    ego's, behind it along their mean heading, its front at most ``FOLLOW_DISTANCE`` from the ego's
+    rear, and at most ``LANE_HALF_WIDTH`` across from it. The mean heading is the direction of the
+    chord between two cars on one circular lane, so a follower on a bend stays on the ego's line.
+    ``states`` [B, N, T, F] (scene frame), ``valid`` [B, N, T], ``agent_type`` [B, N], ``ego`` [B] rows,
+    ``history_steps`` [B]. Checked against SUMO's lane-based labels: ``benchmarks/follower_rule.py``."""
+    from rmp.scenario import HEADING, LENGTH, X, Y, AgentType
+
+    rows = torch.arange(states.shape[0], device=states.device)
+    now = (history_steps - 1).clamp(min=0)
+    cells, present = states[rows, :, now], valid[rows, :, now]  # [B, N, F], [B, N]
+    own = cells[rows, ego]  # [B, F]
+    turn = torch.remainder(cells[..., HEADING] - own[:, None, HEADING] + math.pi, 2 * math.pi) - math.pi  # [B, N]
+    mean = own[:, None, HEADING] + turn / 2
+    dx, dy = own[:, None, X] - cells[..., X], own[:, None, Y] - cells[..., Y]
+    along = dx * torch.cos(mean) + dy * torch.sin(mean)  # > 0: the agent is behind the ego
+    across = -dx * torch.sin(mean) + dy * torch.cos(mean)
+    gap = along - (own[:, None, LENGTH] + cells[..., LENGTH]) / 2  # follower's front to the ego's rear
+    kind = (agent_type == int(AgentType.VEHICLE)) | (agent_type == int(AgentType.CYCLIST))
+    follows = present & present[rows, ego][:, None] & kind & (turn.abs() < SAME_HEADING) & (along > 0) & (gap <= FOLLOW_DISTANCE)
+    follows = follows & (across.abs() <= LANE_HALF_WIDTH)
+    follows[rows, ego] = False
+    return follows
 
 
 def path_distance(truth: torch.Tensor, valid: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
@@ -56,7 +90,11 @@ def subset_masks(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -
     base[inside.nonzero().squeeze(1), ego[inside]] = False  # the ego itself is never scored
     base = base & inside[:, None]
     near = path_distance(out["truth"], out["valid"], ego.clamp(max=rows - 1)) <= NEAR_PATH
-    followers = batch["follows_ego"][:, :rows] if "follows_ego" in batch else torch.zeros_like(base)
+    if "follows_ego" in batch:  # the simulator's lanes
+        followers = batch["follows_ego"][:, :rows]
+    else:
+        followers = geometric_followers(batch["agent_states"], batch["agent_valid"], batch["agent_type"],
+                                        ego.clamp(max=batch["agent_states"].shape[1] - 1), batch["history_steps"])[:, :rows]
     return {"all": base, "followers": base & followers, "near_path": base & near, "influenced": base & (followers | near)}
 
 
@@ -66,7 +104,8 @@ def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, 
 
     Returns ``{"subsets": {SUBSET: {CONVENTION: metrics}}, "constant_velocity": {"shown_cells": {SUBSET:
     {CONVENTION: metrics}}}, "paper": {"model": figures, "shown_cells": figures}, "task": ..., "scenarios": N,
-    "followers_known": bool}``."""
+    "followers_known": bool, "followers_rule": "simulator" | "geometric"}`` (``followers_known``: the
+    simulator's lane labels were read; otherwise ``geometric_followers`` told the followers)."""
     from rmp.data.loader import ScenarioDataset, make_loader
     from rmp.training.checkpoints import load_module
 
@@ -93,6 +132,7 @@ def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, 
     subsets, references = scores.compute()
     return {"subsets": subsets, "constant_velocity": references, "task": config["mask"]["task"], "scenarios": len(dataset),
             "paper": {name: _paper_mean(parts) for name, parts in paper.items()}, "followers_known": followers_known,
+            "followers_rule": "simulator" if followers_known else "geometric",
             "definitions": {"near_path": NEAR_PATH, "follow_distance": 30.0}}
 
 

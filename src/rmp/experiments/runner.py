@@ -633,7 +633,7 @@ def _conditional_subsets(checkpoint: str, data_root: Path, split: str, state: st
     references = figures["constant_velocity"]
     return {"metrics": figures["subsets"]["all"], "subsets": figures["subsets"],
             "evaluation": {"split": split, "task": figures["task"], "scored": "conditional_subsets", "agents": "conditional_subsets",
-                           "scenarios": figures["scenarios"], "followers_known": figures["followers_known"],
+                           "scenarios": figures["scenarios"], "followers_known": figures["followers_known"], "followers_rule": figures["followers_rule"],
                            "definitions": figures["definitions"], "checkpoint": state},
             "constant_velocity": {"agents": "shown_cells", **references["shown_cells"]["all"]},
             "subsets_constant_velocity": references,
