@@ -249,3 +249,24 @@ def test_bad_ego_policy_is_a_clear_error(tmp_path: Path):
     with pytest.raises(ValueError, match="lane_position go together"):
         sumo.tracks_from_rows(np.array(["a"]), np.array([0]), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), {},
                               lane=np.zeros(1, int), lane_names=np.array(["E_0"]))  # fmt: skip
+
+
+def test_the_map_free_follower_rule_agrees_with_the_simulator_lanes(tiny_windows):
+    """``geometric_followers`` (the real datasets' followers, from boxes alone) against SUMO's lane-based
+    ``follows_ego`` on simulated windows (on the 3,000 test windows of data/sumo-interacting: precision
+    0.92, recall 0.95, ``benchmarks/follower_rule.py``)."""
+    import torch
+
+    from rmp.evaluation.conditional import geometric_followers
+
+    labelled = ruled = both = 0
+    for window in tiny_windows["interacting"]:
+        last = sumo.HISTORY_STEPS - 1
+        rule = geometric_followers(torch.from_numpy(window.states[None]).float(), torch.from_numpy(window.valid[None]),
+                                   torch.from_numpy(window.agent_type[None].astype(np.int64)), torch.tensor([window.ego_index]),
+                                   torch.tensor([sumo.HISTORY_STEPS]))[0].numpy()
+        seen = window.valid[:, last] & (np.arange(window.num_agents) != window.ego_index)
+        truth = window.metadata["follows_ego"] & seen
+        labelled, ruled, both = labelled + truth.sum(), ruled + (rule & seen).sum(), both + (truth & rule).sum()
+    assert labelled >= 5
+    assert both / ruled >= 0.8 and both / labelled >= 0.8
