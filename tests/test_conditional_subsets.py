@@ -77,3 +77,20 @@ def test_subsets_read_the_simulator_labels_where_the_cache_has_them():
     labelled = {**batch, "follows_ego": torch.tensor([[False, False, True, False]])}  # the simulator knows better
     masks = {name: mask[0].tolist() for name, mask in subset_masks(out, labelled).items()}
     assert masks["followers"] == [False, False, True, False] and masks["influenced"] == [False, False, True, True]
+
+
+def test_the_constant_velocity_plan_changes_only_the_ego_future():
+    from rmp.evaluation.conditional import constant_velocity_plan
+    from rmp.scenario import VX, VY
+
+    states, valid, kinds, history = scene([(-12.0, 0.3, 0.0, CAR), (0.0, 0.0, 0.0, CAR), (5.0, 8.0, 1.0, CAR)])
+    states[0, 1, :, VX], states[0, 1, :, VY] = 4.0, -2.0
+    states[0, 1, history:, X] = torch.tensor([9.0, 7.0])  # the true plan brakes hard
+    valid[0, 1, -1] = False
+    batch = {"agent_states": states, "agent_valid": valid, "history_steps": history, "ego_index": torch.tensor([1])}
+    plan = constant_velocity_plan(batch, time_step=0.5)
+    ego = plan["agent_states"][0, 1]
+    assert ego[3:, X].tolist() == pytest.approx([2.0, 4.0]) and ego[3:, Y].tolist() == pytest.approx([-1.0, -2.0])
+    assert ego[3:, HEADING].tolist() == [0.0, 0.0] and plan["agent_valid"][0, 1].all()
+    assert torch.equal(plan["agent_states"][0, [0, 2]], states[0, [0, 2]]) and torch.equal(plan["agent_states"][0, 1, :3], states[0, 1, :3])
+    assert states[0, 1, 3, X] == 9.0 and not valid[0, 1, -1]  # the batch itself is left as it was

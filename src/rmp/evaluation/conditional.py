@@ -98,9 +98,39 @@ def subset_masks(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -
     return {"all": base, "followers": base & followers, "near_path": base & near, "influenced": base & (followers | near)}
 
 
+PLANS = ("true", "constant_velocity")
+
+
+def constant_velocity_plan(batch: dict[str, torch.Tensor], time_step: float) -> dict[str, torch.Tensor]:
+    """``batch`` with the ego's future replaced by constant velocity from its last history cell (the
+    position moved by the stored velocity; heading, velocity and size held): a plan that says nothing
+    the history does not. Only the ego's row changes; the ego is never scored. ``time_step``: seconds."""
+    from rmp.scenario import VX, VY, X, Y
+
+    states, valid = batch["agent_states"].clone(), batch["agent_valid"].clone()
+    rows = torch.arange(states.shape[0])
+    ego, history, total = batch["ego_index"], batch["history_steps"], states.shape[2]
+    if not bool((history == history[0]).all()):
+        raise ValueError("constant_velocity_plan: every scene of a batch needs the same history length")
+    h = int(history[0])
+    last = states[rows, ego, h - 1]  # [B, F]
+    seen = valid[rows, ego, h - 1]  # [B]
+    ahead = torch.arange(1, total - h + 1, dtype=states.dtype) * time_step  # [Tf] s
+    future = last[:, None].expand(-1, total - h, -1).clone()  # [B, Tf, F]
+    future[..., X] = last[:, None, X] + last[:, None, VX] * ahead
+    future[..., Y] = last[:, None, Y] + last[:, None, VY] * ahead
+    keep = ~seen  # an ego unseen at the last history step keeps its future
+    future[keep] = states[rows[keep], ego[keep], h:]
+    states[rows, ego, h:] = future
+    valid[rows, ego, h:] = torch.where(keep[:, None], valid[rows, ego, h:], True)
+    return {**batch, "agent_states": states, "agent_valid": valid}
+
+
 def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, split: str = "test",
-                                 batch_size: int = 64) -> dict[str, Any]:
-    """A task checkpoint under its own task mask over ``DATA_ROOT/SPLIT``, on ``SUBSETS``.
+                                 batch_size: int = 64, plan: str = "true") -> dict[str, Any]:
+    """A task checkpoint under its own task mask over ``DATA_ROOT/SPLIT``, on ``SUBSETS``. ``plan``:
+    the ego's future a conditional model is given, ``true`` or ``constant_velocity``
+    (``constant_velocity_plan``: a counterfactual that tells how much of a gain the plan carries).
 
     Returns ``{"subsets": {SUBSET: {CONVENTION: metrics}}, "constant_velocity": {"shown_cells": {SUBSET:
     {CONVENTION: metrics}}}, "paper": {"model": figures, "shown_cells": figures}, "task": ..., "scenarios": N,
@@ -109,6 +139,8 @@ def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, 
     from rmp.data.loader import ScenarioDataset, make_loader
     from rmp.training.checkpoints import load_module
 
+    if plan not in PLANS:
+        raise ValueError(f"plan must be one of {PLANS}, got {plan!r}")
     module = load_module(checkpoint)
     config = module.config
     if config["stage"] == "pretrain":
@@ -121,18 +153,22 @@ def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, 
     followers_known = False
     with torch.no_grad():
         for index, batch in enumerate(make_loader(dataset, batch_size, shuffle=False)):
-            out = module.predict_step(batch, index)
+            given = constant_velocity_plan(batch, dataset.time_step) if plan == "constant_velocity" else batch
+            out = module.predict_step(given, index)
             followers_known = followers_known or "follows_ego" in batch
             rows = out["truth"].shape[1]
             reference = shown_cell_velocity(module.masker(batch, epoch=0), dataset.future_steps)[:, :, :rows]
-            scores.update(out, subset_masks(out, batch), {"shown_cells": reference})
+            # the agent sets from the true data (near_path reads the ego's true future), whatever the plan
+            h = int(batch["history_steps"][0])
+            truth = {"truth": batch["agent_states"][:, :rows, h:, :2], "valid": batch["agent_valid"][:, :rows, h:]}
+            scores.update(out, subset_masks({**out, **truth}, batch), {"shown_cells": reference})
             # the paper's agents: every agent with a future, the given ego included
             for name, prediction in (("model", out["prediction"]), ("shown_cells", reference)):
                 paper[name].append(_paper_terms(prediction, out))
     subsets, references = scores.compute()
     return {"subsets": subsets, "constant_velocity": references, "task": config["mask"]["task"], "scenarios": len(dataset),
             "paper": {name: _paper_mean(parts) for name, parts in paper.items()}, "followers_known": followers_known,
-            "followers_rule": "simulator" if followers_known else "geometric",
+            "followers_rule": "simulator" if followers_known else "geometric", "plan": plan,
             "definitions": {"near_path": NEAR_PATH, "follow_distance": 30.0}}
 
 
