@@ -253,3 +253,30 @@ def test_finished_stages_are_kept_slim_and_serve_a_fresh_clone(quick_motion, syn
     assert again["metrics"] == results[name]["metrics"]
     restored = json.loads((clone / "runs" / "motion" / "pretrain" / "autobot_ego-pointwise-r75-all-seed0" / "train_summary.json").read_text())
     assert restored["restored_from"].endswith("stages/pretrain/autobot_ego-pointwise-r75-all-seed0")
+
+
+def test_an_unfinished_stage_is_kept_whole_and_resumed_on_a_fresh_machine(quick_motion, synthetic_root, tmp_path, capsys):
+    """``--keep-unfinished`` copies an interrupted stage (full last.ckpt, no summary) into the committed
+    stages; a clone holding only results/ restores it and resumes it instead of training anew."""
+    out, results = quick_motion
+    name = "autobot_ego-motion-scratch-seed1"
+    clone = tmp_path / "clone"
+    shutil.copytree(out / "results", clone / "results")
+    shutil.copytree(out / "runs", clone / "runs")
+    (clone / "results" / "motion" / f"{name}.json").unlink()
+    shutil.rmtree(clone / "results" / "motion" / "stages" / name)
+    (clone / "runs" / "motion" / name / "scratch" / "train_summary.json").unlink()  # as if stopped by SIGTERM
+    assert main(["experiment", "motion", "--quick", "--out", str(clone), "--keep-unfinished"]) == 0
+    kept = clone / "results" / "motion" / "stages" / name / "scratch" / runner.PARTIAL
+    assert f"kept {name}/scratch at step" in capsys.readouterr().out
+    assert "optimizer_states" in read_checkpoint(kept / "checkpoints" / "last.ckpt")  # whole: it resumes
+    assert not (kept.parent / "train_summary.json").exists()
+    shutil.rmtree(clone / "runs")  # another machine: the committed files only
+    assert main(["experiment", "motion", "--quick", "--out", str(clone), "--list", "--only", name]) == 0
+    assert "(kept unfinished)" in capsys.readouterr().out
+    assert main(["experiment", "motion", "--quick", "--data", str(synthetic_root), "--out", str(clone), "--only", name]) == 0
+    again = json.loads((clone / "results" / "motion" / f"{name}.json").read_text())
+    assert again["compute"]["stages"]["scratch"]["resumed"] and not again["compute"]["stages"]["scratch"]["reused"]
+    assert again["metrics"] == results[name]["metrics"]  # the same weights, resumed at the step they stopped
+    finished = clone / "results" / "motion" / "stages" / name / "scratch"
+    assert (finished / "train_summary.json").exists() and not (finished / runner.PARTIAL).exists()

@@ -304,7 +304,9 @@ def train_stage(config) -> dict[str, Any]:
     resume = last.exists()
     if resume:
         log.info("resuming %s", run_dir)
-    summary = fit(config, resume=resume)
+    # the folder's config.yaml was checked above; a checkpoint written in another folder (a kept unfinished
+    # stage, restored) names that folder and its pretraining's, which a resume reads nothing from
+    summary = fit(config, resume=resume, allow_change=("run_dir", "finetune.pretrained"))
     summary["reused"] = False
     summary["resumed"] = resume
     return summary
@@ -406,16 +408,104 @@ def keep_stage(run_dir: Path, kept: Path) -> None:
             shutil.copy2(run_dir / name, staging / name)
         if (run_dir / "logs" / "csv").exists():  # the validation curve a result records
             shutil.copytree(run_dir / "logs" / "csv", staging / "logs" / "csv")
-        os.replace(staging, kept)
+        if kept.exists():  # only an unfinished copy (keep_unfinished) is there: the finished stage replaces it
+            retired = kept.parent / f".{kept.name}.retired"
+            shutil.rmtree(retired, ignore_errors=True)
+            os.replace(kept, retired)
+            os.replace(staging, kept)
+            shutil.rmtree(retired, ignore_errors=True)
+        else:
+            os.replace(staging, kept)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
 
 
+PARTIAL = "unfinished"  # the folder of a kept stage that holds an unfinished training (``keep_unfinished``)
+
+
+def keep_unfinished(run_dir: Path, kept: Path) -> int | None:
+    """Copy an interrupted stage (``config.yaml`` and a full ``last.ckpt``, no ``train_summary.json``)
+    into ``kept/unfinished`` (with ``best.ckpt`` and the CSV logs), whole or not at all, replacing an
+    older copy, so a later session resumes it on another machine (``restore_stage``). Full, not slim:
+    a resume needs the optimiser and the early-stopping state. Returns the step kept, or None."""
+    from rmp.training.checkpoints import read_checkpoint
+
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if (run_dir / "train_summary.json").exists() or not (run_dir / "config.yaml").exists() or not last.exists():
+        return None
+    if (kept / "train_summary.json").exists():
+        return None  # finished here already
+    step = int(read_checkpoint(last)["global_step"])
+    kept.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{PARTIAL}.", dir=kept))
+    try:
+        (staging / "checkpoints").mkdir()
+        for name in ("last.ckpt", "best.ckpt"):
+            if (run_dir / "checkpoints" / name).exists():
+                shutil.copy2(run_dir / "checkpoints" / name, staging / "checkpoints" / name)
+        shutil.copy2(run_dir / "config.yaml", staging / "config.yaml")
+        if (run_dir / "logs" / "csv").exists():
+            shutil.copytree(run_dir / "logs" / "csv", staging / "logs" / "csv")
+        (staging / "kept.json").write_text(json.dumps({"step": step, "run_dir": str(run_dir)}, indent=2))
+        old = kept / PARTIAL
+        if old.exists():
+            retired = kept / f".{PARTIAL}.old"
+            shutil.rmtree(retired, ignore_errors=True)
+            os.replace(old, retired)
+            os.replace(staging, old)
+            shutil.rmtree(retired, ignore_errors=True)
+        else:
+            os.replace(staging, old)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return step
+
+
+def keep_unfinished_stages(layout: "Layout") -> list[tuple[str, int]]:
+    """``keep_unfinished`` for every stage folder of the study's runs (``pretrain/KEY``, ``RUN/STAGE``):
+    (stage, step) of each kept."""
+    kept = []
+    if not layout.runs.exists():
+        return kept
+    for folder in sorted(layout.runs.glob("*/*")):
+        if folder.is_dir():
+            relative = folder.relative_to(layout.runs)
+            step = keep_unfinished(folder, layout.results / "stages" / relative)
+            if step is not None:
+                kept.append((str(relative), step))
+    return kept
+
+
+def _restore_unfinished(kept: Path, run_dir: Path) -> bool:
+    """Put a kept unfinished stage back into an empty ``run_dir``, so ``train_stage`` resumes it."""
+    partial = kept / PARTIAL
+    if not (partial / "config.yaml").exists() or (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
+        return False
+    (run_dir / "checkpoints").mkdir(parents=True)
+    for checkpoint in (partial / "checkpoints").glob("*.ckpt"):
+        shutil.copy2(checkpoint, run_dir / "checkpoints" / checkpoint.name)
+    config = OmegaConf.load(partial / "config.yaml")
+    then = _runs_root(Path(json.loads((partial / "kept.json").read_text())["run_dir"]), kept)
+    now = _runs_root(run_dir, kept)
+    pretrained = OmegaConf.select(config, "finetune.pretrained")
+    if then is not None and now is not None and isinstance(pretrained, str) and pretrained.startswith(str(then)):
+        config.finetune.pretrained = str(now) + pretrained[len(str(then)):]
+    OmegaConf.save(config, run_dir / "config.yaml")
+    if (partial / "logs" / "csv").exists():
+        shutil.copytree(partial / "logs" / "csv", run_dir / "logs" / "csv")
+    log.info("restored the unfinished stage %s from %s: it resumes", run_dir, partial)
+    return True
+
+
 def restore_stage(kept: Path, run_dir: Path) -> bool:
     """Put a kept stage (``keep_stage``) back into ``run_dir`` when that folder holds no training yet;
-    its summary then points at the restored checkpoints. Returns whether it did."""
-    if not (kept / "train_summary.json").exists() or (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
+    its summary then points at the restored checkpoints; a kept unfinished stage (``keep_unfinished``)
+    is put back to resume. Returns whether it did."""
+    if not (kept / "train_summary.json").exists():
+        return _restore_unfinished(kept, run_dir)
+    if (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
         return False
     summary = json.loads((kept / "train_summary.json").read_text())
     config = OmegaConf.load(kept / "config.yaml")
@@ -1033,6 +1123,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write results/, runs/ and report/ under this folder "
                              "(instead of results/NAME, runs/experiments/NAME, docs/results)")
     parser.add_argument("--list", action="store_true", help="list the study's runs and which are done")
+    parser.add_argument("--keep-unfinished", action="store_true",
+                        help="copy every interrupted stage (a last.ckpt, not finished) into results/NAME/stages/.../unfinished, "
+                             "to commit: a later session on another machine resumes it")
 
 
 def stage_state(layout: Layout, relative: Path) -> str | None:
@@ -1044,7 +1137,8 @@ def stage_state(layout: Layout, relative: Path) -> str | None:
         return "done"
     last = local / "checkpoints" / "last.ckpt"
     if not last.exists():
-        return None
+        partial = layout.results / "stages" / relative / PARTIAL / "kept.json"
+        return f"at step {json.loads(partial.read_text())['step']} (kept unfinished)" if partial.exists() else None
     from rmp.training.checkpoints import read_checkpoint
 
     try:
@@ -1072,6 +1166,12 @@ def run(args: argparse.Namespace) -> int:
 
     study = load_study(args.name, quick=args.quick)
     layout = Layout.for_study(study, args.out)
+    if args.keep_unfinished:
+        kept = keep_unfinished_stages(layout)
+        for stage, step in kept:
+            print(f"kept {stage} at step {step} -> {layout.results / 'stages' / stage / PARTIAL}")
+        print(f"{len(kept)} unfinished stage(s) kept; commit {layout.results / 'stages'} so a later session resumes them")
+        return 0
     if args.list:
         runs = study.select(args.only)
         for item in runs:

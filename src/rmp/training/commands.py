@@ -438,6 +438,8 @@ def fit(config_node, resume: bool = False, allow_change: list[str] = ()) -> dict
     timer = next(callback for callback in trainer.callbacks if isinstance(callback, Timer))
     seconds = float(timer.time_elapsed("train"))
     best = trainer.checkpoint_callback.best_model_path or str(last)
+    if not Path(best).exists() and (folder / "best.ckpt").exists():  # resumed in another folder (a kept unfinished stage)
+        best = str(folder / "best.ckpt")
     if not Path(best).exists():
         raise RuntimeError(f"{run_dir}: training ended before the first validation; no checkpoint was written")
     summary = {"run_dir": str(run_dir), "best": best, "last": str(last), "train_seconds": seconds, "epochs": trainer.current_epoch,
