@@ -135,8 +135,16 @@ def test_interacting_ego_study_scores_both_tasks_on_the_same_subsets(synthetic_r
         assert result["paper"]["rmp_paper"]["num_agents"] > result["metrics"]["argoverse"]["num_agents"]
     tasks = {r["evaluation"]["task"] for r in results.values()}
     assert tasks == {"conditional", "motion"}
+    # the conditional run also given the ego at constant velocity: the same agents, other predictions
+    conditional, motion = results["autobot_joint-conditional-scratch-seed0"], results["autobot_joint-motion-scratch-seed0"]
+    assert "subsets_counterfactual_plan" not in motion
+    counterfactual = conditional["subsets_counterfactual_plan"]
+    for subset in SUBSETS:
+        assert counterfactual[subset]["nuscenes"]["num_agents"] == conditional["subsets"][subset]["nuscenes"]["num_agents"]
+    assert counterfactual["all"]["nuscenes"]["min_ade"] != conditional["subsets"]["all"]["nuscenes"]["min_ade"]
     # the same agents for both tasks in every subset: they are a function of the data only
     for subset in SUBSETS:
         assert len({r["subsets"][subset]["nuscenes"]["num_agents"] for r in results.values()}) == 1
     report = (tmp_path / "report" / "conditional_ego.md").read_text()
     assert "Subset `influenced`" in report and "The RMP paper's convention" in report
+    assert "given the ego at constant velocity instead of its plan, subset `followers`" in report

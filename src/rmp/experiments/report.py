@@ -382,6 +382,15 @@ def _subset_sections(study: Study, results: list[dict[str, Any]], metrics: list[
         lines += _tables(study, build_rows(views, study), views, metrics, k, planned,
                          f"The same checkpoints given the full history, subset `{name}` ({count:,} agents; no cell hidden: "
                          "what the occlusion costs each model)", f", `{name}`, full history", references=False)
+    with_plan = [r for r in with_subsets if r.get("subsets_counterfactual_plan")]
+    for name in names if with_plan else ():
+        views = [{**r, "metrics": r["subsets_counterfactual_plan"][name], "constant_velocity": {}, "constant_velocity_stored": {}}
+                 for r in with_plan]
+        count = views[0]["metrics"].get(metrics[0].partition("/")[0], {}).get("num_agents", 0)
+        lines += _tables(study, build_rows(views, study), views, metrics, k, planned,
+                         f"The conditional checkpoints given the ego at constant velocity instead of its plan, subset `{name}` "
+                         f"({count:,} agents; the same agents and truths: what the plan itself is worth to each model)",
+                         f", `{name}`, constant-velocity plan", references=False)
     with_paper = [r for r in with_subsets if r.get("paper")]
     if with_paper:
         views = [paper_view(r) for r in with_paper]

@@ -721,7 +721,12 @@ def _conditional_subsets(checkpoint: str, data_root: Path, split: str, state: st
 
     figures = evaluate_conditional_subsets(checkpoint, data_root, split)
     references = figures["constant_velocity"]
-    return {"metrics": figures["subsets"]["all"], "subsets": figures["subsets"],
+    # a conditional model also given a plan that says nothing its history does not (the ego at constant
+    # velocity): the part of its gain over the motion model that the plan carries
+    counterfactual = ({"subsets_counterfactual_plan": evaluate_conditional_subsets(checkpoint, data_root, split,
+                                                                                 plan="constant_velocity")["subsets"]}
+                      if figures["task"] == "conditional" else {})
+    return {"metrics": figures["subsets"]["all"], "subsets": figures["subsets"], **counterfactual,
             "evaluation": {"split": split, "task": figures["task"], "scored": "conditional_subsets", "agents": "conditional_subsets",
                            "scenarios": figures["scenarios"], "followers_known": figures["followers_known"], "followers_rule": figures["followers_rule"],
                            "definitions": figures["definitions"], "checkpoint": state},
