@@ -63,8 +63,8 @@ def test_the_fine_tuning_recipe_axes_name_the_run_and_reach_only_the_fine_tuning
     assert recipes[1.0, 0].name == "autobot_ego-motion-rmp-decoder_fresh-w200-seed0"
     assert len({r.pretrain_key for r in recipes.values()}) == 1
     transferred = [r for r in study.runs if r.pretrained and r.init_decoder]
-    assert sorted(r.windows for r in transferred) == [50, 200] and {r.seed for r in transferred} == {0}
-    assert {r.pretrain_key for r in transferred} == {recipes[1.0, 0].pretrain_key}
+    assert sorted((r.windows, r.seed) for r in transferred) == [(50, 0), (50, 1), (50, 2), (200, 0)]
+    assert {r.pretrain_key for r in transferred if r.seed == 0} == {recipes[1.0, 0].pretrain_key}
     assert "encoder at 0.1 x the learning rate, encoder held for 300 steps" in group_label_of(recipes[0.1, 300])
 
     def tune(run, stage="finetune"):
@@ -167,7 +167,8 @@ def test_the_window_sets_are_nested_and_the_same_for_every_init(synthetic_root, 
 
     study = load_study("label_scarce")
     for windows in WINDOWS:
-        runs = [r for r in study.runs if r.windows == windows and r.seed == 1 and r.profile in (None, "pointwise")]
+        runs = [r for r in study.runs if r.windows == windows and r.seed == 1 and r.profile in (None, "pointwise")
+                and not r.init_decoder]  # the transferred decoder at 50 windows: the same windows, another recipe
         assert sorted(r.init for r in runs) == ["rmp", "scratch", "scratch_plateau"]
         limits = {runner.limit_for(r, 20000, 32) for r in runs}
         assert limits == ({None} if windows == 20000 else {windows})  # all 20,000: the config of the whole split
