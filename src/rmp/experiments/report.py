@@ -374,23 +374,20 @@ def _subset_sections(study: Study, results: list[dict[str, Any]], metrics: list[
         rows = build_rows(views, study)
         lines += _tables(study, rows, views, metrics, k, planned, f"Subset `{name}`: {SUBSET_TITLES.get(name, name)} ({count:,} agents)",
                          f", `{name}`")
-    with_full = [r for r in with_subsets if r.get("subsets_full_history")]
-    for name in names if with_full else ():
-        views = [{**r, "metrics": r["subsets_full_history"][name], "constant_velocity": {}, "constant_velocity_stored": {}}
-                 for r in with_full]
-        count = views[0]["metrics"].get(metrics[0].partition("/")[0], {}).get("num_agents", 0)
-        lines += _tables(study, build_rows(views, study), views, metrics, k, planned,
-                         f"The same checkpoints given the full history, subset `{name}` ({count:,} agents; no cell hidden: "
-                         "what the occlusion costs each model)", f", `{name}`, full history", references=False)
-    with_plan = [r for r in with_subsets if r.get("subsets_counterfactual_plan")]
-    for name in names if with_plan else ():
-        views = [{**r, "metrics": r["subsets_counterfactual_plan"][name], "constant_velocity": {}, "constant_velocity_stored": {}}
-                 for r in with_plan]
-        count = views[0]["metrics"].get(metrics[0].partition("/")[0], {}).get("num_agents", 0)
-        lines += _tables(study, build_rows(views, study), views, metrics, k, planned,
-                         f"The conditional checkpoints given the ego at constant velocity instead of its plan, subset `{name}` "
-                         f"({count:,} agents; the same agents and truths: what the plan itself is worth to each model)",
-                         f", `{name}`, constant-velocity plan", references=False)
+    # the same checkpoints scored otherwise on the same agents: given every history cell (occlusion),
+    # given the ego at constant velocity instead of its plan (conditional)
+    variants = (("subsets_full_history", "The same checkpoints given the full history, subset `{name}` ({count:,} agents; no cell "
+                 "hidden: what the occlusion costs each model)", ", `{name}`, full history"),
+                ("subsets_counterfactual_plan", "The conditional checkpoints given the ego at constant velocity instead of its plan, "
+                 "subset `{name}` ({count:,} agents; the same agents and truths: what the plan itself is worth to each model)",
+                 ", `{name}`, constant-velocity plan"))
+    for key, title, suffix in variants:
+        carrying = [r for r in with_subsets if r.get(key)]
+        for name in names if carrying else ():
+            views = [{**r, "metrics": r[key][name], "constant_velocity": {}, "constant_velocity_stored": {}} for r in carrying]
+            count = views[0]["metrics"].get(metrics[0].partition("/")[0], {}).get("num_agents", 0)
+            lines += _tables(study, build_rows(views, study), views, metrics, k, planned, title.format(name=name, count=count),
+                             suffix.format(name=name), references=False)
     with_paper = [r for r in with_subsets if r.get("paper")]
     if with_paper:
         views = [paper_view(r) for r in with_paper]

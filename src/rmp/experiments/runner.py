@@ -408,17 +408,22 @@ def keep_stage(run_dir: Path, kept: Path) -> None:
             shutil.copy2(run_dir / name, staging / name)
         if (run_dir / "logs" / "csv").exists():  # the validation curve a result records
             shutil.copytree(run_dir / "logs" / "csv", staging / "logs" / "csv")
-        if kept.exists():  # only an unfinished copy (keep_unfinished) is there: the finished stage replaces it
-            retired = kept.parent / f".{kept.name}.retired"
-            shutil.rmtree(retired, ignore_errors=True)
-            os.replace(kept, retired)
-            os.replace(staging, kept)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, kept)
+        _swap_in(staging, kept)  # where only an unfinished copy (keep_unfinished) is, the finished stage replaces it
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def _swap_in(staging: Path, target: Path) -> None:
+    """Move the folder ``staging`` to ``target``, replacing a folder there (moved aside first, then deleted)."""
+    if not target.exists():
+        os.replace(staging, target)
+        return
+    retired = target.parent / f".{target.name}.retired"
+    shutil.rmtree(retired, ignore_errors=True)
+    os.replace(target, retired)
+    os.replace(staging, target)
+    shutil.rmtree(retired, ignore_errors=True)
 
 
 PARTIAL = "unfinished"  # the folder of a kept stage that holds an unfinished training (``keep_unfinished``)
@@ -448,15 +453,7 @@ def keep_unfinished(run_dir: Path, kept: Path) -> int | None:
         if (run_dir / "logs" / "csv").exists():
             shutil.copytree(run_dir / "logs" / "csv", staging / "logs" / "csv")
         (staging / "kept.json").write_text(json.dumps({"step": step, "run_dir": str(run_dir)}, indent=2))
-        old = kept / PARTIAL
-        if old.exists():
-            retired = kept / f".{PARTIAL}.old"
-            shutil.rmtree(retired, ignore_errors=True)
-            os.replace(old, retired)
-            os.replace(staging, old)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, old)
+        _swap_in(staging, kept / PARTIAL)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
