@@ -475,48 +475,37 @@ def keep_unfinished_stages(layout: "Layout") -> list[tuple[str, int]]:
     return kept
 
 
-def _restore_unfinished(kept: Path, run_dir: Path) -> bool:
-    """Put a kept unfinished stage back into an empty ``run_dir``, so ``train_stage`` resumes it."""
-    partial = kept / PARTIAL
-    if not (partial / "config.yaml").exists() or (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
-        return False
-    (run_dir / "checkpoints").mkdir(parents=True)
-    for checkpoint in (partial / "checkpoints").glob("*.ckpt"):
-        shutil.copy2(checkpoint, run_dir / "checkpoints" / checkpoint.name)
-    config = OmegaConf.load(partial / "config.yaml")
-    then = _runs_root(Path(json.loads((partial / "kept.json").read_text())["run_dir"]), kept)
-    now = _runs_root(run_dir, kept)
+def _put_back(source: Path, kept: Path, trained_in: Path, run_dir: Path) -> None:
+    """Copy a kept stage's checkpoints, config and CSV logs from ``source`` (``kept`` or its unfinished
+    copy) into the empty ``run_dir``. A fine-tuning names its pretraining by path: the folder the stage
+    was trained in (``trained_in``), moved to this one."""
+    config = OmegaConf.load(source / "config.yaml")
+    then, now = _runs_root(trained_in, kept), _runs_root(run_dir, kept)
     pretrained = OmegaConf.select(config, "finetune.pretrained")
     if then is not None and now is not None and isinstance(pretrained, str) and pretrained.startswith(str(then)):
         config.finetune.pretrained = str(now) + pretrained[len(str(then)):]
+    (run_dir / "checkpoints").mkdir(parents=True)
+    for checkpoint in (source / "checkpoints").glob("*.ckpt"):
+        shutil.copy2(checkpoint, run_dir / "checkpoints" / checkpoint.name)
     OmegaConf.save(config, run_dir / "config.yaml")
-    if (partial / "logs" / "csv").exists():
-        shutil.copytree(partial / "logs" / "csv", run_dir / "logs" / "csv")
-    log.info("restored the unfinished stage %s from %s: it resumes", run_dir, partial)
-    return True
+    if (source / "logs" / "csv").exists():
+        shutil.copytree(source / "logs" / "csv", run_dir / "logs" / "csv")
 
 
 def restore_stage(kept: Path, run_dir: Path) -> bool:
     """Put a kept stage (``keep_stage``) back into ``run_dir`` when that folder holds no training yet;
     its summary then points at the restored checkpoints; a kept unfinished stage (``keep_unfinished``)
-    is put back to resume. Returns whether it did."""
-    if not (kept / "train_summary.json").exists():
-        return _restore_unfinished(kept, run_dir)
-    if (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
+    is put back without a summary, so ``train_stage`` resumes it. Returns whether it did."""
+    partial = kept / PARTIAL
+    finished = (kept / "train_summary.json").exists()
+    if not (finished or (partial / "config.yaml").exists()) or (run_dir / "config.yaml").exists() or (run_dir / "checkpoints").exists():
         return False
+    if not finished:
+        _put_back(partial, kept, Path(json.loads((partial / "kept.json").read_text())["run_dir"]), run_dir)
+        log.info("restored the unfinished stage %s from %s: it resumes", run_dir, partial)
+        return True
     summary = json.loads((kept / "train_summary.json").read_text())
-    config = OmegaConf.load(kept / "config.yaml")
-    # a fine-tuning names its pretraining by path: the folder the stage was trained in, moved to this one
-    then, now = _runs_root(Path(summary["run_dir"]), kept), _runs_root(run_dir, kept)
-    pretrained = OmegaConf.select(config, "finetune.pretrained")
-    if then is not None and now is not None and isinstance(pretrained, str) and pretrained.startswith(str(then)):
-        config.finetune.pretrained = str(now) + pretrained[len(str(then)):]
-    (run_dir / "checkpoints").mkdir(parents=True)
-    for checkpoint in (kept / "checkpoints").glob("*.ckpt"):
-        shutil.copy2(checkpoint, run_dir / "checkpoints" / checkpoint.name)
-    OmegaConf.save(config, run_dir / "config.yaml")
-    if (kept / "logs" / "csv").exists():
-        shutil.copytree(kept / "logs" / "csv", run_dir / "logs" / "csv")
+    _put_back(kept, kept, Path(summary["run_dir"]), run_dir)
     summary.update(run_dir=str(run_dir), last=str(run_dir / "checkpoints" / "last.ckpt"), restored_from=str(kept))
     if (run_dir / "checkpoints" / "best.ckpt").exists():
         summary["best"] = str(run_dir / "checkpoints" / "best.ckpt")
@@ -1031,8 +1020,7 @@ def prepare_data(study: Study, runs: list[Run], data: Path | None, layout: Layou
         pretraining = {run.name: fill_root(pretrain_data, run) if pretrain_data is not None else study.pretrain_root(run)
                        for run in runs if run.pretrained}
         # a root is needed only by a pretraining still to train: a kept one (a fresh clone) is reused without it
-        needed = {root for name, root in pretraining.items()
-                  if not _kept_pretraining(layout, next(run for run in runs if run.name == name))}
+        needed = {pretraining[run.name] for run in runs if run.pretrained and not _kept_pretraining(layout, run)}
         for root in dict.fromkeys(pretraining.values()):
             if root in needed or (root / "train" / "manifest.json").exists():
                 _check_root(root, ("train", "val"), f"the pretraining data of study {study.name}", "--pretrain-data")
