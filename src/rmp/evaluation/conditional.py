@@ -31,6 +31,7 @@ from typing import Any
 
 import torch
 
+from rmp.data.sumo.egos import FOLLOW_DISTANCE  # SUMO's in-lane rule: metres from a follower's front to the ego's rear
 from rmp.evaluation.occlusion import shown_cell_velocity
 from rmp.evaluation.subsets import SubsetScores
 from rmp.metrics import paper_displacement
@@ -38,7 +39,6 @@ from rmp.models.registry import is_joint
 
 SUBSETS = ("all", "followers", "near_path", "influenced")
 NEAR_PATH = 10.0  # metres between the two true future paths (any step of one to any step of the other)
-FOLLOW_DISTANCE = 30.0  # metres from a follower's front to the ego's rear (SUMO's rule: rmp.data.sumo.egos)
 LANE_HALF_WIDTH = 1.75  # metres: half a 3.5 m lane, the most a follower's centre sits off the ego's line
 SAME_HEADING = math.radians(30.0)
 
@@ -169,7 +169,7 @@ def evaluate_conditional_subsets(checkpoint: str | Path, data_root: str | Path, 
     return {"subsets": subsets, "constant_velocity": references, "task": config["mask"]["task"], "scenarios": len(dataset),
             "paper": {name: _paper_mean(parts) for name, parts in paper.items()}, "followers_known": followers_known,
             "followers_rule": "simulator" if followers_known else "geometric", "plan": plan,
-            "definitions": {"near_path": NEAR_PATH, "follow_distance": 30.0}}
+            "definitions": {"near_path": NEAR_PATH, "follow_distance": FOLLOW_DISTANCE}}
 
 
 def _paper_terms(prediction: torch.Tensor, out: dict[str, torch.Tensor]) -> tuple[float, float, int]:
