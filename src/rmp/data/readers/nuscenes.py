@@ -121,6 +121,14 @@ def _load_json(path: Path) -> Any:
         raise ReaderError(f"{path}: not valid JSON: {error}") from error
 
 
+def _load_table(folder: Path, name: str) -> list[Any]:
+    """The records of the table ``<folder>/<name>.json`` (a list, else a ``ReaderError``)."""
+    rows = _load_json(folder / f"{name}.json")
+    if not isinstance(rows, list):
+        raise ReaderError(f"{folder / (name + '.json')}: expected a list of records")
+    return rows
+
+
 def iter_records(path: Path, chunk: int = STREAM_CHUNK) -> Iterator[tuple[int, Any]]:
     """(index, record) of a JSON table (a top-level array) read ``chunk`` characters at a time, so a
     table of GBs is never held whole; malformed JSON is a ``ReaderError`` naming the file and record."""
@@ -186,18 +194,12 @@ def has_ego_tables(folder: Path) -> bool:
 def load_ego_poses(folder: Path) -> dict[str, tuple[float, float, float] | str]:
     """Sample token -> the ego's (x, y, yaw) at that sample (its keyframe ``LIDAR_TOP`` sweep's
     ``ego_pose``), or why that pose cannot be used (naming the file and record)."""
-    def table(name: str) -> list[Any]:
-        rows = _load_json(folder / f"{name}.json")
-        if not isinstance(rows, list):
-            raise ReaderError(f"{folder / (name + '.json')}: expected a list of records")
-        return rows
-
     def lacks(name: str, k: int, record: Any, error: Exception) -> ReaderError:
         token = record.get("token") if isinstance(record, dict) else None
         return ReaderError(f"{folder / (name + '.json')}: record {k} (token {token}): lacks field {error}")
 
     lidar, calibrated = set(), set()
-    for name, rows in (("sensor", table("sensor")), ("calibrated_sensor", table("calibrated_sensor"))):
+    for name, rows in (("sensor", _load_table(folder, "sensor")), ("calibrated_sensor", _load_table(folder, "calibrated_sensor"))):
         for k, record in enumerate(rows):
             try:
                 if name == "sensor" and record["channel"] == EGO_CHANNEL:
@@ -261,15 +263,12 @@ class Tables:
     ego_poses: dict[str, tuple[float, float, float] | str] | None = None
 
 
-def load_tables(root: str | os.PathLike, version: str, ego: bool = True) -> Tables:
+def load_tables(root: str | os.PathLike, version: str) -> Tables:
     """Read and index the JSON tables of ``<root>/<version>`` (checked: fields, NaNs; a bad annotation
-    record is kept aside in ``Tables.bad_annotations``, see ``_annotation_numbers``). ``ego``: also the
-    ego poses (``load_ego_poses``) where the folder holds their tables."""
+    record is kept aside in ``Tables.bad_annotations``, see ``_annotation_numbers``), and the ego poses
+    (``load_ego_poses``) where the folder holds their tables."""
     folder = Path(root) / version
-    raw = {name: _load_json(folder / f"{name}.json") for name in TABLES}
-    for name, rows in raw.items():
-        if not isinstance(rows, list):
-            raise ReaderError(f"{folder / (name + '.json')}: expected a list of records")
+    raw = {name: _load_table(folder, name) for name in TABLES}
     try:
         logs = {r["token"]: r["location"] for r in raw["log"]}
         scenes = raw["scene"]
@@ -298,7 +297,7 @@ def load_tables(root: str | os.PathLike, version: str, ego: bool = True) -> Tabl
     sample_annotations: dict[str, list[int]] = {}
     for k, sample in enumerate(ann_sample):
         sample_annotations.setdefault(sample, []).append(k)
-    ego_poses = load_ego_poses(folder) if ego and has_ego_tables(folder) else None
+    ego_poses = load_ego_poses(folder) if has_ego_tables(folder) else None
     return Tables(folder, sample_time, sample_prev, sample_next, sample_scene, scene_location, scene_names,
                   sample_annotations, ann_instance, translation, size, rotation, instance_category, bad, ego_poses)
 
