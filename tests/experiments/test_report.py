@@ -21,9 +21,9 @@ report:
 """
 
 
-def fake_result(init: str, seed: int, argoverse: float, nuscenes: float) -> dict:
+def fake_result(init: str, seed: int, argoverse: float, nuscenes: float, fraction: float = 1.0) -> dict:
     fields = {"model": "autobot_ego", "init": init, "task": "motion", "seed": seed, "profile": "pointwise", "ratio": 0.75,
-              "target_policy": "all", "init_decoder": True, "freeze_encoder": False, "fraction": 1.0}
+              "target_policy": "all", "init_decoder": True, "freeze_encoder": False, "fraction": fraction}
     run = make_run(fields)
     stages = {"pretrain": (100, 60.0), "finetune": (50, 30.0)} if init == "rmp" else {"scratch": (150, 80.0)}
     return {
@@ -123,3 +123,75 @@ def test_report_refuses_quick_results_and_an_empty_folder(tmp_path):
     (folder / "a.json").write_text(json.dumps(result))
     with pytest.raises(ValueError, match="quick"):
         write_report(study, folder, tmp_path / "report")
+
+
+GOALS = """
+  goals:
+    - {label: "RMP cuts it by 30 %", row: {init: rmp}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -30}
+    - {label: "RMP cuts it by half", row: {init: rmp}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -50}
+    - {label: "scratch on 5 % of the data is at least 50 % worse", row: {init: scratch, fraction: 0.05},
+       reference: {fraction: 1.0}, metric: nuscenes/min_ade, at_least: 50}
+    - {label: "on a subset", row: {init: rmp}, reference: {init: scratch}, subset: followers, metric: nuscenes/min_ade,
+       at_most: -10}
+"""
+
+
+def goal_rows(study, results):
+    from rmp.experiments.report import goal_lines
+
+    planned = {}
+    for run in study.runs:
+        planned[run.group] = planned.get(run.group, 0) + 1
+    return [goal_lines(goal, results, study, planned) for goal in study.report.goals]
+
+
+def test_goals_are_read_off_the_results_open_until_every_seed_is_in(tmp_path):
+    spec = tmp_path / "toy.yaml"
+    spec.write_text(SPEC + GOALS)
+    study = load_study(spec)
+    nuscenes = {"rmp": [0.9, 1.0, 1.1], "scratch": [1.5, 1.6, 1.7]}
+    results = []
+    for init, values in nuscenes.items():
+        for seed, value in enumerate(values):
+            result = fake_result(init, seed, 1.0, value)
+            # the followers: a further 1 % in RMP's favour over the headline
+            result["subsets"] = {"followers": {"nuscenes": {"min_ade": value * (0.99 if init == "rmp" else 1.0) * 2}}}
+            results.append(result)
+    results += [fake_result("scratch", seed, 1.0, value, fraction=0.05) for seed, value in enumerate([2.5, 2.6, 2.7])]
+    partial = [r for r in results if not (r["fields"]["init"] == "rmp" and r["seed"] == 2)]
+    cut30, half, worse, subset = (lines[0] for lines in goal_rows(study, partial))
+    # (0.95 - 1.6) / 1.6 = -40.6 %, ranges apart, but one RMP seed is missing
+    assert cut30["change"] == pytest.approx(-40.625) and cut30["verdict"] == "open (2 of 3 seeds; so far met)"
+    assert cut30["seeds"] == {0: pytest.approx(-40.0), 1: pytest.approx(-37.5)}
+    cut30, half, worse, subset = (lines[0] for lines in goal_rows(study, results))
+    assert cut30["change"] == pytest.approx(-37.5) and cut30["verdict"] == "**met**"
+    assert half["verdict"] == "**not met**"  # -37.5 % is not a cut by half
+    assert worse["change"] == pytest.approx(62.5) and worse["verdict"] == "**met**"  # 2.6 against 1.6
+    assert subset["change"] == pytest.approx(-38.1, abs=0.1) and subset["spread"] == "better"
+    assert subset["verdict"] == "**met**"  # the followers are read, not the headline: RMP is 0.99 x 0.625 of scratch there
+    # the report carries the section; the ranges overlapping fails a goal whatever the mean says
+    overlap = [fake_result(i, s, 1.0, v) for i, vs in {"rmp": [0.5, 1.0, 1.5], "scratch": [1.5, 1.6, 1.7]}.items()
+               for s, v in enumerate(vs)]
+    cut30 = goal_rows(study, overlap)[0][0]
+    assert cut30["change"] == pytest.approx(-37.5) and cut30["spread"] == "within noise" and cut30["verdict"] == "**not met**"
+    from rmp.experiments.report import render_markdown
+
+    text = render_markdown(study, results, None)
+    section = text.split("## Goals")[1].split("## Results")[0]
+    assert "| RMP cuts it by 30 % (-30 % or less, ranges apart) |" in section and "| -37.5 % (better) | -40.0 / -37.5 / -35.3 | **met** |" in section
+    assert "scratch on 5 % of the data is at least 50 % worse (+50 % or more, ranges apart)" in section
+
+
+@pytest.mark.parametrize("goal, message", [
+    ("{label: x, row: {init: rmp}, reference: {init: scratch}, metric: nuscenes/min_ade}", "needs one bound"),
+    ("{label: x, row: {init: rmp}, reference: {init: scratch}, metric: min_ade, at_most: -5}", "CONVENTION/NAME"),
+    ("{label: x, row: {}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -5}", "row must be a non-empty"),
+    ("{label: x, row: {init: rmp}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -5, by: 3}", "unknown keys"),
+    ("{label: x, row: {init: scratch}, reference: {init: rmp}, metric: nuscenes/min_ade, at_least: 5}", "the other way round"),
+])
+def test_a_malformed_goal_is_refused_naming_the_file(tmp_path, goal, message):
+    spec = tmp_path / "toy.yaml"
+    spec.write_text(SPEC + f"  goals:\n    - {goal}\n")
+    with pytest.raises(ValueError, match=message) as error:
+        load_study(spec)
+    assert "toy.yaml: report.goals[0]" in str(error.value)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from rmp.experiments.spec import INIT_LABELS, MODEL_LABELS, Study, group_label, group_name, reference_fields
+from rmp.experiments.spec import INIT_LABELS, MODEL_LABELS, Goal, Study, group_label, group_name, reference_fields
 
 METRIC_LABELS = {
     "min_ade": "minADE_{k}", "min_fde": "minFDE_{k}", "mr": "MR_{k}", "brier_min_fde": "brier-minFDE_{k}",
@@ -227,6 +227,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
         "Argoverse convention. All in metres except MR; lower is better. ± is the sample standard deviation over seeds (n − 1).",
         "",
     ]
+    lines += _goal_section(study, results, k, planned)
     lines += _tables(study, rows, results, metrics, k, planned)
     lines += _focal_section(rows, results, metrics, k)
     lines += _subset_sections(study, results, metrics, k, planned)
@@ -240,6 +241,68 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
     if study.notes:
         lines += ["## Notes", "", study.notes, ""]
     return "\n".join(lines)
+
+
+def goal_lines(goal: Goal, results: list[dict[str, Any]], study: Study | None, planned: dict[str, int]) -> list[dict[str, Any]]:
+    """Each row a goal names against its reference: the change of the mean, the change of each seed
+    present in both, and the verdict (``met`` / ``not met``, ``open`` while seeds are missing)."""
+    if goal.subset is not None:
+        results = [subset_view(r, goal.subset) for r in results if goal.subset in (r.get("subsets") or {})]
+    rows = build_rows(results, study)
+    by_name = {row.name: row for row in rows}
+    wanted = dict(goal.row)
+    lines = []
+    for row in rows:
+        if any(row.fields.get(key) != value for key, value in wanted.items()):
+            continue
+        target = _group_key(reference_fields(row.fields, dict(goal.reference)))
+        reference = by_name.get(target)
+        line: dict[str, Any] = {"row": row, "reference": reference, "change": math.nan, "seeds": {}, "verdict": "open: no reference result"}
+        if reference is None or target == row.name:
+            lines.append(line)
+            continue
+        change, spread = relative_change(row, reference, goal.metric)
+        theirs = {r["seed"]: metric_value(r, goal.metric) for r in reference.results}
+        for result in row.results:
+            mine, ref = metric_value(result, goal.metric), theirs.get(result["seed"])
+            if mine is not None and ref:
+                line["seeds"][result["seed"]] = 100.0 * (mine - ref) / abs(ref)
+        reached = goal.reached(change, spread)
+        seeds = min(row.stats(goal.metric)[2], reference.stats(goal.metric)[2])
+        needed = max(planned.get(row.name, len(row.results)), planned.get(reference.name, len(reference.results)))
+        if math.isnan(change):
+            verdict = "open: no value"
+        elif seeds >= needed:
+            verdict = "**met**" if reached else "**not met**"
+        else:
+            verdict = f"open ({seeds} of {needed} seeds; so far {'met' if reached else 'not met'})"
+        line.update(change=change, spread=spread, verdict=verdict)
+        lines.append(line)
+    return lines
+
+
+def _goal_section(study: Study, results: list[dict[str, Any]], k: int, planned: dict[str, int]) -> list[str]:
+    """The claims the study was run to test, each read off the results (``report.goals``)."""
+    if not study.report.goals:
+        return []
+    lines = ["## Goals", "",
+             "What the study was run to show, read off the results below: the change of the row's mean against its "
+             "reference's, in % (negative: lower error); where a goal asks for the ranges apart, the mean ± std ranges of "
+             "the two must not overlap; per seed: the same seed's run against the reference's.", "",
+             "| goal | run | reference | metric | change | per seed | verdict |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for goal in study.report.goals:
+        want = goal.describe()
+        metric = metric_label(goal.metric, k) + (f", `{goal.subset}`" if goal.subset else "")
+        found = goal_lines(goal, results, study, planned)
+        if not found:
+            lines.append(f"| {goal.label} ({want}) | – | – | {metric} | – | – | open: no result yet |")
+        for line in found:
+            reference = line["reference"].label if line["reference"] is not None else "–"
+            change = "–" if math.isnan(line["change"]) else f"{line['change']:+.1f} % ({line['spread']})"
+            seeds = " / ".join(f"{v:+.1f}" for _, v in sorted(line["seeds"].items())) or "–"
+            lines.append(f"| {goal.label} ({want}) | {line['row'].label} | {reference} | {metric} | {change} | {seeds} | "
+                         f"{line['verdict']} |")
+    return lines + [""]
 
 
 def _matching_text(inits: set[str]) -> str:

@@ -321,6 +321,34 @@ class Evaluation:
 
 
 @dataclass(frozen=True)
+class Goal:
+    """A claim the study was run to test, read off the results: the rows matching ``row`` against their
+    ``reference`` (the fields that differ), on ``metric`` (of ``subset``, or the headline agents), must
+    change by at most ``change`` % (negative: a cut; with ``at_least``: by at least, e.g. +15 for a
+    baseline that must be that much worse), with the mean +- std ranges apart (``apart``) where the bound
+    is beyond zero."""
+    label: str
+    row: tuple[tuple[str, Any], ...]
+    reference: tuple[tuple[str, Any], ...]
+    metric: str
+    change: float
+    at_least: bool = False
+    subset: str | None = None
+    apart: bool = True
+
+    def reached(self, change: float, spread: str) -> bool:
+        """Whether a change of the mean (in %) with that spread verdict meets the goal."""
+        if self.at_least:
+            return change >= self.change and (not self.apart or self.change <= 0 or spread == "worse")
+        return change <= self.change and (not self.apart or self.change >= 0 or spread == "better")
+
+    def describe(self) -> str:
+        bound = f"{self.change:+.0f} % or {'more' if self.at_least else 'less'}"
+        beyond = self.change > 0 if self.at_least else self.change < 0
+        return bound + (", ranges apart" if self.apart and beyond else "")
+
+
+@dataclass(frozen=True)
 class ReportSpec:
     metrics: tuple[str, ...] = ("argoverse/min_ade", "nuscenes/min_ade", "argoverse/min_fde", "argoverse/mr",
                                 "argoverse/brier_min_fde")
@@ -329,6 +357,7 @@ class ReportSpec:
     figure: str = "bars"  # bars | lines (over ``figure_x``) | curves (validation minADE over wall-clock)
     figure_metric: str = "argoverse/min_ade"
     figure_x: str = "fraction"
+    goals: tuple[Goal, ...] = ()
 
 
 @dataclass
@@ -560,9 +589,11 @@ def _plateau_budget(raw: dict[str, Any], path: Path) -> Budget:
 
 def _report(raw: dict[str, Any], path: Path) -> ReportSpec:
     values = dict(raw)
-    unknown = set(values) - {"metrics", "references", "figure", "figure_metric", "figure_x"}
+    unknown = set(values) - {"metrics", "references", "figure", "figure_metric", "figure_x", "goals"}
     if unknown:
         raise ValueError(f"{path}: unknown keys in 'report' {sorted(unknown)}")
+    if "goals" in values:
+        values["goals"] = tuple(_goal(goal, path, i) for i, goal in enumerate(values["goals"]))
     if "metrics" in values:
         values["metrics"] = tuple(values["metrics"])
     if "references" in values:
@@ -571,6 +602,31 @@ def _report(raw: dict[str, Any], path: Path) -> ReportSpec:
     if spec.figure not in ("bars", "lines", "curves"):
         raise ValueError(f"{path}: report.figure must be bars, lines or curves, got {spec.figure!r}")
     return spec
+
+
+def _goal(raw: Any, path: Path, index: int) -> Goal:
+    where = f"{path}: report.goals[{index}]"
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where} must be a mapping, got {raw!r}")
+    unknown = set(raw) - {"label", "row", "reference", "metric", "at_most", "at_least", "subset", "apart"}
+    missing = {"label", "row", "reference", "metric"} - set(raw)
+    if unknown or missing:
+        raise ValueError(f"{where}: " + "; ".join(filter(None, [f"unknown keys {sorted(unknown)}" if unknown else "",
+                                                                 f"missing keys {sorted(missing)}" if missing else ""])))
+    if ("at_most" in raw) == ("at_least" in raw):
+        raise ValueError(f"{where} needs one bound, at_most (a change of at most that %, e.g. -10 for a 10 % cut) or "
+                         "at_least (e.g. 15 for a reference that must be 15 % better)")
+    for key in ("row", "reference"):
+        if not isinstance(raw[key], dict) or not raw[key]:
+            raise ValueError(f"{where}.{key} must be a non-empty mapping of run fields, got {raw[key]!r}")
+    if raw["reference"].get("init") == "rmp" and raw["row"].get("init") != "rmp":
+        raise ValueError(f"{where}: a pretrained reference needs a pretrained row (its recipe comes from the row); state the "
+                         "goal the other way round (row: the RMP run, reference: the scratch one)")
+    if "/" not in str(raw["metric"]):
+        raise ValueError(f"{where}.metric must read CONVENTION/NAME (e.g. nuscenes/min_ade), got {raw['metric']!r}")
+    return Goal(label=str(raw["label"]), row=tuple(raw["row"].items()), reference=tuple(raw["reference"].items()),
+                metric=str(raw["metric"]), change=float(raw.get("at_most", raw.get("at_least"))), at_least="at_least" in raw,
+                subset=None if raw.get("subset") is None else str(raw["subset"]), apart=bool(raw.get("apart", True)))
 
 
 def expand(grids: list[dict[str, Any]], defaults: dict[str, Any], seeds: tuple[int, ...], path: Path | str = "study") -> list[Run]:

@@ -45,6 +45,15 @@ report:
   references:
     - {label: "vs the same recipe without the ego's plan", set: {task: motion}}
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
+  goals:                         # what the study was run to show, read off the results in the report
+    - {label: "the ego's plan cuts scratch's error on the agents it influences",
+       row: {task: conditional, init: scratch}, reference: {task: motion}, subset: influenced, metric: nuscenes/min_ade,
+       at_most: -10}
+    - {label: "RMP + fine-tune beats scratch on the conditional task",
+       row: {task: conditional, init: rmp}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -5}
+    - {label: "RMP + fine-tune beats scratch on the conditional task, influenced agents",
+       row: {task: conditional, init: rmp}, reference: {init: scratch}, subset: influenced, metric: nuscenes/min_ade,
+       at_most: -5}
 notes: >
   Can the data carry it? A learning-free check before any training (`python benchmarks/conditional_rule.py
   ROOT`, 1,000 test windows of a small benchmark simulated for the check, 2026-12-24): constant velocity

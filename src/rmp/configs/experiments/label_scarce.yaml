@@ -102,6 +102,15 @@ report:
   references:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
     - {label: "vs scratch (own plateau)", set: {init: scratch_plateau}}
+  goals:                         # what the study was run to show, read off the results in the report
+    - {label: "scratch is label-limited: at 200 windows, at its own plateau, worse than at 20,000",
+       row: {init: scratch_plateau, windows: 200}, reference: {windows: 20000}, metric: nuscenes/min_ade, at_least: 15}
+    - {label: "RMP beats scratch at its own plateau where labels are fewest",
+       row: {init: rmp, windows: 50}, reference: {init: scratch_plateau}, metric: nuscenes/min_ade, at_most: -5}
+    - {label: "RMP beats scratch at its own plateau at the issue's smallest set",
+       row: {init: rmp, windows: 200}, reference: {init: scratch_plateau}, metric: nuscenes/min_ade, at_most: -5}
+    - {label: "RMP beats scratch of equal total compute at the issue's smallest set",
+       row: {init: rmp, windows: 200}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -5}
 estimate: >
   Data first: `rmp data sumo data/sumo` (if not there) and `rmp data sumo data/sumo-pool --train-windows
   100000 --val-windows 3000 --test-windows 100 --seed 7` (103,100 windows, 5.7 GB: 29 min on one

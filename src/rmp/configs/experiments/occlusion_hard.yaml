@@ -51,6 +51,16 @@ report:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
     - {label: "vs the anchored head of the same recipe", set: {anchor: true}}
     - {label: "vs the same recipe never shown an occlusion mask", set: {task: motion}}
+  goals:                         # what the study was run to show, read off the results in the report
+    - {label: "the paper's claim: RMP rescues the published head trained on full histories, 5+ hidden steps",
+       row: {task: motion, anchor: false, init: rmp}, reference: {init: scratch}, subset: hidden_5,
+       metric: nuscenes/min_ade, at_most: -30}
+    - {label: "how much RMP adds to the anchored head trained on full histories, 5+ hidden steps",
+       row: {task: motion, anchor: true, init: rmp}, reference: {init: scratch}, subset: hidden_5,
+       metric: nuscenes/min_ade, at_most: 0, apart: false}
+    - {label: "how much RMP adds to the anchored head trained under occlusion, 5+ hidden steps",
+       row: {task: occlusion, anchor: true, init: rmp}, reference: {init: scratch}, subset: hidden_5,
+       metric: nuscenes/min_ade, at_most: 0, apart: false}
 estimate: >
   8 runs and 2 pretrainings a seed (24 runs, 6 pretrainings): AutoBot-Joint on the CPU preset takes
   about 0.8 s a task step and 1.3 s a pretraining step with the cores idle (11 min a scratch run,

@@ -47,6 +47,11 @@ report:
   references:
     - {label: "vs scratch (equal total budget)", set: {init: scratch}}
     - {label: "vs scratch (own plateau)", set: {init: scratch_plateau}}
+  goals:                         # what the study was run to show, read off the results in the report
+    - {label: "RMP from the other networks beats scratch at its own plateau on a new network's fewest windows",
+       row: {init: rmp, windows: 500}, reference: {init: scratch_plateau}, metric: nuscenes/min_ade, at_most: -5}
+    - {label: "RMP from the other networks beats scratch of equal total compute on a new network's fewest windows",
+       row: {init: rmp, windows: 500}, reference: {init: scratch}, metric: nuscenes/min_ade, at_most: -5}
 estimate: >
   Data first (about 60,000 windows: about 8 min on one worker at 130 windows/s, about 3.6 GB):
   `rmp data sumo data/sumo-transfer/grid --networks grid --train-windows 3000 --val-windows 1000
