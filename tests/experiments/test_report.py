@@ -195,3 +195,20 @@ def test_a_malformed_goal_is_refused_naming_the_file(tmp_path, goal, message):
     with pytest.raises(ValueError, match=message) as error:
         load_study(spec)
     assert "toy.yaml: report.goals[0]" in str(error.value)
+
+
+def test_list_prints_each_goal_verdict(tmp_path, capsys):
+    spec = tmp_path / "toy.yaml"
+    spec.write_text(SPEC + GOALS)
+    folder = tmp_path / "results" / "toy"
+    folder.mkdir(parents=True)
+    for init, values in {"rmp": [0.9, 1.0, 1.1], "scratch": [1.5, 1.6, 1.7]}.items():
+        for seed, value in enumerate(values):
+            result = fake_result(init, seed, 1.0, value)
+            (folder / f"{result['run']}.json").write_text(json.dumps(result))
+    assert main(["experiment", str(spec), "--list", "--out", str(tmp_path)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("goal")]
+    assert lines[0] == ("goal  RMP cuts it by 30 % (-30 % or less, ranges apart) -- autobot_ego-motion-rmp: -37.5 % "
+                        "(per seed -40.0 / -37.5 / -35.3) -> met")
+    assert lines[1].endswith("-> not met")
+    assert lines[2].endswith("open, no result yet") and lines[3].endswith("open, no result yet")  # no 5 % run, no subsets

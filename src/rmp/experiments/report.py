@@ -202,9 +202,7 @@ def render_markdown(study: Study, results: list[dict[str, Any]], figure_name: st
     first = results[0]
     stage = "finetune" if "finetune" in first["config"] else next(iter(first["config"]))
     k = int(first["config"][stage]["model"]["num_modes"])
-    planned: dict[str, int] = {}
-    for run in study.runs:
-        planned[run.group] = planned.get(run.group, 0) + 1
+    planned = planned_seeds(study)
     evaluation = first["evaluation"]
     lines = [f"# {study.title}", ""]
     if study.quick or any(r.get("quick") for r in results):
@@ -278,6 +276,30 @@ def goal_lines(goal: Goal, results: list[dict[str, Any]], study: Study | None, p
             verdict = f"open ({seeds} of {needed} seeds; so far {'met' if reached else 'not met'})"
         line.update(change=change, spread=spread, verdict=verdict)
         lines.append(line)
+    return lines
+
+
+def planned_seeds(study: Study) -> dict[str, int]:
+    """How many runs (seeds) the study plans for each group."""
+    planned: dict[str, int] = {}
+    for run in study.runs:
+        planned[run.group] = planned.get(run.group, 0) + 1
+    return planned
+
+
+def goal_summary(study: Study, results: list[dict[str, Any]]) -> list[str]:
+    """One plain line per goal and row it reads (``rmp experiment NAME --list``)."""
+    results = [r for r in results if not r.get("quick")] or results
+    lines = []
+    for goal in study.report.goals:
+        found = goal_lines(goal, results, study, planned_seeds(study)) if results else []
+        if not found:
+            lines.append(f"goal  {goal.label} ({goal.describe()}): open, no result yet")
+        for line in found:
+            change = "" if math.isnan(line["change"]) else f": {line['change']:+.1f} %"
+            seeds = " / ".join(f"{v:+.1f}" for _, v in sorted(line["seeds"].items()))
+            lines.append(f"goal  {goal.label} ({goal.describe()}) -- {line['row'].name}{change}"
+                         + (f" (per seed {seeds})" if seeds else "") + f" -> {line['verdict'].strip('*')}")
     return lines
 
 

@@ -1152,7 +1152,7 @@ def list_stages(layout: Layout, run: Run, done: bool) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rmp.experiments.report import write_report
+    from rmp.experiments.report import goal_summary, load_results, write_report
 
     study = load_study(args.name, quick=args.quick)
     layout = Layout.for_study(study, args.out)
@@ -1169,6 +1169,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"{'done' if done else 'todo'}  {item.name}  ({list_stages(layout, item, done)})")
         print(f"{sum((layout.results / f'{r.name}.json').exists() for r in runs)}/{len(runs)} done in {layout.results}; "
               f"{study.budget.describe({run.init for run in study.runs})}")
+        for line in goal_summary(study, load_results(layout.results, study.name) if layout.results.is_dir() else []):
+            print(line)
         return 0
     if not args.report:
         outcome = run_study(study, args.data, layout, args.only, args.pretrain_data)
