@@ -287,17 +287,22 @@ def planned_seeds(study: Study) -> dict[str, int]:
     return planned
 
 
+def _per_seed(line: dict[str, Any]) -> str:
+    """A goal line's changes by seed, in seed order ("-4.8 / -9.2 / -7.6"; empty without any)."""
+    return " / ".join(f"{v:+.1f}" for _, v in sorted(line["seeds"].items()))
+
+
 def goal_summary(study: Study, results: list[dict[str, Any]]) -> list[str]:
     """One plain line per goal and row it reads (``rmp experiment NAME --list``)."""
-    results = [r for r in results if not r.get("quick")] or results
+    planned = planned_seeds(study)
     lines = []
     for goal in study.report.goals:
-        found = goal_lines(goal, results, study, planned_seeds(study)) if results else []
+        found = goal_lines(goal, results, study, planned)
         if not found:
             lines.append(f"goal  {goal.label} ({goal.describe()}): open, no result yet")
         for line in found:
             change = "" if math.isnan(line["change"]) else f": {line['change']:+.1f} %"
-            seeds = " / ".join(f"{v:+.1f}" for _, v in sorted(line["seeds"].items()))
+            seeds = _per_seed(line)
             lines.append(f"goal  {goal.label} ({goal.describe()}) -- {line['row'].name}{change}"
                          + (f" (per seed {seeds})" if seeds else "") + f" -> {line['verdict'].strip('*')}")
     return lines
@@ -321,7 +326,7 @@ def _goal_section(study: Study, results: list[dict[str, Any]], k: int, planned: 
         for line in found:
             reference = line["reference"].label if line["reference"] is not None else "–"
             change = "–" if math.isnan(line["change"]) else f"{line['change']:+.1f} % ({line['spread']})"
-            seeds = " / ".join(f"{v:+.1f}" for _, v in sorted(line["seeds"].items())) or "–"
+            seeds = _per_seed(line) or "–"
             lines.append(f"| {goal.label} ({want}) | {line['row'].label} | {reference} | {metric} | {change} | {seeds} | "
                          f"{line['verdict']} |")
     return lines + [""]

@@ -1169,7 +1169,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{'done' if done else 'todo'}  {item.name}  ({list_stages(layout, item, done)})")
         print(f"{sum((layout.results / f'{r.name}.json').exists() for r in runs)}/{len(runs)} done in {layout.results}; "
               f"{study.budget.describe({run.init for run in study.runs})}")
-        for line in goal_summary(study, load_results(layout.results, study.name) if layout.results.is_dir() else []):
+        for line in goal_summary(study, load_results(layout.results, study.name)):
             print(line)
         return 0
     if not args.report:
